@@ -1,0 +1,135 @@
+"""The paper's rewarding model: Eq. (1)-(7), the multistage schedule (Algorithm 2)
+and the agent labelling of Table 4.
+
+All reward functions are pure and vectorised over a leading axis N; inputs are
+the relative position, velocity and acceleration (target minus UAV) in y and z.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    w_p: float = 1.0                  # decision (Table 2 lost): position weight, Eq. (1)
+    w0_v: float = 0.5                 # decision (Table 2 lost): velocity weight / w_{0,v} of Eq. (5)
+    w0_a: float = 0.25                # decision (Table 2 lost): acceleration weight / w_{0,a} of Eq. (6)
+    max_rel_pos_m: tuple = (1.0, 0.8)     # MaxRelPos (y, z): area bounds, give R_p of Eq. (2)
+    max_rel_vel_mps: float = 1.0      # decision: velocity limit, gives R_v of Eq. (3)
+    max_rel_acc_mps2: float = 2.0     # decision: acceleration limit (= action scale), gives R_a of Eq. (4)
+    frame_half_widths_m: tuple = (0.4, 0.2, 0.1, 0.05, 0.025)  # SPEC: K = 5 nested square frames f_1..f_K
+    frame_bonuses: tuple = (20.0, 40.0, 60.0, 80.0, 100.0)     # paper Sec. IV: c_1..c_5
+    reward_scale: float = 0.01        # decision: uniform scale for all agents (TD3 stability, see README)
+    stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)             # decision: Algorithm 2 stage lengths
+    cumulative_stages: bool = True    # SPEC: stage k rewards terms 1..k; False -> only term k
+
+    @property
+    def R_p(self) -> float:
+        """Max of y^2 + z^2 inside the area (Eq. (2) normaliser)."""
+        return self.max_rel_pos_m[0] ** 2 + self.max_rel_pos_m[1] ** 2
+
+    @property
+    def R_v(self) -> float:
+        return 2.0 * self.max_rel_vel_mps ** 2
+
+    @property
+    def R_a(self) -> float:
+        return 2.0 * self.max_rel_acc_mps2 ** 2
+
+
+@dataclass(frozen=True)
+class AgentType:
+    """One row of Table 4: how an agent's reward is built."""
+    label: str
+    multistage: bool     # ML (Algorithm 2) vs C (all terms from the first episode)
+    achievement: bool    # A: Eq. (7) frames
+    exponential: bool    # E: Eq. (5)-(6) weights
+
+
+# Table 4 labelling coding.
+AGENTS = {a.label: a for a in [
+    AgentType("C", False, False, False), AgentType("CE", False, False, True),
+    AgentType("CA", False, True, False), AgentType("CAE", False, True, True),
+    AgentType("ML", True, False, False), AgentType("MLE", True, False, True),
+    AgentType("MLA", True, True, False), AgentType("MLAE", True, True, True),
+]}
+
+
+def normalised_terms(rel_pos, rel_vel, rel_acc, cfg: RewardConfig):
+    """Eq. (2)-(4): r̄_p, r̄_v, r̄_a, each (N,).
+
+    Inputs are (N, 2) arrays of (y, z).  Each term is clipped at 1, its value
+    at the normalising maximum, so a step reward is bounded below by
+    -(w_p + w_v + w_a); the exit penalty relies on that bound.
+    """
+    r_p = np.sum(rel_pos ** 2, axis=-1) / cfg.R_p
+    r_v = np.sum(rel_vel ** 2, axis=-1) / cfg.R_v
+    r_a = np.sum(rel_acc ** 2, axis=-1) / cfg.R_a
+    return np.minimum(r_p, 1.0), np.minimum(r_v, 1.0), np.minimum(r_a, 1.0)
+
+
+def weights(rel_vel, rel_acc, exponential: bool, cfg: RewardConfig):
+    """(w_v, w_a), each (N,): constant, or Eq. (5)-(6) w = w_0 e^{-|.|} when exponential."""
+    n = rel_vel.shape[0]
+    if not exponential:
+        return np.full(n, cfg.w0_v), np.full(n, cfg.w0_a)
+    w_v = cfg.w0_v * np.exp(-np.linalg.norm(rel_vel, axis=-1))   # Eq. (5)
+    w_a = cfg.w0_a * np.exp(-np.linalg.norm(rel_acc, axis=-1))   # Eq. (6)
+    return w_v, w_a
+
+
+def stage_mask(stage: int, cfg: RewardConfig) -> tuple:
+    """Algorithm 2: which of (position, velocity, acceleration) terms stage 1, 2 or 3 rewards."""
+    if stage not in (1, 2, 3):
+        raise ValueError(f"multistage stage must be 1, 2 or 3, got {stage}")
+    if cfg.cumulative_stages:
+        return tuple(k < stage for k in range(3))
+    return tuple(k == stage - 1 for k in range(3))
+
+
+def stage_at(progress: float, cfg: RewardConfig) -> int:
+    """Algorithm 2 stage (1, 2 or 3) for a training progress in [0, 1]."""
+    edges = np.cumsum(cfg.stage_fractions)
+    return int(min(np.searchsorted(edges, progress, side="right"), 2)) + 1
+
+
+def achievement_bonus(rel_pos, cfg: RewardConfig) -> np.ndarray:
+    """Eq. (7): c_k of the innermost frame f_k that contains the target, else 0. (N,)
+
+    Frame f_k is the square |y|, |z| <= half_width_k around the UAV's aim point.
+    """
+    inside = np.max(np.abs(rel_pos), axis=-1)[:, None] <= np.asarray(cfg.frame_half_widths_m)[None]
+    bonuses = np.asarray(cfg.frame_bonuses)
+    # Frames are nested and the bonuses increase, so the innermost frame holding
+    # the target is the last True in each row.
+    k = inside.shape[1] - 1 - np.argmax(inside[:, ::-1], axis=1)
+    return np.where(inside.any(axis=1), bonuses[k], 0.0)
+
+
+def reward(rel_pos, rel_vel, rel_acc, agent: AgentType, stage: int, cfg: RewardConfig) -> np.ndarray:
+    """Step reward of `agent` (unscaled), shape (N,).
+
+    Eq. (1): r = -w_p r̄_p - w_v r̄_v - w_a r̄_a; E agents weight velocity and
+    acceleration by Eq. (5)-(6); A agents add the Eq. (7) bonus; ML agents use
+    only the terms of their Algorithm 2 stage, C agents always all three.
+    """
+    r_p, r_v, r_a = normalised_terms(rel_pos, rel_vel, rel_acc, cfg)
+    w_v, w_a = weights(rel_vel, rel_acc, agent.exponential, cfg)
+    use_p, use_v, use_a = stage_mask(stage, cfg) if agent.multistage else (True, True, True)
+    r = -(cfg.w_p * r_p * use_p + w_v * r_v * use_v + w_a * r_a * use_a)
+    if agent.achievement:
+        r = r + achievement_bonus(rel_pos, cfg)
+    return r
+
+
+def reward_bounds(agent: AgentType, cfg: RewardConfig) -> tuple:
+    """(worst, best) possible unscaled step reward of `agent`.
+
+    Used for the episode endings (see uavtrack.TrackingEnv): leaving the area
+    pays the worst discounted return, success pays the best one.
+    """
+    worst = -(cfg.w_p + cfg.w0_v + cfg.w0_a)
+    best = max(cfg.frame_bonuses) if agent.achievement else 0.0
+    return worst, best

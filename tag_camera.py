@@ -1,0 +1,133 @@
+"""Pinhole camera on the airframe and AprilTag detection (replaces Gazebo's camera).
+
+The camera looks along body +x and rotates with the airframe, so roll and
+pitch move the tag in the image and can push it out of view.  A tag is
+detected when all four corners project inside the image, it is within range
+and it appears at least a few pixels wide; on top of that geometry, detection
+fails in bursts (a two-state Gilbert-Elliott Markov chain), which gives the
+"pulses" of sensor failure in the paper's time-series figures (Figs. 7, 12, 17).
+
+The tag detector's pose estimate (tag position in the camera frame) is rotated
+back to the level heading frame with the autopilot's known roll and pitch,
+as an on-board estimator would, and noise that grows with distance is added.
+Vectorised over a leading vehicle axis N.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    image_w_px: int = 640                  # SPEC: typical small-UAV camera
+    image_h_px: int = 480                  # SPEC
+    hfov_rad: float = np.deg2rad(80.0)     # SPEC: ~80 deg x 60 deg (square pixels -> vfov 64 deg)
+    tag_side_m: float = 0.16               # SPEC: tag side 0.15-0.2 m
+    range_min_m: float = 0.3               # decision: closer than this the detector fails
+    range_max_m: float = 6.0               # decision: beyond this the detector fails
+    min_tag_px: float = 10.0               # decision: smallest detectable apparent side
+    noise_base_m: float = 0.002            # decision: pose noise std at zero range
+    noise_per_m: float = 0.002             # decision: pose noise std growth per metre of range
+    dropout_rate: float = 0.10             # decision: long-run fraction of random misses
+    dropout_mean_burst: float = 3.0        # decision: mean length of a miss burst, control steps
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.image_w_px / np.tan(0.5 * self.hfov_rad)
+
+    @property
+    def p_good_to_bad(self) -> float:
+        """Gilbert-Elliott transition probabilities from the two configured statistics.
+
+        Misses happen exactly in the Bad state, so a burst is one stay in Bad:
+        mean burst = 1 / p_bg and the stationary miss rate = p_gb / (p_gb + p_bg).
+        """
+        return self.dropout_rate * self.p_bad_to_good / (1.0 - self.dropout_rate)
+
+    @property
+    def p_bad_to_good(self) -> float:
+        return 1.0 / self.dropout_mean_burst
+
+
+def rotation_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """ZYX Euler rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll), shape (N, 3, 3)."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], axis=-2)
+
+
+def tag_corners_world(tag_center: np.ndarray, side_m: float) -> np.ndarray:
+    """Corners of a tag facing -x (towards the UAV) centred at tag_center (N, 3): (N, 4, 3)."""
+    h = 0.5 * side_m
+    offsets = np.array([[0, h, h], [0, -h, h], [0, -h, -h], [0, h, -h]], dtype=float)
+    return tag_center[:, None, :] + offsets[None]
+
+
+def project(points_body: np.ndarray, cfg: CameraConfig) -> np.ndarray:
+    """Pinhole projection of body-frame points (..., 3) to pixels (..., 2).
+
+    Optical axis = body +x; image u grows to the right (body -y), v grows down
+    (body -z); the principal point is the image centre.
+    """
+    f = cfg.focal_px
+    depth = points_body[..., 0]
+    u = 0.5 * cfg.image_w_px - f * points_body[..., 1] / depth
+    v = 0.5 * cfg.image_h_px - f * points_body[..., 2] / depth
+    return np.stack([u, v], axis=-1)
+
+
+def tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> np.ndarray:
+    """Geometric detectability of the tag for N vehicles, bool (N,)."""
+    R = rotation_matrix(roll, pitch, yaw)                                    # (N, 3, 3)
+    corners = tag_corners_world(tag_center, cfg.tag_side_m) - drone_pos[:, None, :]
+    corners_body = np.einsum("nji,nkj->nki", R, corners)                     # R^T (p - p_drone)
+    depth = corners_body[..., 0]
+    in_front = np.all(depth > 1e-3, axis=1)
+    uv = project(np.where(depth[..., None] > 1e-3, corners_body, 1.0), cfg)  # (N, 4, 2)
+    inside = np.all((uv[..., 0] >= 0) & (uv[..., 0] <= cfg.image_w_px)
+                    & (uv[..., 1] >= 0) & (uv[..., 1] <= cfg.image_h_px), axis=1)
+    dist = np.linalg.norm(tag_center - drone_pos, axis=1)
+    in_range = (dist >= cfg.range_min_m) & (dist <= cfg.range_max_m)
+    side_px = np.min(np.linalg.norm(uv - np.roll(uv, 1, axis=1), axis=2), axis=1)
+    return in_front & inside & in_range & (side_px >= cfg.min_tag_px)
+
+
+class TagDetector:
+    """Tag detection for N vehicles with bursty dropout and held measurements."""
+
+    def __init__(self, n: int, cfg: CameraConfig, rng: np.random.Generator):
+        self.cfg, self.rng = cfg, rng
+        self.channel_bad = np.zeros(n, dtype=bool)   # Gilbert-Elliott state per vehicle
+        self.held = np.zeros((n, 3))                 # last measured relative position
+
+    def reset(self, idx: np.ndarray, rel_pos_true: np.ndarray) -> None:
+        """Start episodes `idx` with a good channel and a noise-free first fix."""
+        self.channel_bad[idx] = False
+        self.held[idx] = rel_pos_true
+
+    def measure(self, drone_pos, roll, pitch, yaw, tag_center):
+        """One camera frame: (measured relative position (N, 3), detected (N,)).
+
+        The relative position is target minus UAV in the level heading frame.
+        On a miss the last measurement is held.
+        """
+        cfg, n = self.cfg, drone_pos.shape[0]
+        u = self.rng.random(n)
+        self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
+        detected = ~self.channel_bad & tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg)
+        rel_world = tag_center - drone_pos
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        rel_heading = np.stack([cy * rel_world[:, 0] + sy * rel_world[:, 1],
+                                -sy * rel_world[:, 0] + cy * rel_world[:, 1],
+                                rel_world[:, 2]], axis=1)
+        sigma = cfg.noise_base_m + cfg.noise_per_m * np.linalg.norm(rel_world, axis=1)
+        noisy = rel_heading + sigma[:, None] * self.rng.standard_normal((n, 3))
+        self.held = np.where(detected[:, None], noisy, self.held)
+        return self.held.copy(), detected
