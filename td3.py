@@ -183,13 +183,15 @@ class TD3:
         return out
 
     def state_dict(self) -> dict:
-        """Everything needed to resume: networks, targets, optimisers, counters, config."""
-        return {"config": asdict(self.cfg), "max_action": self.max_action, "total_it": self.total_it,
+        """Networks, targets, optimisers, counters, config (a deep copy: it never aliases live state).
+
+        The replay buffer is not included; unfinished runs restart from zero."""
+        return copy.deepcopy({"config": asdict(self.cfg), "max_action": self.max_action, "total_it": self.total_it,
                 "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
                 "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
                 "actor_optimizer": self.actor_optimizer.state_dict(),
                 "critic_optimizer": self.critic_optimizer.state_dict(),
-                "generator": self.generator.get_state()}
+                "generator": self.generator.get_state()})
 
     def load_state_dict(self, d: dict) -> None:
         self.total_it = d["total_it"]

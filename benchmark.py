@@ -1,0 +1,176 @@
+"""Performance benchmark: `python run_experiments.py --bench [--out DIR]`.
+
+Prints one table and writes it to DIR/bench.json:
+  (a) simulator vehicle-steps/s (dynamics + camera + reward) at N = 1 and N = 1024;
+  (b) TD3 updates/s of td3.py and of a plain reference update written here the
+      obvious way (two critic modules, default Adam, per-parameter soft update),
+      interleaved repeats in one process, and their ratio;
+  (c) the FLOP ceiling of one update from the layer sizes and the matmul rate
+      measured in the same run, and the fraction td3.py reaches;
+  (d) end-to-end training env-steps/s, one run on one core and two runs on two
+      cores, and the share of wall time spent inside TD3 updates.
+Medians of several repeats; on a shared machine the ratios are what count.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import rewards as rw
+import uavtrack as ut
+from td3 import TD3, TD3Config
+
+STATE_DIM, ACTION_DIM, HIDDEN, BATCH = 4, 2, 256, 256
+
+
+# --------------------------------------------------------------------------- (a) simulator
+
+def sim_steps_per_s(n: int, steps: int) -> float:
+    env = ut.TrackingEnv(n, lambda r, k: ut.training_episodes(False, r, ut.EnvConfig()) if k == 1 else
+                         ut.scenario_episodes("fixed", k, 0, ut.EnvConfig()), rw.AGENTS["MLAE"], max_steps=10 ** 9)
+    env.reset(seed=0)
+    a = np.zeros((n, 2))
+    t = time.perf_counter()
+    for _ in range(steps):
+        env.step(a)
+    return n * steps / (time.perf_counter() - t)
+
+
+# --------------------------------------------------------------------------- (b) plain reference TD3 update
+
+class PlainTD3:
+    """Fujimoto-style update, written the straightforward way, for comparison only."""
+
+    def __init__(self):
+        mlp = lambda i, o: nn.Sequential(nn.Linear(i, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(),
+                                         nn.Linear(HIDDEN, o))
+        self.actor, self.q1, self.q2 = mlp(STATE_DIM, ACTION_DIM), mlp(STATE_DIM + ACTION_DIM, 1), \
+            mlp(STATE_DIM + ACTION_DIM, 1)
+        self.actor_t, self.q1_t, self.q2_t = (copy.deepcopy(m) for m in (self.actor, self.q1, self.q2))
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.critic_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=3e-4)
+        n = 100_000
+        self.s, self.a = torch.randn(n, STATE_DIM), torch.rand(n, ACTION_DIM) * 2 - 1
+        self.s2, self.r, self.nd = torch.randn(n, STATE_DIM), torch.randn(n, 1), torch.ones(n, 1)
+        self.it = 0
+
+    def train(self):
+        self.it += 1
+        idx = np.random.randint(0, len(self.s), BATCH)
+        s, a, s2, r, nd = (torch.as_tensor(x.numpy()[idx]) for x in (self.s, self.a, self.s2, self.r, self.nd))
+        with torch.no_grad():
+            noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
+            a2 = (torch.tanh(self.actor_t(s2)) + noise).clamp(-1, 1)
+            sa2 = torch.cat([s2, a2], 1)
+            y = r + nd * 0.99 * torch.min(self.q1_t(sa2), self.q2_t(sa2))
+        sa = torch.cat([s, a], 1)
+        loss = F.mse_loss(self.q1(sa), y) + F.mse_loss(self.q2(sa), y)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        if self.it % 2 == 0:
+            actor_loss = -self.q1(torch.cat([s, torch.tanh(self.actor(s))], 1)).mean()
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            self.actor_opt.step()
+            for net, tgt in ((self.actor, self.actor_t), (self.q1, self.q1_t), (self.q2, self.q2_t)):
+                for p, pt in zip(net.parameters(), tgt.parameters()):
+                    pt.data.copy_(0.005 * p.data + 0.995 * pt.data)
+
+
+def shipped_td3() -> TD3:
+    agent = TD3(STATE_DIM, ACTION_DIM, 1.0, TD3Config(buffer_size=100_000), seed=0)
+    n = 100_000
+    agent.buffer.add(np.random.randn(n, STATE_DIM), np.random.uniform(-1, 1, (n, ACTION_DIM)),
+                     np.random.randn(n, STATE_DIM), np.random.randn(n), np.zeros(n))
+    return agent
+
+
+def updates_per_s(train, n: int) -> float:
+    for _ in range(10):
+        train()
+    t = time.perf_counter()
+    for _ in range(n):
+        train()
+    return n / (time.perf_counter() - t)
+
+
+def matmul_gflops(size: int = 256, reps: int = 2000) -> float:
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(50):
+        a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * size ** 3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def update_gflop() -> float:
+    """FLOPs of one TD3 iteration at these sizes (forward = 2 m n k per layer, backward = 2x forward)."""
+    layers = lambda i, o: 2 * BATCH * (i * HIDDEN + HIDDEN * HIDDEN + HIDDEN * o)
+    actor, critic = layers(STATE_DIM, ACTION_DIM), layers(STATE_DIM + ACTION_DIM, 1)
+    critic_step = actor + 2 * critic + 3 * 2 * critic          # target a', twin target Q, twin Q fwd+bwd
+    actor_step = 3 * (actor + critic)                           # mu(s), Q1(s, mu(s)), backward through both
+    return (critic_step + actor_step / 2) / 1e9
+
+
+# --------------------------------------------------------------------------- (d) end to end
+
+def _train_job(steps: int) -> dict:
+    torch.set_num_threads(1)
+    tc = ut.TrainConfig(total_steps=steps, pd_explr_stps=500, validate_every=steps)
+    t = time.perf_counter()
+    res = ut.train("MLAE", "F", 0, tc)
+    wall = time.perf_counter() - t
+    return {"steps_per_s": steps / wall, "update_share": res.update_s / wall}
+
+
+def end_to_end(steps: int) -> dict:
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        one = pool.apply(_train_job, (steps,))
+    with ctx.Pool(2) as pool:
+        two = pool.map(_train_job, [steps, steps])
+    return {"one_run_steps_per_s": one["steps_per_s"], "one_run_update_share": one["update_share"],
+            "two_runs_total_steps_per_s": sum(r["steps_per_s"] for r in two),
+            "two_run_speedup": sum(r["steps_per_s"] for r in two) / one["steps_per_s"]}
+
+
+def main(out: Path, repeats: int = 5) -> dict:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    np.random.seed(0)
+    sim1 = np.median([sim_steps_per_s(1, 2000) for _ in range(repeats)])
+    sim1024 = np.median([sim_steps_per_s(1024, 200) for _ in range(repeats)])
+    ours, plain = shipped_td3(), PlainTD3()
+    ours_rates, plain_rates, mm = [], [], []
+    for _ in range(repeats):                                   # interleaved, same conditions
+        ours_rates.append(updates_per_s(ours.train, 200))
+        plain_rates.append(updates_per_s(plain.train, 200))
+        mm.append(matmul_gflops())
+    ours_ups, plain_ups, gflops = map(float, (np.median(ours_rates), np.median(plain_rates), np.median(mm)))
+    ceiling = gflops / update_gflop()
+    e2e = end_to_end(3000)
+    table = {
+        "sim_vehicle_steps_per_s_N1": float(sim1), "sim_us_per_step_N1": 1e6 / float(sim1),
+        "sim_vehicle_steps_per_s_N1024": float(sim1024),
+        "td3_updates_per_s": ours_ups, "plain_updates_per_s": plain_ups, "td3_vs_plain": ours_ups / plain_ups,
+        "matmul_gflops_256": gflops, "update_gflop": update_gflop(), "flop_ceiling_updates_per_s": ceiling,
+        "td3_fraction_of_ceiling": ours_ups / ceiling, **e2e,
+    }
+    width = max(map(len, table))
+    print("benchmark (1 torch thread per process; medians of", repeats, "repeats)")
+    for k, v in table.items():
+        print(f"  {k:<{width}}  {v:12.3f}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench.json").write_text(json.dumps(table, indent=2))
+    print(f"wrote {out / 'bench.json'}")
+    return table

@@ -1,0 +1,234 @@
+"""Command line: train the paper's agents, test them and the PD baselines, write
+results.csv, tables.md, figures/ and agents/ under --out.
+
+    python run_experiments.py --agent MLAE            # the main job (F and FM)
+    python run_experiments.py --agent all --seeds 5   # the whole grid
+    python run_experiments.py --quick                 # smoke run, same code path
+    python run_experiments.py --bench                 # performance benchmark
+
+Each run (agent x training x seed) writes only its own folder under
+agents/; a run whose folder holds its test results is finished and skipped
+on rerun, so an interrupted command resumes at run granularity (an
+unfinished run restarts from zero).  Every file is written to a temporary
+name and renamed, so no half-written file is ever read as complete.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+import rewards as rw
+import uavtrack as ut
+
+SCENARIOS = ("fixed", "square", "blinking")
+TRAININGS = ("F", "FM")
+TEST_SEEDS = {"fixed": 1, "square": 2, "blinking": 3}   # test episodes: the same for every agent
+BASELINES = ("PD", "PD-tuned")
+RESULT_FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
+RESULTS_VERSION = "1"
+QUICK = ut.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line and exit code 2."""
+
+
+# --------------------------------------------------------------------------- atomic files
+
+def atomic_write(path: Path, write) -> None:
+    """Write via `write(tmp_path)` to a temporary sibling, then rename into place."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def write_csv(path: Path, rows: list, fields: list) -> None:
+    def w(tmp):
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+    atomic_write(path, w)
+
+
+def read_csv(path: Path) -> list:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# --------------------------------------------------------------------------- one run
+
+def run_name(agent: str, training: str, seed: int) -> str:
+    return f"{agent}-{training}-s{seed}"
+
+
+def test_rows(policy, agent: str, training: str, seed: int, n_test: int) -> list:
+    """Evaluate `policy` on every scenario's seeded test episodes: rows of results.csv."""
+    rows = []
+    for scenario in SCENARIOS:
+        episodes = ut.scenario_episodes(scenario, n_test, TEST_SEEDS[scenario], ut.EnvConfig())
+        res = ut.evaluate(policy, episodes, ut.TEST_STEPS[scenario], seed=TEST_SEEDS[scenario])
+        for i in range(n_test):
+            rows.append({"agent": agent, "training": training, "seed": seed, "scenario": scenario,
+                         "episode": i, "E_y": f"{res['E'][i, 0]:.4f}", "E_z": f"{res['E'][i, 1]:.4f}",
+                         "E_y_meas": f"{res['E_meas'][i, 0]:.4f}", "E_z_meas": f"{res['E_meas'][i, 1]:.4f}",
+                         "exited": int(res["exited"][i])})
+    return rows
+
+
+def train_and_test(job: dict) -> dict:
+    """Worker: Algorithm 1 for one run, then the tests; writes agents/<run>/."""
+    ut.set_torch_threads(1)
+    import torch
+    torch.use_deterministic_algorithms(True)
+    run_dir = Path(job["run_dir"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tc = ut.TrainConfig(**job["train_cfg"])
+    name = run_name(job["agent"], job["training"], job["seed"])
+    total, t_start = tc.total_steps, time.perf_counter()
+
+    def progress(step, episode, stage, phase, score, best, elapsed):
+        rate = step / max(elapsed, 1e-9)
+        eta = (total - step) / max(rate, 1e-9)
+        print(f"[{name}] phase {phase} stage {stage} episode {episode:4d} step {step:6d}/{total} "
+              f"{rate:5.0f} steps/s  val E {score:6.2f} cm (best {best:6.2f})  ETA {eta / 60:4.1f} min",
+              flush=True)
+
+    result = ut.train(job["agent"], job["training"], job["seed"], tc, progress=progress)
+    agent = ut.load_actor(result.actor_state)
+    atomic_write(run_dir / "actor.pt", lambda tmp: torch.save(
+        {"actor": result.actor_state, "agent": job["agent"], "training": job["training"],
+         "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"]}, tmp))
+    write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
+              ["step", "phase", "stage", "val_E_cm"])
+    rows = test_rows(ut.actor_policy(agent), job["agent"], job["training"], job["seed"], job["n_test"])
+    # results last: its presence marks the run finished
+    write_csv(run_dir / "episodes.csv", rows, RESULT_FIELDS)
+    wall = time.perf_counter() - t_start
+    print(f"[{name}] done in {wall / 60:.1f} min (train {result.wall_s / 60:.1f} min), "
+          f"selected step {result.best_step}, val E {result.best_score:.2f} cm", flush=True)
+    return {"name": name, "wall_s": wall}
+
+
+def baseline_rows(n_test: int) -> dict:
+    """The paper's PD and the tuned classical baseline, on the same test episodes."""
+    tuned = ut.tune_pd()
+    rows = test_rows(ut.pd_policy(ut.PDGains()), "PD", "-", 0, n_test)
+    rows += test_rows(ut.pd_policy(tuned), "PD-tuned", "-", 0, n_test)
+    return {"rows": rows, "tuned": asdict(tuned)}
+
+
+# --------------------------------------------------------------------------- command line
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--agent", nargs="+", default=["MLAE"],
+                   help="Table 4 labels (C CE CA CAE ML MLE MLA MLAE) or 'all' (default: MLAE)")
+    p.add_argument("--training", nargs="+", default=list(TRAININGS), help="F and/or FM (default: both)")
+    p.add_argument("--seeds", type=int, default=1, help="train seeds 0..N-1 (default: 1)")
+    p.add_argument("--seed", type=int, nargs="+", help="explicit train seeds (instead of --seeds)")
+    p.add_argument("--steps", type=int, help=f"env steps per training run (default: {ut.TrainConfig().total_steps})")
+    p.add_argument("--test-episodes", type=int, default=32, help="test episodes per scenario (default: 32)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
+    p.add_argument("--out", default="results", help="output folder (default: results/)")
+    p.add_argument("--quick", action="store_true", help="smoke run: tiny budget, same code path")
+    p.add_argument("--bench", action="store_true", help="run the performance benchmark instead")
+    return p.parse_args(argv)
+
+
+def check_args(a: argparse.Namespace) -> None:
+    agents = list(rw.AGENTS) if a.agent == ["all"] else a.agent
+    bad = [x for x in agents if x not in rw.AGENTS]
+    if bad:
+        raise UsageError(f"unknown agent {bad[0]!r}: use one of {' '.join(rw.AGENTS)} or 'all'")
+    a.agent = agents
+    bad = [x for x in a.training if x not in TRAININGS]
+    if bad:
+        raise UsageError(f"unknown training {bad[0]!r}: use F and/or FM")
+    for flag in ("seeds", "steps", "test_episodes", "jobs"):
+        v = getattr(a, flag)
+        if v is not None and v <= 0:
+            raise UsageError(f"--{flag.replace('_', '-')} must be a positive integer, got {v}")
+    if a.seed is not None and min(a.seed) < 0:
+        raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
+    if a.quick and a.steps is not None:
+        raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file: give a folder")
+    try:
+        (out / "agents").mkdir(parents=True, exist_ok=True)
+        probe = out / f".write_test{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {out} cannot be written ({e.strerror}): choose another folder")
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    try:
+        check_args(a)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out)
+    if a.bench:
+        import benchmark
+        benchmark.main(out)
+        return 0
+    tc = QUICK if a.quick else ut.TrainConfig()
+    if a.steps:
+        tc = replace(tc, total_steps=a.steps, pd_explr_stps=min(tc.pd_explr_stps, a.steps // 4))
+    n_test = 4 if a.quick else a.test_episodes
+    seeds = a.seed if a.seed is not None else list(range(a.seeds))
+    t0 = time.perf_counter()
+
+    jobs = []
+    for agent in a.agent:
+        for training in a.training:
+            for seed in seeds:
+                run_dir = out / "agents" / run_name(agent, training, seed)
+                if (run_dir / "episodes.csv").exists():
+                    print(f"[{run_name(agent, training, seed)}] finished earlier: skipped")
+                    continue
+                jobs.append({"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
+                             "train_cfg": asdict(tc), "n_test": n_test})
+    print(f"{len(jobs)} training run(s) of {tc.total_steps} env steps, {min(a.jobs, max(len(jobs), 1))} "
+          f"at a time; testing on {n_test} episodes per scenario", flush=True)
+
+    base_dir = out / "agents" / "baselines"
+    if not (base_dir / "episodes.csv").exists():
+        base_dir.mkdir(parents=True, exist_ok=True)
+        b = baseline_rows(n_test)
+        atomic_write(base_dir / "tuned_pd.json", lambda tmp: Path(tmp).write_text(json.dumps(b["tuned"])))
+        write_csv(base_dir / "episodes.csv", b["rows"], RESULT_FIELDS)
+
+    if jobs:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(a.jobs, len(jobs)), mp_context=ctx) as pool:
+            for fut in as_completed([pool.submit(train_and_test, j) for j in jobs]):
+                fut.result()
+
+    import report
+    runs = [run_name(ag, tr, s) for ag in a.agent for tr in a.training for s in seeds]
+    tables = report.write_all(out, runs, n_test, wall_s=time.perf_counter() - t0,
+                              command="python run_experiments.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print(tables)
+    print(f"wrote {out}/results.csv, tables.md, figures/ in {(time.perf_counter() - t0) / 60:.1f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,899 @@
+"""Tests for uavtrack: `pytest test_uavtrack.py`.
+
+Every expected value below comes from somewhere other than the code under
+test: numbers worked out by hand (shown in the comments), closed-form
+responses (first-order lags, free fall, pinhole geometry, Markov-chain
+statistics), or an explicit second computation written out here.  No test
+re-computes a value by calling the same function it checks.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import quad_dynamics as qd
+import tag_camera as tc
+import rewards as rw
+import uavtrack as ut
+from td3 import TD3, TD3Config
+
+HERE = Path(__file__).resolve().parent
+
+torch.set_num_threads(1)
+
+G = 9.81  # m/s^2, written out independently of qd.GRAVITY_MPS2
+
+
+# =============================================================================
+# quad_dynamics
+# =============================================================================
+
+def test_hover_equilibrium_stays_put_for_5s():
+    pos0 = np.array([[0.3, -1.2, 2.5], [0.0, 0.0, 1.0]])
+    s = qd.QuadState.hover(pos0)
+    cfg = qd.QuadConfig()
+    zero_cmd = np.zeros((2, 3))
+    for _ in range(50):                       # 50 control steps of 0.1 s = 5 s
+        s = qd.step(s, zero_cmd, np.zeros(2), 0.1, cfg)
+    np.testing.assert_allclose(s.pos, pos0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(s.vel, 0.0, rtol=0, atol=1e-9)
+    for ang in (s.roll, s.pitch, s.yaw, s.yaw_rate):
+        np.testing.assert_allclose(ang, 0.0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(s.thrust, G, rtol=0, atol=1e-9)   # hover thrust = g
+
+
+def test_step_does_not_modify_input_state():
+    s = qd.QuadState.hover([[0.0, 0.0, 1.0]])
+    before = copy.deepcopy(s)
+    qd.step(s, np.array([[1.0, -1.0, 0.5]]), np.array([0.3]), 0.5, qd.QuadConfig())
+    for f in ("pos", "vel", "roll", "pitch", "yaw", "yaw_rate", "thrust"):
+        np.testing.assert_array_equal(getattr(s, f), getattr(before, f))
+
+
+def test_attitude_first_order_step_response():
+    cfg = qd.QuadConfig()
+    assert cfg.tau_attitude_s == 0.15 and cfg.physics_dt_s == 0.01
+    a_x, a_y = 0.8, 1.0
+    # f = (a_x, a_y, g) = (0.8, 1.0, 9.81), |f| = sqrt(0.64 + 1 + 96.2361) = 9.89323
+    # tilt = atan(sqrt(1.64)/9.81) = 7.4 deg, well below the 25 deg limit.
+    norm_f = math.sqrt(a_x ** 2 + a_y ** 2 + G ** 2)
+    roll_sp = math.asin(-a_y / norm_f)        # = asin(-0.101079) = -0.101252 rad
+    pitch_sp = math.atan2(a_x, G)             # = atan(0.081549)  =  0.081369 rad
+    assert abs(roll_sp - (-0.101252)) < 1e-5 and abs(pitch_sp - 0.081369) < 1e-5
+    s = qd.QuadState.hover([[0.0, 0.0, 1.0]])
+    cmd = np.array([[a_x, a_y, 0.0]])
+    s1 = qd.step(s, cmd, np.zeros(1), 0.15, cfg)           # exactly one tau (15 substeps)
+    frac1 = 1.0 - math.exp(-1.0)                           # 0.6321206
+    assert s1.roll[0] == pytest.approx(frac1 * roll_sp, rel=1e-6)
+    assert s1.pitch[0] == pytest.approx(frac1 * pitch_sp, rel=1e-6)
+    s2 = qd.step(s1, cmd, np.zeros(1), 0.15, cfg)          # two tau: 1 - e^-2 = 0.8646647
+    assert s2.roll[0] == pytest.approx((1.0 - math.exp(-2.0)) * roll_sp, rel=1e-6)
+    assert s2.pitch[0] == pytest.approx((1.0 - math.exp(-2.0)) * pitch_sp, rel=1e-6)
+
+
+def test_thrust_and_yaw_rate_first_order_lags():
+    cfg = qd.QuadConfig()
+    assert cfg.tau_thrust_s == 0.05 and cfg.tau_yaw_rate_s == 0.05
+    s = qd.QuadState.hover([[0.0, 0.0, 1.0]])
+    # Vertical command +2 m/s^2: thrust set-point g + 2 = 11.81, hover thrust g.
+    yaw_rate_cmd = 0.4
+    s1 = qd.step(s, np.array([[0.0, 0.0, 2.0]]), np.array([yaw_rate_cmd]), 0.05, cfg)  # 5 substeps
+    frac = 1.0 - math.exp(-1.0)
+    # thrust = 9.81 + 2 * 0.6321206 = 11.074241
+    assert s1.thrust[0] == pytest.approx(G + 2.0 * frac, rel=1e-9)
+    assert s1.thrust[0] == pytest.approx(11.074241, abs=1e-6)
+    assert s1.yaw_rate[0] == pytest.approx(yaw_rate_cmd * frac, rel=1e-9)
+    # yaw integrates the lagged rate (rate first, then angle):
+    # yaw_n = dt * cmd * sum_{k=1..n} (1 - q^k) = dt*cmd*(n - q (1 - q^n)/(1 - q)), q = e^{-dt/tau}
+    q, n, dt = math.exp(-0.2), 5, 0.01
+    yaw_expected = dt * yaw_rate_cmd * (n - q * (1 - q ** n) / (1 - q))
+    assert s1.yaw[0] == pytest.approx(yaw_expected, rel=1e-9)
+    # attitude untouched by a purely vertical command
+    assert s1.roll[0] == 0.0 and s1.pitch[0] == 0.0
+
+
+def test_free_fall_semi_implicit_euler():
+    # thrust_max 0: whatever the IK asks, no thrust; no drag.
+    cfg = qd.QuadConfig(drag_coeff_kgps=0.0, thrust_max_mps2=0.0)
+    z0 = 100.0
+    s = qd.QuadState.hover([[1.0, 2.0, z0]])
+    s.thrust[:] = 0.0
+    cmd = np.array([[0.0, 0.0, -G]])
+    dt = cfg.physics_dt_s
+    n = 0
+    for _ in range(50):                               # 50 x 0.1 s = 5 s
+        s = qd.step(s, cmd, np.zeros(1), 0.1, cfg)
+        n += 10
+        t = n * dt
+        # v_n = -g dt n ; z_n = z0 - g dt^2 (1 + 2 + ... + n) = z0 - g dt^2 n(n+1)/2
+        z_n = z0 - G * dt ** 2 * n * (n + 1) / 2
+        assert s.pos[0, 2] == pytest.approx(z_n, abs=1e-9)
+        assert s.vel[0, 2] == pytest.approx(-G * dt * n, abs=1e-9)
+        # against the continuous z0 - g t^2/2 the error is exactly g dt t / 2
+        err = abs(s.pos[0, 2] - (z0 - G * t ** 2 / 2))
+        assert err <= G * dt * t / 2 + 1e-9
+        assert err == pytest.approx(G * dt * t / 2, abs=1e-9)
+    # n = 500: z = 100 - 9.81e-4 * 500*501/2 = 100 - 9.81e-4 * 125250 = 100 - 122.87025 = -22.87025
+    assert s.pos[0, 2] == pytest.approx(-22.87025, abs=1e-9)
+    np.testing.assert_allclose(s.pos[0, :2], [1.0, 2.0], atol=1e-12)
+    np.testing.assert_allclose(s.vel[0, :2], 0.0, atol=1e-12)
+
+
+def test_ik_never_commands_downward_thrust():
+    # accel z = -5 g asks for f_z = -4 g: the IK clamps to a tiny positive thrust, level.
+    thrust, roll, pitch = qd.inverse_kinematics(np.array([[0.0, 0.0, -5 * G]]), qd.QuadConfig())
+    assert 0.0 <= thrust[0] <= 1e-5
+    assert roll[0] == 0.0 and pitch[0] == 0.0
+
+
+def test_tilt_limit_on_huge_horizontal_command():
+    cfg = qd.QuadConfig()
+    cmds = np.array([[100.0, 0.0, 0.0], [0.0, -100.0, 0.0], [300.0, 400.0, 0.0], [-50.0, 50.0, 0.0]])
+    thrust, roll, pitch = qd.inverse_kinematics(cmds, cfg)
+    # body z in the heading frame (ZYX, yaw 0): (sin p cos r, -sin r, cos p cos r)
+    bz = np.stack([np.sin(pitch) * np.cos(roll), -np.sin(roll), np.cos(pitch) * np.cos(roll)], 1)
+    tilt = np.arccos(bz[:, 2])
+    np.testing.assert_allclose(tilt, np.deg2rad(25.0), rtol=0, atol=1e-12)
+    # horizontal thrust points along the command
+    direction = bz[:, :2] / np.linalg.norm(bz[:, :2], axis=1, keepdims=True)
+    np.testing.assert_allclose(direction, cmds[:, :2] / np.linalg.norm(cmds[:, :2], axis=1, keepdims=True),
+                               atol=1e-12)
+    # the vertical part stays g: thrust = g / cos 25 deg = 10.824137
+    np.testing.assert_allclose(thrust, 10.824137, atol=1e-6)
+
+
+def test_thrust_limit_on_huge_upward_command():
+    cfg = qd.QuadConfig()
+    thrust, roll, pitch = qd.inverse_kinematics(np.array([[0.0, 0.0, 100.0], [20.0, 0.0, 100.0]]), cfg)
+    np.testing.assert_array_equal(thrust, [cfg.thrust_max_mps2, cfg.thrust_max_mps2])
+    assert cfg.thrust_max_mps2 == pytest.approx(2 * G)           # 19.62
+    assert roll[0] == 0.0 and pitch[0] == 0.0
+    assert pitch[1] == pytest.approx(math.atan2(20.0, 109.81))   # 10.3 deg: below the tilt limit, kept
+
+
+def test_heading_frame_command_accelerates_along_heading():
+    # No drag.  A 1 m/s^2 command in the heading frame, held 3 s.  Once the lags have settled the
+    # thrust vector is (1, 0, g) in the heading frame, so the horizontal acceleration is 1 along the
+    # commanded heading axis.  The pitch lag (tau 0.15 s) costs about tau of the ramp:
+    # speed ~ 1 * (3 - 0.15) = 2.85 m/s (the 0.05 s thrust lag only changes T by 0.5 %).
+    cfg = qd.QuadConfig(drag_coeff_kgps=0.0)
+    cases = [  # yaw, heading-frame command, world direction expected
+        (0.0, (1.0, 0.0), (1.0, 0.0)),
+        (0.0, (0.0, 1.0), (0.0, 1.0)),                    # a_y left -> world +y
+        (math.pi / 2, (1.0, 0.0), (0.0, 1.0)),            # facing +y: forward is world +y
+        (math.pi / 2, (0.0, 1.0), (-1.0, 0.0)),           # facing +y: left is world -x
+        (math.pi / 4, (1.0, 0.0), (math.sqrt(0.5), math.sqrt(0.5))),
+    ]
+    for yaw, (ax, ay), (ex, ey) in cases:
+        s = qd.QuadState.hover([[0.0, 0.0, 1.0]])
+        s.yaw[:] = yaw
+        s = qd.step(s, np.array([[ax, ay, 0.0]]), np.zeros(1), 3.0, cfg)
+        np.testing.assert_allclose(s.vel[0, :2], [2.85 * ex, 2.85 * ey], atol=0.03, err_msg=str(yaw))
+        assert abs(s.vel[0, 2]) < 0.05          # the vertical part of the thrust still balances g
+        assert s.yaw[0] == pytest.approx(yaw, abs=1e-12)
+
+
+def test_one_vehicle_equals_row_of_1000_vehicle_batch():
+    rng = np.random.default_rng(42)
+    n = 1000
+    cfg = qd.QuadConfig()
+    s = qd.QuadState(
+        pos=rng.normal(size=(n, 3)), vel=rng.normal(size=(n, 3)),
+        roll=rng.uniform(-0.3, 0.3, n), pitch=rng.uniform(-0.3, 0.3, n),
+        yaw=rng.uniform(-np.pi, np.pi, n), yaw_rate=rng.normal(size=n),
+        thrust=rng.uniform(5, 15, n))
+    singles = [s.index(np.array([i])) for i in range(n)]
+    for _ in range(2):
+        cmd = rng.uniform(-6, 6, (n, 3))
+        yaw_cmd = rng.uniform(-1, 1, n)
+        wind = rng.normal(scale=0.5, size=(n, 3))
+        s = qd.step(s, cmd, yaw_cmd, 0.1, cfg, wind_accel=wind)
+        singles = [qd.step(singles[i], cmd[i:i + 1], yaw_cmd[i:i + 1], 0.1, cfg,
+                           wind_accel=wind[i:i + 1]) for i in range(n)]
+    for f in ("pos", "vel", "roll", "pitch", "yaw", "yaw_rate", "thrust"):
+        stacked = np.concatenate([getattr(x, f) for x in singles], axis=0)
+        np.testing.assert_allclose(stacked, getattr(s, f), rtol=0, atol=1e-12, err_msg=f)
+
+
+# =============================================================================
+# tag_camera
+# =============================================================================
+
+F_PX = 381.3611496          # 320 / tan(40 deg) = 320 / 0.8390996 px
+
+
+def _vis(tag, drone=(0.0, 0.0, 0.0), roll=0.0, pitch=0.0, yaw=0.0, cfg=tc.CameraConfig()):
+    return bool(tc.tag_visible(np.array([drone], float), np.array([roll]), np.array([pitch]),
+                               np.array([yaw]), np.array([tag], float), cfg)[0])
+
+
+def test_focal_length_by_hand():
+    assert tc.CameraConfig().focal_px == pytest.approx(F_PX, rel=1e-9)
+
+
+def test_pinhole_projection_by_hand():
+    uv = tc.project(np.array([[1.5, 0.3, 0.2], [2.0, -0.5, -0.4]]), tc.CameraConfig())
+    # u = 320 - 381.36115 * 0.3/1.5 = 320 - 76.27223 = 243.72777
+    # v = 240 - 381.36115 * 0.2/1.5 = 240 - 50.84815 = 189.15185
+    np.testing.assert_allclose(uv[0], [243.72777, 189.15185], atol=1e-4)
+    # right of and below the axis: u = 320 + 381.36115*0.25 = 415.34029, v = 240 + 381.36115*0.2 = 316.27223
+    np.testing.assert_allclose(uv[1], [415.34029, 316.27223], atol=1e-4)
+
+
+def test_tag_visible_straight_ahead():
+    # level drone at origin, tag 1.5 m ahead: apparent side 381.36*0.16/1.5 = 40.7 px
+    assert _vis((1.5, 0.0, 0.0))
+
+
+def test_tag_outside_horizontal_fov_not_visible():
+    # half hfov 40 deg.  y = 1.0: far corner at atan(1.08/1.5) = 35.8 deg -> u = 320-274.6 = 45 px: visible.
+    assert _vis((1.5, 1.0, 0.0))
+    assert _vis((1.5, -1.0, 0.0))
+    # y = 1.5: 45 deg off axis -> outside.
+    assert not _vis((1.5, 1.5, 0.0))
+    assert not _vis((1.5, -1.5, 0.0))
+
+
+def test_tag_range_limits():
+    cfg = tc.CameraConfig(min_tag_px=1.0)          # isolate range from apparent size
+    assert _vis((5.9, 0.0, 0.0), cfg=cfg)
+    assert not _vis((6.1, 0.0, 0.0), cfg=cfg)      # range_max 6 m
+    # 0.25 m ahead: corners at 381.36*0.08/0.25 = 122 px from centre (inside the image), but < range_min 0.3 m
+    assert not _vis((0.25, 0.0, 0.0), cfg=cfg)
+    assert _vis((0.35, 0.0, 0.0), cfg=cfg)
+
+
+def test_tag_too_small_in_image_not_visible():
+    # at 1.5 m the 0.16 m tag spans 381.36115 * 0.16 / 1.5 = 40.68 px
+    assert _vis((1.5, 0.0, 0.0), cfg=tc.CameraConfig(min_tag_px=40.0))
+    assert not _vis((1.5, 0.0, 0.0), cfg=tc.CameraConfig(min_tag_px=41.0))
+    # a 0.02 m tag spans 5.08 px < 10 px default
+    assert not _vis((1.5, 0.0, 0.0), cfg=tc.CameraConfig(tag_side_m=0.02))
+
+
+def test_tag_behind_camera_not_visible_and_yaw_turns_camera():
+    assert not _vis((-1.5, 0.0, 0.0))
+    # tag at (1.0, 1.2, 0): bearing atan2(1.2, 1.0) = 50.2 deg > 40 deg half-FOV at yaw 0 ...
+    assert not _vis((1.0, 1.2, 0.0))
+    # ... but centred once the camera is yawed to 50.2 deg (the tag, facing -x, is seen at 50 deg
+    # incidence: horizontal side ~ 381*0.16*cos(50.2 deg)/1.56 = 25 px >= 10 px)
+    assert _vis((1.0, 1.2, 0.0), yaw=math.atan2(1.2, 1.0))
+    # the tag faces -x: looking along +y at it, it is edge-on (zero apparent width): not detectable
+    assert not _vis((0.0, 1.5, 0.0), yaw=math.pi / 2)
+
+
+def test_pitch_moves_tag_out_of_image():
+    tag = (1.5, 0.0, 0.6)
+    # level: top corner z = 0.68 -> v = 240 - 381.36*0.68/1.5 = 67 px: visible
+    assert _vis(tag)
+    # pitch +15 deg (nose down; ZYX: body x = (cos p, 0, -sin p)).  Body coords of the
+    # top corner (1.5, ., 0.68): x_b = 1.5 cos15 - 0.68 sin15 = 1.2729,
+    # z_b = 1.5 sin15 + 0.68 cos15 = 1.0450 -> v = 240 - 381.36*1.045/1.2729 = -73 px: out.
+    assert not _vis(tag, pitch=np.deg2rad(15.0))
+    # pitch -15 deg (nose up): z_b = -0.3882 + 0.6568 = 0.2686, x_b = 1.6249 -> v = 177 px: in.
+    assert _vis(tag, pitch=np.deg2rad(-15.0))
+
+
+def test_roll_moves_off_centre_tag_out_of_image():
+    tag = (1.5, 0.7, 0.5)          # up and to the left; corners y in [0.62, 0.78], z in [0.42, 0.58]
+    # level: worst corners u = 320 - 381.36*0.78/1.5 = 121.7, v = 240 - 381.36*0.58/1.5 = 92.5: visible
+    assert _vis(tag)
+    # roll -45 deg: body (y, z) = 0.7071 (y - z, y + z); corner (0.78, 0.58) has z_b = 0.9617
+    # -> v = 240 - 381.36*0.9617/1.5 = -4.5 px: out of the image.
+    assert not _vis(tag, roll=np.deg2rad(-45.0))
+    # roll +45 deg: body (y, z) = 0.7071 (y + z, z - y): y_b <= 0.9617 -> u >= 75.5 px,
+    # z_b in [-0.255, -0.028] -> v in [244.7, 304.7]: visible.
+    assert _vis(tag, roll=np.deg2rad(45.0))
+
+
+def test_tag_visible_is_vectorised():
+    tags = np.array([[1.5, 0, 0], [1.5, 1.5, 0], [-1.5, 0, 0], [1.5, 0.7, 0.5]], float)
+    z = np.zeros(4)
+    roll = np.array([0.0, 0.0, 0.0, np.deg2rad(-45.0)])
+    vis = tc.tag_visible(np.zeros((4, 3)), roll, z, z, tags, tc.CameraConfig())
+    np.testing.assert_array_equal(vis, [True, False, False, False])
+
+
+def _run_detector(cfg, n, steps, dist=1.5, seed=0, yaw=0.0):
+    rng = np.random.default_rng(seed)
+    det = tc.TagDetector(n, cfg, rng)
+    drone = np.zeros((n, 3))
+    tag = np.tile([dist * math.cos(yaw), dist * math.sin(yaw), 0.0], (n, 1))
+    z, yaw_arr = np.zeros(n), np.full(n, yaw)
+    assert tc.tag_visible(drone, z, z, yaw_arr, tag, cfg).all()     # always geometrically visible
+    det.reset(np.arange(n), np.tile([dist, 0.0, 0.0], (n, 1)))
+    meas = np.empty((steps, n, 3))
+    hit = np.empty((steps, n), bool)
+    for t in range(steps):
+        meas[t], hit[t] = det.measure(drone, z, z, yaw_arr, tag)
+    return meas, hit
+
+
+@pytest.mark.parametrize("rate,burst", [(0.10, 3.0), (0.25, 5.0)])
+def test_detector_dropout_rate_and_burst_length(rate, burst):
+    cfg = tc.CameraConfig(dropout_rate=rate, dropout_mean_burst=burst)
+    n, steps, burn = 2000, 300, 30
+    _, hit = _run_detector(cfg, n, steps)
+    miss = ~hit[burn:]                       # drop the start-up transient (chain starts Good)
+    # stationary miss rate of the Gilbert-Elliott chain = rate
+    assert miss.mean() == pytest.approx(rate, rel=0.04)
+    # burst = run of consecutive misses; count only runs that start and end inside the window
+    pad = np.pad(miss.T.astype(np.int8), ((0, 0), (1, 1)))
+    d = np.diff(pad, axis=1)
+    starts, ends = np.argwhere(d == 1), np.argwhere(d == -1)   # row-major: they pair up
+    assert (starts[:, 0] == ends[:, 0]).all()
+    lengths = ends[:, 1] - starts[:, 1]
+    complete = (starts[:, 1] > 0) & (ends[:, 1] < miss.shape[0])
+    assert complete.sum() > 5000
+    assert lengths[complete].mean() == pytest.approx(burst, rel=0.04)
+    # bursts are geometric in length: P(length = 1) = 1/burst
+    assert np.mean(lengths[complete] == 1) == pytest.approx(1.0 / burst, rel=0.06)
+
+
+def test_detector_holds_last_measurement_on_miss():
+    cfg = tc.CameraConfig(dropout_rate=0.3, dropout_mean_burst=2.0)
+    meas, hit = _run_detector(cfg, 50, 200, seed=3)
+    prev = np.concatenate([np.tile([[[1.5, 0.0, 0.0]]], (1, 50, 1)), meas[:-1]])  # reset value first
+    assert (~hit).sum() > 1000 and hit.sum() > 1000
+    np.testing.assert_array_equal(meas[~hit], prev[~hit])       # held exactly on a miss
+    assert np.all(np.any(meas[hit] != prev[hit], axis=1))       # fresh noisy fix on a hit
+
+
+def test_detector_noise_grows_with_distance():
+    cfg = tc.CameraConfig(dropout_rate=0.0)                   # never drops
+    for dist, sigma in [(1.5, 0.002 + 0.002 * 1.5), (4.0, 0.002 + 0.002 * 4.0)]:   # 0.005, 0.010 m
+        meas, hit = _run_detector(cfg, 2000, 40, dist=dist, seed=5)
+        assert hit.all()
+        err = meas - np.array([dist, 0.0, 0.0])
+        np.testing.assert_allclose(err.reshape(-1, 3).mean(axis=0), 0.0, atol=0.1 * sigma)
+        np.testing.assert_allclose(err.reshape(-1, 3).std(axis=0), sigma, rtol=0.03)
+
+
+def test_detector_measurement_is_in_heading_frame():
+    # drone yawed 0.6 rad (34.4 deg) looking at a tag 2 m away along that bearing, at world
+    # (2 cos 0.6, 2 sin 0.6, 0) = (1.6507, 1.1293, 0): heading-frame relative position (2, 0, 0)
+    cfg = tc.CameraConfig(dropout_rate=0.0)
+    meas, hit = _run_detector(cfg, 500, 4, dist=2.0, seed=7, yaw=0.6)
+    assert hit.all()
+    np.testing.assert_allclose(meas.reshape(-1, 3).mean(axis=0), [2.0, 0.0, 0.0], atol=1e-3)
+
+
+# =============================================================================
+# rewards
+# =============================================================================
+
+# An explicit config so the normalisers are obvious:
+#   R_p = 1^2 + 1^2 = 2, R_v = 2 * 1^2 = 2, R_a = 2 * 2^2 = 8.
+RCFG = rw.RewardConfig(w_p=1.0, w0_v=0.5, w0_a=0.25, max_rel_pos_m=(1.0, 1.0),
+                       max_rel_vel_mps=1.0, max_rel_acc_mps2=2.0,
+                       frame_half_widths_m=(0.4, 0.2, 0.1, 0.05, 0.025),
+                       frame_bonuses=(20.0, 40.0, 60.0, 80.0, 100.0))
+P = np.array([[0.5, 0.5]])     # r_p = 0.5 / 2 = 0.25
+V = np.array([[0.6, 0.8]])     # |v| = 1, r_v = 1 / 2 = 0.5
+A = np.array([[1.2, 1.6]])     # |a| = 2, r_a = 4 / 8 = 0.5
+
+
+def test_normalisers():
+    assert (RCFG.R_p, RCFG.R_v, RCFG.R_a) == (2.0, 2.0, 8.0)
+
+
+def test_normalised_terms_eq2_to_4_and_clipping():
+    r_p, r_v, r_a = rw.normalised_terms(P, V, A, RCFG)
+    np.testing.assert_allclose([r_p[0], r_v[0], r_a[0]], [0.25, 0.5, 0.5], rtol=1e-12)
+    # beyond the maxima: (2, 0) -> 4/2 = 2 -> 1; (0, 3) vel -> 9/2 -> 1; (0, 4) acc -> 16/8 = 2 -> 1
+    r_p, r_v, r_a = rw.normalised_terms(np.array([[2.0, 0.0], [1.0, 1.0]]),
+                                        np.array([[0.0, 3.0], [1.0, 1.0]]),
+                                        np.array([[0.0, 4.0], [2.0, 2.0]]), RCFG)
+    np.testing.assert_array_equal(r_p, [1.0, 1.0])     # (1, 1) is exactly the maximum: 2/2 = 1
+    np.testing.assert_array_equal(r_v, [1.0, 1.0])
+    np.testing.assert_array_equal(r_a, [1.0, 1.0])
+
+
+def test_eq1_classical_reward_C():
+    # r = -(1 * 0.25 + 0.5 * 0.5 + 0.25 * 0.5) = -(0.25 + 0.25 + 0.125) = -0.625
+    r = rw.reward(P, V, A, rw.AGENTS["C"], 1, RCFG)
+    assert r[0] == pytest.approx(-0.625, rel=1e-12)
+
+
+def test_eq5_6_exponential_weights_E():
+    w_v, w_a = rw.weights(V, A, True, RCFG)
+    # w_v = 0.5 e^{-|v|} = 0.5 e^{-1} = 0.18393972 ; w_a = 0.25 e^{-|a|} = 0.25 e^{-2} = 0.03383382
+    assert w_v[0] == pytest.approx(0.18393972, rel=1e-7)
+    assert w_a[0] == pytest.approx(0.03383382, rel=1e-7)
+    w_v, w_a = rw.weights(V, A, False, RCFG)
+    assert (w_v[0], w_a[0]) == (0.5, 0.25)
+    # CE: r = -(0.25 + 0.18393972*0.5 + 0.03383382*0.5) = -(0.25 + 0.09196986 + 0.01691691) = -0.35888677
+    r = rw.reward(P, V, A, rw.AGENTS["CE"], 1, RCFG)
+    assert r[0] == pytest.approx(-0.35888677, rel=1e-7)
+    assert r[0] == pytest.approx(-(0.25 + 0.5 * math.exp(-1) * 0.5 + 0.25 * math.exp(-2) * 0.5), rel=1e-12)
+    # the norm is Euclidean over (y, z): v = (0.3, 0.4) -> |v| = 0.5 -> w_v = 0.5 e^{-0.5} = 0.30326533
+    w_v, _ = rw.weights(np.array([[0.3, -0.4]]), A, True, RCFG)
+    assert w_v[0] == pytest.approx(0.30326533, rel=1e-7)
+
+
+@pytest.mark.parametrize("y,z,bonus", [
+    (0.0, 0.0, 100.0),        # centre: innermost frame f_5
+    (0.01, -0.02, 100.0),     # |.| <= 0.025
+    (0.04, 0.04, 80.0),       # inside f_4 (0.05), outside f_5
+    (0.0, 0.07, 60.0),        # f_3 (0.1)
+    (-0.15, 0.15, 40.0),      # f_2 (0.2)
+    (0.3, 0.0, 20.0),         # f_1 (0.4)
+    (0.35, 0.35, 20.0),       # square frames: max(|y|,|z|) = 0.35 <= 0.4 although the radius is 0.49
+    (0.2, 0.0, 40.0),         # on the edge of f_2 counts as inside
+    (0.0, -0.4, 20.0),        # on the edge of f_1
+    (0.025, 0.025, 100.0),    # corner of f_5
+    (0.41, 0.0, 0.0),         # outside all frames
+    (0.3, 0.5, 0.0),
+])
+def test_eq7_achievement_bonus(y, z, bonus):
+    assert rw.achievement_bonus(np.array([[y, z]]), RCFG)[0] == bonus
+
+
+def test_eq7_bonus_added_for_A_agents():
+    p = np.array([[0.04, 0.04]])                    # r_p = 0.0032/2 = 0.0016, bonus 80
+    v = np.zeros((1, 2))
+    a = np.zeros((1, 2))
+    assert rw.reward(p, v, a, rw.AGENTS["CA"], 1, RCFG)[0] == pytest.approx(80.0 - 0.0016, rel=1e-12)
+    assert rw.reward(p, v, a, rw.AGENTS["C"], 1, RCFG)[0] == pytest.approx(-0.0016, rel=1e-12)
+    # vectorised: three points, three bonuses
+    pts = np.array([[0.0, 0.0], [0.3, 0.0], [0.9, 0.0]])
+    np.testing.assert_array_equal(rw.achievement_bonus(pts, RCFG), [100.0, 20.0, 0.0])
+
+
+def test_table4_labels():
+    expected = {  # label: (multistage, achievement, exponential)
+        "C": (False, False, False), "CE": (False, False, True),
+        "CA": (False, True, False), "CAE": (False, True, True),
+        "ML": (True, False, False), "MLE": (True, False, True),
+        "MLA": (True, True, False), "MLAE": (True, True, True),
+    }
+    assert set(rw.AGENTS) == set(expected)
+    for label, flags in expected.items():
+        a = rw.AGENTS[label]
+        assert a.label == label
+        assert (a.multistage, a.achievement, a.exponential) == flags, label
+
+
+@pytest.mark.parametrize("progress,stage", [(0.0, 1), (0.2, 1), (0.33, 1), (1 / 3, 2), (0.34, 2), (0.5, 2),
+                                            (0.66, 2), (2 / 3, 3), (0.67, 3), (0.9, 3), (1.0, 3)])
+def test_stage_at_boundaries(progress, stage):
+    assert rw.stage_at(progress, rw.RewardConfig()) == stage
+
+
+def test_stage_mask_cumulative_and_alternative():
+    cum = rw.RewardConfig(cumulative_stages=True)
+    assert rw.stage_mask(1, cum) == (True, False, False)
+    assert rw.stage_mask(2, cum) == (True, True, False)
+    assert rw.stage_mask(3, cum) == (True, True, True)
+    alt = rw.RewardConfig(cumulative_stages=False)
+    assert rw.stage_mask(1, alt) == (True, False, False)
+    assert rw.stage_mask(2, alt) == (False, True, False)
+    assert rw.stage_mask(3, alt) == (False, False, True)
+    with pytest.raises(ValueError):
+        rw.stage_mask(0, cum)
+    with pytest.raises(ValueError):
+        rw.stage_mask(4, cum)
+
+
+def test_multistage_agent_uses_only_its_stage_terms():
+    ml = rw.AGENTS["ML"]
+    # terms: p 1*0.25, v 0.5*0.5 = 0.25, a 0.25*0.5 = 0.125
+    assert rw.reward(P, V, A, ml, 1, RCFG)[0] == pytest.approx(-0.25, rel=1e-12)
+    assert rw.reward(P, V, A, ml, 2, RCFG)[0] == pytest.approx(-0.5, rel=1e-12)
+    assert rw.reward(P, V, A, ml, 3, RCFG)[0] == pytest.approx(-0.625, rel=1e-12)
+    # stage 1 ignores velocity and acceleration entirely, even huge ones
+    big = np.array([[50.0, -50.0]])
+    assert rw.reward(P, big, big, ml, 1, RCFG)[0] == pytest.approx(-0.25, rel=1e-12)
+    # non-cumulative alternative: stage 2 is velocity only, stage 3 acceleration only
+    alt = dataclasses.replace(RCFG, cumulative_stages=False)
+    assert rw.reward(P, V, A, ml, 2, alt)[0] == pytest.approx(-0.25, rel=1e-12)
+    assert rw.reward(P, V, A, ml, 3, alt)[0] == pytest.approx(-0.125, rel=1e-12)
+    # MLE stage 2: -(0.25 + 0.5 e^{-1} * 0.5) = -(0.25 + 0.09196986) = -0.34196986
+    assert rw.reward(P, V, A, rw.AGENTS["MLE"], 2, RCFG)[0] == pytest.approx(-0.34196986, rel=1e-7)
+
+
+def test_combined_agent_ignores_stage():
+    for stage in (1, 2, 3):
+        assert rw.reward(P, V, A, rw.AGENTS["C"], stage, RCFG)[0] == pytest.approx(-0.625, rel=1e-12)
+
+
+def test_reward_bounds():
+    # worst = -(1 + 0.5 + 0.25) = -1.75 for every agent; best = 100 (max bonus) for A agents, else 0
+    for label, agent in rw.AGENTS.items():
+        worst, best = rw.reward_bounds(agent, RCFG)
+        assert worst == -1.75
+        assert best == (100.0 if label in {"CA", "CAE", "MLA", "MLAE"} else 0.0)
+    assert rw.reward_bounds(rw.AGENTS["MLAE"], RCFG)[1] == 100.0
+    assert rw.reward_bounds(rw.AGENTS["MLE"], RCFG)[1] == 0.0
+    # the worst is attained at/after every maximum, and no reward is ever below it or above best
+    rng = np.random.default_rng(0)
+    n = 5000
+    p = rng.normal(scale=2.0, size=(n, 2))
+    v = rng.normal(scale=3.0, size=(n, 2))
+    a = rng.normal(scale=5.0, size=(n, 2))
+    p[:10], v[:10], a[:10] = 0.0, 0.0, 0.0
+    p[10:20], v[10:20], a[10:20] = 1e3, 1e3, 1e3
+    for agent in rw.AGENTS.values():
+        worst, best = rw.reward_bounds(agent, RCFG)
+        for stage in (1, 2, 3):
+            r = rw.reward(p, v, a, agent, stage, RCFG)
+            assert r.min() >= worst - 1e-12
+            assert r.max() <= best + 1e-12
+    # the worst is reached by a C agent far outside every limit, the best by an A agent at rest on target
+    assert rw.reward(p[10:11], v[10:11], a[10:11], rw.AGENTS["C"], 1, RCFG)[0] == -1.75
+    assert rw.reward(p[:1], v[:1], a[:1], rw.AGENTS["CA"], 1, RCFG)[0] == 100.0
+
+
+# =============================================================================
+# td3 (units; learning is tested elsewhere)
+# =============================================================================
+
+SMALL = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
+
+
+def _fill(agent, n=1000, seed=0, terminated_frac=0.1):
+    rng = np.random.default_rng(seed)
+    agent.buffer.add(rng.normal(size=(n, 4)), rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 4)),
+                     rng.normal(size=n), rng.random(n) < terminated_frac)
+
+
+def _params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _changed(before, module):
+    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters()))
+
+
+def test_delayed_actor_updates_every_policy_delay_calls():
+    agent = TD3(4, 2, cfg=TD3Config(hidden=32, batch_size=64, buffer_size=10_000, policy_delay=3), seed=0)
+    _fill(agent)
+    for call in range(1, 10):
+        a0, c0 = _params(agent.actor), _params(agent.critic)
+        at0, ct0 = _params(agent.actor_target), _params(agent.critic_target)
+        out = agent.train()
+        due = call % 3 == 0
+        assert _changed(c0, agent.critic), call                 # critic: every call
+        assert _changed(a0, agent.actor) == due, call           # actor: calls 3, 6, 9
+        assert _changed(at0, agent.actor_target) == due, call   # targets move with the actor
+        assert _changed(ct0, agent.critic_target) == due, call
+        assert ("actor_loss" in out) == due
+
+
+def test_soft_target_update_moves_by_exactly_tau():
+    tau = 0.3
+    agent = TD3(4, 2, cfg=TD3Config(hidden=32, batch_size=64, buffer_size=10_000, tau=tau), seed=1)
+    _fill(agent)
+    # targets start as exact copies
+    for t, o in [(agent.actor_target, agent.actor), (agent.critic_target, agent.critic)]:
+        for pt, po in zip(t.parameters(), o.parameters()):
+            assert torch.equal(pt, po)
+    agent.train()                                   # call 1: critic only
+    at_old, ct_old = _params(agent.actor_target), _params(agent.critic_target)
+    agent.train()                                   # call 2: actor + targets
+    for old, target, online in [(at_old, agent.actor_target, agent.actor),
+                                (ct_old, agent.critic_target, agent.critic)]:
+        moved = False
+        for o, pt, po in zip(old, target.parameters(), online.parameters()):
+            expected = (1 - tau) * o + tau * po.detach()
+            torch.testing.assert_close(pt, expected, rtol=0, atol=1e-6)
+            moved |= bool((pt - o).abs().max() > 1e-5)
+        assert moved
+
+
+def test_twin_critic_heads_independent_and_shape():
+    agent = TD3(4, 2, cfg=SMALL, seed=0)
+    c = agent.critic
+    for w, b in zip(c.weights, c.biases):
+        assert w.shape[0] == 2 and b.shape[0] == 2
+        assert not torch.allclose(w[0], w[1])
+    s, a = torch.randn(7, 4), torch.rand(7, 2) * 2 - 1
+    q = c(s, a)
+    assert q.shape == (2, 7, 1)
+    assert not torch.allclose(q[0], q[1])
+    torch.testing.assert_close(c.q1(s, a), q[0])
+    # each head is an ordinary 3-layer MLP on [s, a] with its own weights (x @ W + b, ReLU between)
+    x = torch.cat([s, a], 1)
+    for k in range(2):
+        h = torch.relu(x @ c.weights[0][k] + c.biases[0][k])
+        h = torch.relu(h @ c.weights[1][k] + c.biases[1][k])
+        torch.testing.assert_close(h @ c.weights[2][k] + c.biases[2][k], q[k])
+    # no cross-talk: Q1's gradient is zero on head 2's slices and non-zero on head 1's
+    c.zero_grad()
+    q[0].sum().backward()
+    for p in list(c.weights) + list(c.biases):
+        assert torch.count_nonzero(p.grad[1]) == 0
+        assert torch.count_nonzero(p.grad[0]) > 0
+
+
+def test_bellman_target_terminated_vs_bootstrapped_first_loss():
+    # One transition copied through the whole buffer, so every minibatch is that transition and the
+    # first critic loss is sum_k (Q_k(s, a) - y)^2 with the critic as it was before the step.
+    s = np.array([0.1, -0.2, 0.3, 0.05], np.float32)
+    a = np.array([0.4, -0.6], np.float32)
+    s2 = np.array([-0.3, 0.2, 0.0, 0.1], np.float32)
+    r = 1.7
+    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=1000, policy_noise=0.0)
+    for terminated in (1.0, 0.0):
+        agent = TD3(4, 2, cfg=cfg, seed=2)
+        agent.buffer.add(np.tile(s, (100, 1)), np.tile(a, (100, 1)), np.tile(s2, (100, 1)),
+                         np.full(100, r), np.full(100, terminated))
+        with torch.no_grad():
+            q = agent.critic(torch.tensor(s[None]), torch.tensor(a[None]))[:, 0, 0]
+            a2 = agent.actor_target(torch.tensor(s2[None]))
+            q2 = agent.critic_target(torch.tensor(s2[None]), a2)[:, 0, 0]
+        y = r if terminated else r + 0.99 * min(q2[0].item(), q2[1].item())   # clipped double Q
+        expected = (q[0].item() - y) ** 2 + (q[1].item() - y) ** 2
+        assert agent.train()["critic_loss"] == pytest.approx(expected, rel=1e-4)
+
+
+def _q_after_training(terminated: float, steps: int = 300) -> float:
+    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, critic_lr=3e-3, actor_lr=3e-4, tau=0.1)
+    agent = TD3(4, 2, cfg=cfg, seed=3)
+    rng = np.random.default_rng(3)
+    n = 2000
+    states = rng.normal(size=(n, 4))
+    actions = rng.uniform(-1, 1, (n, 2))
+    agent.buffer.add(states, actions, rng.normal(size=(n, 4)), np.full(n, 1.0), np.full(n, terminated))
+    for _ in range(steps):
+        agent.train()
+    with torch.no_grad():
+        q = agent.critic(torch.tensor(states[:500], dtype=torch.float32),
+                         torch.tensor(actions[:500], dtype=torch.float32))
+    return q.mean().item()
+
+
+def test_terminated_transitions_not_bootstrapped():
+    # r = 1 everywhere.  Terminal: Q -> r = 1.  Not terminal, Q climbs towards r/(1-gamma) = 100.
+    q_term = _q_after_training(terminated=1.0)
+    assert q_term == pytest.approx(1.0, abs=0.05)
+    q_boot = _q_after_training(terminated=0.0)
+    assert q_boot > 3.0                       # control: the same run with bootstrapping goes well past r
+
+
+def _twin_agents():
+    a = TD3(4, 2, cfg=SMALL, seed=0)
+    _fill(a, seed=4)
+    for _ in range(5):
+        a.train()
+    b = TD3(4, 2, cfg=SMALL, seed=99)          # different initialisation and generator
+    _fill(b, seed=4)                           # the buffer is not part of the state_dict
+    return a, b
+
+
+def _assert_same_future(a, b, calls=4):
+    s = np.random.default_rng(5).normal(size=(16, 4))
+    np.testing.assert_array_equal(a.select_action(s), b.select_action(s))
+    np.testing.assert_array_equal(a.select_action(s[0]), b.select_action(s[0]))
+    assert a.total_it == b.total_it
+    for _ in range(calls):                      # 5 train calls so far: the next one is an actor update
+        assert a.train() == b.train()
+    np.testing.assert_array_equal(a.select_action(s), b.select_action(s))
+
+
+def test_state_dict_round_trip_via_file(tmp_path):
+    a, b = _twin_agents()
+    s = np.random.default_rng(5).normal(size=(16, 4))
+    assert not np.array_equal(a.select_action(s), b.select_action(s))   # really different before
+    a.save(str(tmp_path / "agent.pt"))
+    b.load(str(tmp_path / "agent.pt"))
+    _assert_same_future(a, b)
+
+
+def test_state_dict_round_trip_in_process():
+    a, b = _twin_agents()
+    b.load_state_dict(a.state_dict())
+    _assert_same_future(a, b)
+
+
+# --------------------------------------------------------------------------- TD3 learns a small task
+
+class DoubleIntegrator:
+    """1-D double integrator to the set-point 0, Gymnasium-style (a tiny stand-in env)."""
+
+    def __init__(self, rng):
+        self.rng, self.dt = rng, 0.1
+
+    def reset(self):
+        self.x = np.array([self.rng.uniform(-1, 1), 0.0])
+        self.t = 0
+        return self.x.copy()
+
+    def step(self, a):
+        self.x = self.x + self.dt * np.array([self.x[1], float(a[0])])
+        self.t += 1
+        r = -(self.x[0] ** 2 + 0.1 * self.x[1] ** 2)
+        return self.x.copy(), r, False, self.t >= 50
+
+
+def test_td3_learns_double_integrator():
+    rng = np.random.default_rng(0)
+    env = DoubleIntegrator(rng)
+    agent = TD3(2, 1, 1.0, TD3Config(hidden=64), seed=0)
+    s = env.reset()
+    for step in range(5000):
+        a = rng.uniform(-1, 1, 1) if step < 1000 else agent.explore(s, rng)
+        s2, r, terminated, truncated = env.step(a)
+        agent.buffer.add(s, a, s2, r, terminated)
+        s = env.reset() if truncated else s2
+        if step >= 1000:
+            agent.train()
+    # From x = 1 at rest the learned policy must bring the mass near 0 and keep it there;
+    # doing nothing leaves it at 1 (cost 50), the optimum costs about 5.
+    env.x, cost = np.array([1.0, 0.0]), 0.0
+    for _ in range(50):
+        env.x = env.x + env.dt * np.array([env.x[1], float(agent.select_action(env.x)[0])])
+        cost += env.x[0] ** 2 + 0.1 * env.x[1] ** 2
+    assert abs(env.x[0]) < 0.1 and cost < 10.0, (env.x, cost)
+
+
+# --------------------------------------------------------------------------- targets, environment, Algorithm 3
+
+def test_square_target_path_hand_computed():
+    # Side 1 m at 0.2 m/s from the lower-left corner, counter-clockwise (as seen from the UAV):
+    # t = 0 s at (-0.5, -0.5), t = 2.5 s half-way along the bottom edge (0, -0.5),
+    # t = 5 s at (0.5, -0.5), t = 7.5 s at (0.5, 0), t = 20 s back at the start.
+    cfg = ut.EnvConfig()
+    tg = ut.make_targets(ut.SQUARE, ut.nominal_center(cfg, 1), side_m=1.0, speed_mps=0.2)
+    for t, (y, z) in [(0, (-0.5, -0.5)), (2.5, (0, -0.5)), (5, (0.5, -0.5)), (7.5, (0.5, 0)), (20, (-0.5, -0.5))]:
+        np.testing.assert_allclose(tg.position(t)[0], [1.5, y, 1.0 + z], atol=1e-9)
+
+
+def test_blinking_target_jumps_each_period():
+    cfg = ut.EnvConfig()
+    jumps = np.array([[[0.0, 0.0], [0.3, -0.2], [-0.1, 0.1]]])
+    tg = ut.make_targets(ut.BLINKING, ut.nominal_center(cfg, 1), jumps=jumps)
+    np.testing.assert_allclose(tg.position(2.9)[0], [1.5, 0.0, 1.0])
+    np.testing.assert_allclose(tg.position(3.0)[0], [1.5, 0.3, 0.8])
+    np.testing.assert_allclose(tg.position(6.5)[0], [1.5, -0.1, 1.1])
+
+
+def test_rp_starts_are_the_papers_nine_positions():
+    rp = ut.rp_starts()
+    assert rp.shape == (9, 3)
+    assert {tuple(p) for p in rp} == {(0, y, z) for y in (0.15, 0.5, -0.5) for z in (0.5, 1.15, 1.5)}
+
+
+def make_env(drone_start, moving=False, agent="MLAE", max_steps=200, **kw):
+    cfg = ut.EnvConfig()
+    start = np.atleast_2d(np.asarray(drone_start, float))
+    eps = ut.fixed_episodes(start, cfg)
+    eps.moving = moving
+    env = ut.TrackingEnv(len(start), lambda r, n: eps, rw.AGENTS[agent], max_steps=max_steps, **kw)
+    return env
+
+
+def test_env_gymnasium_contract():
+    env = make_env([[0, 0.3, 0.8], [0, -0.2, 1.2]])
+    s, info = env.reset(seed=0)
+    assert s.shape == (2, 4) and s.dtype == np.float32 and info["O"].shape == (2, 9)
+    assert np.all(np.abs(s) <= env.observation_space_high)
+    # the state vector is (y_rel, z_rel, vy_rel, vz_rel): the first start sees the tag 0.3 m to
+    # its right (y_rel = -0.3) and 0.2 m above (z_rel = +0.2)
+    np.testing.assert_allclose(s[0, :2], np.array([-0.3, 0.2]), atol=1e-6)
+    s, r, terminated, truncated, info = env.step(np.zeros((2, 2)))
+    assert r.shape == terminated.shape == truncated.shape == (2,)
+    assert terminated.dtype == bool and truncated.dtype == bool
+
+
+def test_endings_area_exit_is_terminal_and_pays_worst_return():
+    env = make_env([0, 0.95, 1.0], agent="C")            # 5 cm inside the y bound of 1 m
+    env.reset(seed=0)
+    for _ in range(20):
+        s, r, terminated, truncated, info = env.step(np.array([[1.0, 0.0]]))   # fly away from the tag
+        if terminated[0]:
+            break
+    assert terminated[0] and not truncated[0] and info["area_exceeded"][0]
+    g, rc = env.cfg.discount, env.reward_cfg
+    worst = -(rc.w_p + rc.w0_v + rc.w0_a)
+    np.testing.assert_allclose(r[0], rc.reward_scale * worst / (1 - g), rtol=1e-6)
+
+
+def test_endings_step_limit_is_truncation():
+    env = make_env([0, 0.2, 1.0], max_steps=5)
+    env.reset(seed=0)
+    for k in range(5):
+        s, r, terminated, truncated, info = env.step(np.zeros((1, 2)))
+    assert truncated[0] and not terminated[0]
+
+
+def test_endings_success_only_for_fixed_targets_and_pays_hovering_value():
+    # Start on the tag at rest: Algorithm 3 line 6 holds at once for a fixed target.
+    for moving in (False, True):
+        env = make_env([0, 0.0, 1.0], moving=moving, agent="MLAE",
+                       camera_cfg=tc.CameraConfig(noise_base_m=0, noise_per_m=0))
+        env.reset(seed=0)
+        s, r, terminated, truncated, info = env.step(np.zeros((1, 2)))
+        assert bool(terminated[0]) == (not moving) and info["success"][0] == (not moving)
+        if not moving:
+            g, rc = env.cfg.discount, env.reward_cfg
+            # inside the innermost frame: r = c_5 = 100 (penalties ~0), plus gamma * 100 / (1 - gamma)
+            np.testing.assert_allclose(r[0], rc.reward_scale * (100 + g * 100 / (1 - g)), rtol=1e-3)
+
+
+def test_pd_closes_the_loop_on_a_fixed_target():
+    cfg = ut.EnvConfig()
+    eps = ut.fixed_episodes(np.array([[0, 0.4, 0.6], [0, -0.4, 1.4]]), cfg)
+    res = ut.evaluate(ut.pd_policy(ut.PDGains()), eps, 200, seed=0, record=True)
+    final = res["series"]["true_rel"][-20:]
+    assert np.all(np.abs(final) < 0.05), final.max()
+    assert not res["exited"].any()
+
+
+# --------------------------------------------------------------------------- the command line, end to end
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, str(HERE / "run_experiments.py"), *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick") / "out"
+    p = run_cli("--quick", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    return out, p
+
+
+def test_cli_quick_writes_the_output_contract(quick_run):
+    out, p = quick_run
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for col in ("agent", "training", "seed", "scenario", "episode", "E_y", "E_z"):
+        assert col in rows[0]
+    got = {(r["agent"], r["training"], r["scenario"]) for r in rows}
+    for scenario in ("fixed", "square", "blinking"):
+        for key in (("MLAE", "F"), ("MLAE", "FM"), ("PD", "-"), ("PD-tuned", "-")):
+            assert (*key, scenario) in got
+    assert all(float(r["E_y"]) >= 0 and float(r["E_z"]) >= 0 for r in rows)
+    md = (out / "tables.md").read_text()
+    for n in (5, 6, 7):
+        assert f"Table {n}" in md
+    figs = {f.name for f in (out / "figures").iterdir()}
+    assert {"learning_curves.png", "timeseries_fixed.png", "timeseries_square.png",
+            "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
+        ckpt = torch.load(out / "agents" / run / "actor.pt", weights_only=True)
+        assert ckpt["agent"] == "MLAE" and "l1.weight" in ckpt["actor"]
+    assert not list(out.rglob("*.tmp*")), "no temporary file may be left behind"
+    assert "Table 5" in p.stdout and "steps/s" in p.stdout
+
+
+def test_cli_rerun_skips_finished_runs(quick_run):
+    out, _ = quick_run
+    before = (out / "agents" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns
+    p = run_cli("--quick", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "finished earlier: skipped" in p.stdout
+    assert (out / "agents" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--agent", "XYZ"], "unknown agent"),
+    (["--training", "G"], "unknown training"),
+    (["--steps", "0"], "--steps"),
+    (["--steps", "-5"], "--steps"),
+    (["--seeds", "0"], "--seeds"),
+    (["--jobs", "0"], "--jobs"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, word):
+    p = run_cli(*args, "--out", str(tmp_path / "o"))
+    assert p.returncode == 2
+    assert word in p.stderr and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_cli_out_that_is_a_file_is_refused(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("keep me")
+    p = run_cli("--quick", "--out", str(f))
+    assert p.returncode == 2 and "is a file" in p.stderr and "Traceback" not in p.stderr
+    assert f.read_text() == "keep me"

@@ -1,0 +1,491 @@
+"""UAV target tracking with TD3: the paper's environment, PD controller, training
+(Algorithm 1) and evaluation, composed from quad_dynamics, tag_camera, rewards, td3.
+
+Frames: x forward (towards the tag), y left, z up.  The tag moves in the plane
+x = x_tag; relative quantities are target minus UAV, in the level heading frame.
+"""
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+import quad_dynamics as qd
+import rewards as rw
+from tag_camera import CameraConfig, TagDetector
+from td3 import TD3, TD3Config
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    dt_s: float = 0.1                     # SPEC: control step (10 Hz, camera rate)
+    x_tag_m: float = 1.5                  # SPEC: the tag plane; also the x distance the PD keeps
+    d_ref_m: float = 1.5                  # SPEC: desired x distance UAV -> tag
+    tag_center_z_m: float = 1.0           # SPEC: nominal tag centre height
+    max_accel_mps2: float = 2.0           # SPEC: action scale, a = max_accel * (c_y, c_z)
+    max_epsd_stps: int = 200              # decision (Table 2 lost): MaxEpsdStps, 20 s
+    trmnl_sta_thrshld: tuple = (0.03, 0.05)  # decision: TrmnlStaThrshld (position m, velocity m/s), Alg. 3 line 6
+    pos_filter_alpha: float = 0.7         # decision: alpha-beta tracker position gain
+    vel_filter_beta: float = 0.3          # decision: alpha-beta tracker velocity gain
+    acc_filter_alpha: float = 0.3         # decision: EMA weight of the finite-difference acceleration
+    discount: float = 0.99                # must equal TD3Config.discount: prices the terminal endings
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """a = Kp e + Kd de/dt per axis (x, y, z), on the measured relative state; yaw rate = -Kp_yaw yaw."""
+    kp: tuple = (1.0, 1.0, 1.0)           # decision: the paper's PD (gains lost), 1/s^2
+    kd: tuple = (1.0, 1.0, 1.0)           # decision: 1/s (omega_n = 1 rad/s, zeta = 0.5)
+    kp_yaw: float = 1.0                   # decision: 1/s
+
+
+# --------------------------------------------------------------------------- targets
+
+FIXED, SQUARE, BLINKING = 0, 1, 2
+
+
+@dataclass
+class Targets:
+    """Tag trajectories of N episodes, vectorised.  position(t) -> (N, 3)."""
+    kind: np.ndarray            # (N,) FIXED / SQUARE / BLINKING
+    center: np.ndarray          # (N, 3) fixed position, square centre, or blinking base
+    side_m: np.ndarray          # (N,) square side
+    speed_mps: np.ndarray       # (N,) speed along the square
+    jumps: np.ndarray           # (N, M, 2) blinking (y, z) offsets, one per period
+    blink_period_s: float = 3.0
+
+    def position(self, t_s: float) -> np.ndarray:
+        pos = self.center.copy()
+        # Square: constant speed along the perimeter, sharp corners, starting at
+        # the lower-left corner and going counter-clockwise as seen from the UAV.
+        side = np.maximum(self.side_m, 1e-9)         # side 0 (not a square) stays finite
+        h = 0.5 * self.side_m
+        s = np.mod(self.speed_mps * t_s, 4 * side) / side    # edges travelled
+        edge, frac = np.floor(s), s - np.floor(s)
+        corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=float)  # (y, z) units of h
+        e = edge.astype(int) % 4
+        yz = corners[e] + (corners[e + 1] - corners[e]) * frac[:, None]
+        sq = self.kind == SQUARE
+        pos[sq, 1:] += (yz * h[:, None])[sq]
+        bl = self.kind == BLINKING
+        if bl.any():
+            k = int(t_s // self.blink_period_s) % self.jumps.shape[1]
+            pos[bl, 1:] += self.jumps[bl, k]
+        return pos
+
+
+@dataclass
+class EpisodeSet:
+    """N episodes: where each UAV starts and how each tag moves (Algorithm 3's TagTrajType)."""
+    drone_start: np.ndarray      # (N, 3)
+    targets: Targets
+    moving: bool                 # Algorithm 3: 'moving' episodes never end on success
+
+    def __len__(self) -> int:
+        return self.drone_start.shape[0]
+
+
+def nominal_center(cfg: EnvConfig, n: int) -> np.ndarray:
+    return np.tile([cfg.x_tag_m, 0.0, cfg.tag_center_z_m], (n, 1))
+
+
+def rp_starts() -> np.ndarray:
+    """Paper Sec. IV: the N = 9 training starts RP, absolute (x, y, z) UAV positions."""
+    return np.array([(0, y, z) for y in (0.15, 0.5, -0.5) for z in (0.5, 1.15, 1.5)], dtype=float)
+
+
+def make_targets(kind: int, center: np.ndarray, side_m=0.0, speed_mps=0.0, jumps=None) -> Targets:
+    n = center.shape[0]
+    jumps = np.zeros((n, 1, 2)) if jumps is None else jumps
+    return Targets(np.full(n, kind), center, np.broadcast_to(side_m, n).astype(float),
+                   np.broadcast_to(speed_mps, n).astype(float), jumps)
+
+
+def fixed_episodes(drone_start: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+    return EpisodeSet(drone_start, make_targets(FIXED, nominal_center(cfg, len(drone_start))), moving=False)
+
+
+def square_episodes(side_m: np.ndarray, speed_mps: float, start_offset: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+    """Tag on squares of the given sides; each UAV starts facing the tag's first corner plus an offset."""
+    n = len(side_m)
+    targets = make_targets(SQUARE, nominal_center(cfg, n), side_m, speed_mps)
+    start = targets.position(0.0) + start_offset
+    start[:, 0] = 0.0
+    return EpisodeSet(start, targets, moving=True)
+
+
+def blinking_episodes(jumps: np.ndarray, start_offset: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+    n = jumps.shape[0]
+    targets = make_targets(BLINKING, nominal_center(cfg, n), jumps=jumps)
+    start = targets.position(0.0) + start_offset
+    start[:, 0] = 0.0
+    return EpisodeSet(start, targets, moving=True)
+
+
+def concat_episodes(sets: list) -> EpisodeSet:
+    """Several episode sets as one batch (used for the FM validation set)."""
+    m = max(s.targets.jumps.shape[1] for s in sets)
+    pad = lambda j: np.concatenate([j, np.zeros((j.shape[0], m - j.shape[1], 2))], axis=1)
+    t = Targets(*(np.concatenate([getattr(s.targets, f) for s in sets])
+                  for f in ("kind", "center", "side_m", "speed_mps")),
+                np.concatenate([pad(s.targets.jumps) for s in sets]))
+    return EpisodeSet(np.concatenate([s.drone_start for s in sets]), t, moving=any(s.moving for s in sets))
+
+
+# Test scenarios (Sec. IV.A-C).  Test starts are drawn from their own seeds, not the RP.
+TEST_STEPS = {"fixed": 200, "square": 200, "blinking": 300}   # decision: 20 s, one 1 m lap at 0.2 m/s, 30 s
+SQUARE_TEST = dict(side_m=1.0, speed_mps=0.2)                 # SPEC: side 1 m, ~0.2 m/s
+TRAIN_SQUARE_SIDES_M = (0.5, 1.0, 1.5)                         # paper: FM squares of 0.5, 1 and 1.5 m
+TRAIN_SQUARE_SPEED_MPS = 0.2                                   # decision: same speed as the test square
+
+
+def scenario_episodes(scenario: str, n: int, seed: int, cfg: EnvConfig) -> EpisodeSet:
+    """The seeded episodes of a test (or validation) scenario: the same for every agent."""
+    rng = np.random.default_rng(seed)
+    if scenario == "fixed":
+        start = nominal_center(cfg, n) + np.c_[np.zeros(n), rng.uniform(-0.5, 0.5, (n, 2))]
+        start[:, 0] = 0.0
+        return fixed_episodes(start, cfg)
+    offset = np.c_[np.zeros(n), rng.uniform(-0.1, 0.1, (n, 2))]
+    if scenario == "square":
+        return square_episodes(np.full(n, SQUARE_TEST["side_m"]), SQUARE_TEST["speed_mps"], offset, cfg)
+    if scenario == "blinking":
+        periods = int(np.ceil(TEST_STEPS["blinking"] * cfg.dt_s / 3.0)) + 1
+        jumps = np.stack([rng.uniform(-0.4, 0.4, (n, periods)), rng.uniform(-0.3, 0.3, (n, periods))], -1)
+        jumps[:, 0] = 0.0
+        return blinking_episodes(jumps, offset, cfg)
+    raise ValueError(f"unknown scenario {scenario!r}; expected fixed, square or blinking")
+
+
+def training_episodes(moving: bool, rng: np.random.Generator, cfg: EnvConfig, jitter_m: float = 0.05) -> EpisodeSet:
+    """One training episode: an RP start (F), or a square of random side (M), with jitter."""
+    if not moving:
+        start = rp_starts()[rng.integers(9)][None] + np.c_[0.0, rng.uniform(-jitter_m, jitter_m, (1, 2))]
+        return fixed_episodes(start, cfg)
+    side = np.array([rng.choice(TRAIN_SQUARE_SIDES_M)])
+    offset = np.c_[0.0, rng.uniform(-0.1, 0.1, (1, 2))]
+    return square_episodes(side, TRAIN_SQUARE_SPEED_MPS, offset, cfg)
+
+
+# --------------------------------------------------------------------------- PD controller
+
+def pd_accel(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -> np.ndarray:
+    """PD on the measured observation O_t (N, 9): commanded acceleration (N, 3).
+
+    e = (x_rel - d_ref, y_rel, z_rel), de/dt = relative velocity; `kp`/`kd`
+    (N, 3) override the gains per vehicle (used by the vectorised gain search).
+    """
+    kp = np.asarray(gains.kp if kp is None else kp)
+    kd = np.asarray(gains.kd if kd is None else kd)
+    e = O[:, 0:3] - np.array([cfg.d_ref_m, 0.0, 0.0])
+    return kp * e + kd * O[:, 3:6]
+
+
+def pd_action(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -> np.ndarray:
+    """The PD's y-z command expressed as a TD3 action in [-1, 1]^2, shape (N, 2)."""
+    return np.clip(pd_accel(O, gains, cfg, kp, kd)[:, 1:] / cfg.max_accel_mps2, -1.0, 1.0)
+
+
+# --------------------------------------------------------------------------- environment
+
+class TrackingEnv:
+    """N UAVs tracking N tags; Gymnasium-style API without requiring gymnasium.
+
+    observation = state vector s_t = (y_rel, z_rel, vy_rel, vz_rel) (Sec. III.C), (N, 4)
+    action      = (c_y, c_z) in [-1, 1]^2 (Sec. III.D), (N, 2); the PD flies x and yaw.
+    info["O"]   = the 9-value observation O_t; also "detected", "true_rel", "success", "area_exceeded".
+
+    Episodes come from `sampler(rng, n) -> EpisodeSet`.  Endings (Algorithm 3),
+    decided on the simulator's ground truth:
+      * success (fixed targets only): terminated, and pays the value of hovering
+        on the target for ever, r + gamma * r_best / (1 - gamma), so ending early
+        is never worse than staying;
+      * leaving the area: terminated, and pays r_worst / (1 - gamma), the worst
+        discounted return, so a free exit never beats staying;
+      * MaxEpsdStps: truncated (bootstrap from the next state).
+    There is no auto-reset: call reset() again.
+    """
+
+    def __init__(self, n: int, sampler, agent: rw.AgentType | None = None,
+                 env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
+                 quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
+                 pd_gains: PDGains = PDGains(), max_steps: int | None = None):
+        self.n, self.sampler = n, sampler
+        self.agent = agent or rw.AGENTS["C"]
+        self.cfg, self.reward_cfg, self.quad_cfg, self.camera_cfg = env_cfg, reward_cfg, quad_cfg, camera_cfg
+        self.pd_gains = pd_gains
+        self.max_steps = max_steps or env_cfg.max_epsd_stps
+        self.stage = 3                                  # Algorithm 2 stage, set by the trainer
+        self.observation_space_high = np.array([*reward_cfg.max_rel_pos_m, np.inf, np.inf], np.float32)
+        self.action_space_low, self.action_space_high = -np.ones(2, np.float32), np.ones(2, np.float32)
+        self.rng = np.random.default_rng()
+
+    # Gymnasium-style API ------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.episodes = (options or {}).get("episodes")
+        if self.episodes is None:
+            self.episodes = self.sampler(self.rng, self.n)
+        assert len(self.episodes) == self.n, "sampler must return n episodes"
+        self.quad = qd.QuadState.hover(self.episodes.drone_start)
+        self.t_s, self.steps = 0.0, 0
+        self.camera = TagDetector(self.n, self.camera_cfg, self.rng)
+        tag = self.episodes.targets.position(0.0)
+        self.camera.reset(np.arange(self.n), tag - self.quad.pos)
+        self.rel_pos = tag - self.quad.pos                # measured (first fix is exact)
+        self.rel_vel = np.zeros((self.n, 3))
+        self.rel_acc = np.zeros((self.n, 3))
+        self.prev_drone_vel = self._drone_vel_heading()
+        info = self._info(np.ones(self.n, bool))
+        return self._state(), info
+
+    def step(self, action: np.ndarray):
+        action = np.clip(np.asarray(action, float).reshape(self.n, 2), -1.0, 1.0)
+        cfg = self.cfg
+        O = self.observation()
+        accel = pd_accel(O, self.pd_gains, cfg)                     # PD owns x (and yaw below)
+        accel[:, 1:] = cfg.max_accel_mps2 * action                  # TD3 (or the PD) owns y, z
+        yaw_rate_cmd = -self.pd_gains.kp_yaw * self.quad.yaw
+        self.quad = qd.step(self.quad, accel, yaw_rate_cmd, cfg.dt_s, self.quad_cfg)
+        self.t_s += cfg.dt_s
+        self.steps += 1
+        tag = self.episodes.targets.position(self.t_s)
+        meas, detected = self.camera.measure(self.quad.pos, self.quad.roll, self.quad.pitch, self.quad.yaw, tag)
+        self._estimate(meas, detected)
+
+        yz, v_yz, a_yz = self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.rel_acc[:, 1:]
+        r = rw.reward(yz, v_yz, a_yz, self.agent, self.stage, self.reward_cfg)
+        # Algorithm 3 on the true relative state.
+        true_rel = tag - self.quad.pos
+        true_vel = -self.quad.vel                  # success is only checked for fixed (static) tags
+        pos_thr, vel_thr = cfg.trmnl_sta_thrshld
+        success = (~np.full(self.n, self.episodes.moving) & np.all(np.abs(true_rel[:, 1:]) < pos_thr, 1)
+                   & np.all(np.abs(true_vel[:, 1:]) < vel_thr, 1))
+        max_pos = np.asarray(self.reward_cfg.max_rel_pos_m)
+        area_exceeded = np.any(np.abs(true_rel[:, 1:]) > max_pos, axis=1)
+        worst, best = rw.reward_bounds(self.agent, self.reward_cfg)
+        g = cfg.discount
+        r = np.where(success, r + g * best / (1 - g), r)
+        r = np.where(area_exceeded, worst / (1 - g), r)
+        terminated = success | area_exceeded
+        truncated = ~terminated & (self.steps >= self.max_steps)
+        info = self._info(detected, success=success, area_exceeded=area_exceeded)
+        return self._state(), (self.reward_cfg.reward_scale * r).astype(np.float32), terminated, truncated, info
+
+    # internals ------------------------------------------------------------------
+    def _estimate(self, meas: np.ndarray, detected: np.ndarray) -> None:
+        """Relative position / velocity / acceleration estimate from the camera.
+
+        An alpha-beta tracker: between frames the estimate is predicted with the
+        UAV's own velocity change (its IMU odometry; the target is assumed to
+        keep its velocity), and a detection corrects it by the finite-difference
+        residual.  On a miss the camera's measurement holds its last value and
+        the estimate coasts on the prediction.  Acceleration is the lightly
+        filtered finite difference of the velocity estimate.
+        """
+        cfg, dt = self.cfg, self.cfg.dt_s
+        v_drone = self._drone_vel_heading()
+        vel_pred = self.rel_vel - (v_drone - self.prev_drone_vel)
+        pos_pred = self.rel_pos + vel_pred * dt
+        residual = np.where(detected[:, None], meas - pos_pred, 0.0)
+        new_vel = vel_pred + (cfg.vel_filter_beta / dt) * residual
+        self.rel_pos = pos_pred + cfg.pos_filter_alpha * residual
+        a_raw = (new_vel - self.rel_vel) / dt
+        self.rel_acc = self.rel_acc + cfg.acc_filter_alpha * (a_raw - self.rel_acc)
+        self.rel_vel, self.prev_drone_vel = new_vel, v_drone
+
+    def _drone_vel_heading(self) -> np.ndarray:
+        """The UAV's own velocity in the heading frame, (N, 3)."""
+        v, cy, sy = self.quad.vel, np.cos(self.quad.yaw), np.sin(self.quad.yaw)
+        return np.stack([cy * v[:, 0] + sy * v[:, 1], -sy * v[:, 0] + cy * v[:, 1], v[:, 2]], axis=1)
+
+    def observation(self) -> np.ndarray:
+        """O_t (Sec. III.C): relative position, velocity, acceleration in x, y, z, (N, 9)."""
+        return np.concatenate([self.rel_pos, self.rel_vel, self.rel_acc], axis=1)
+
+    def _state(self) -> np.ndarray:
+        """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4)."""
+        return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1).astype(np.float32)
+
+    def _info(self, detected, success=None, area_exceeded=None) -> dict:
+        z = np.zeros(self.n, bool)
+        return {"O": self.observation(), "detected": detected,
+                "true_rel": self.episodes.targets.position(self.t_s) - self.quad.pos,
+                "success": z if success is None else success,
+                "area_exceeded": z if area_exceeded is None else area_exceeded}
+
+
+# --------------------------------------------------------------------------- evaluation
+
+def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool = False, **env_kwargs) -> dict:
+    """Fly `policy(s (N, 4), O (N, 9)) -> action (N, 2)` on all episodes at once.
+
+    Test metric (Sec. IV): E_y, E_z = RMS of the true y and z tracking error
+    over the episode, in cm (also the measured error).  Tests run the full
+    horizon (no success ending); a UAV that leaves the area stops there and its
+    exit error counts for the remaining steps, so losing the target never
+    scores better than staying.
+    """
+    env = TrackingEnv(len(episodes), None, max_steps=steps, **env_kwargs)
+    s, info = env.reset(seed=seed, options={"episodes": episodes})
+    n = len(episodes)
+    alive = np.ones(n, bool)
+    err_true = np.zeros((steps, n, 2))
+    err_meas = np.zeros((steps, n, 2))
+    series = {"t_s": [], "true_rel": [], "meas_rel": [], "detected": [], "tag": [], "drone": []}
+    last_true, last_meas = info["true_rel"][:, 1:], info["O"][:, 1:3]
+    for k in range(steps):
+        s, _, terminated, _, info = env.step(policy(s, info["O"]))
+        alive &= ~info["area_exceeded"]
+        last_true = np.where(alive[:, None], info["true_rel"][:, 1:], last_true)
+        last_meas = np.where(alive[:, None], info["O"][:, 1:3], last_meas)
+        err_true[k], err_meas[k] = last_true, last_meas
+        if record:
+            series["t_s"].append(env.t_s)
+            series["true_rel"].append(last_true.copy())
+            series["meas_rel"].append(last_meas.copy())
+            series["detected"].append(info["detected"].copy())
+            series["tag"].append(env.episodes.targets.position(env.t_s)[:, 1:])
+            series["drone"].append(env.quad.pos[:, 1:].copy())
+    rms = lambda e: 100.0 * np.sqrt(np.mean(e ** 2, axis=0))    # (n, 2), cm
+    out = {"E": rms(err_true), "E_meas": rms(err_meas), "exited": ~alive}
+    if record:
+        out["series"] = {k: np.asarray(v) for k, v in series.items()}
+    return out
+
+
+def actor_policy(agent: TD3):
+    return lambda s, O: agent.select_action(s)
+
+
+def pd_policy(gains: PDGains, cfg: EnvConfig = EnvConfig()):
+    return lambda s, O: pd_action(O, gains, cfg)
+
+
+def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),
+            seed: int = 0) -> PDGains:
+    """The tuned classical baseline: y-z PD gains by grid search on the RP starts
+    (fixed target), all (kp, kd, start) combinations flown as one vectorised batch."""
+    grid = np.array([(kp, kd) for kp in kp_grid for kd in kd_grid])       # (G, 2)
+    starts = rp_starts()
+    g_idx = np.repeat(np.arange(len(grid)), len(starts))
+    episodes = fixed_episodes(np.tile(starts, (len(grid), 1)), cfg)
+    base = PDGains()
+    kp = np.c_[np.full(len(g_idx), base.kp[0]), grid[g_idx, 0], grid[g_idx, 0]]
+    kd = np.c_[np.full(len(g_idx), base.kd[0]), grid[g_idx, 1], grid[g_idx, 1]]
+    res = evaluate(lambda s, O: pd_action(O, base, cfg, kp, kd), episodes, cfg.max_epsd_stps, seed)
+    score = res["E"].mean(axis=1).reshape(len(grid), len(starts)).mean(axis=1)
+    kp_best, kd_best = grid[int(np.argmin(score))]
+    return PDGains(kp=(base.kp[0], kp_best, kp_best), kd=(base.kd[0], kd_best, kd_best), kp_yaw=base.kp_yaw)
+
+
+# --------------------------------------------------------------------------- training (Algorithm 1)
+
+@dataclass(frozen=True)
+class TrainConfig:
+    total_steps: int = 50_000             # decision: env steps per training run (both phases); converged by ~25k here
+    pd_explr_stps: int = 5_000            # decision (Table 2 lost): PDExplrStps, PD flies y, z
+    pd_explr_noise: float = 0.3           # decision: Gaussian noise on the PD's action, in action units
+    fm_fixed_fraction: float = 0.5        # decision: FM = fixed phase for this share of steps, then squares
+    validate_every: int = 2_500           # decision: env steps between agent-selection evaluations
+    n_validation: int = 16                # decision: validation episodes per target type
+    validation_seed: int = 10_000         # seeded validation set, disjoint from the test seeds
+    start_jitter_m: float = 0.05          # decision: uniform jitter on the RP starts
+
+
+@dataclass
+class TrainResult:
+    actor_state: dict                     # the selected (best-validation) actor
+    curve: list = field(default_factory=list)   # rows: (env_step, phase, stage, validation E cm)
+    best_step: int = 0
+    best_score: float = np.inf
+    wall_s: float = 0.0
+    update_s: float = 0.0                 # wall time inside TD3 updates
+
+
+def validation_set(training: str, cfg: EnvConfig, tc: TrainConfig) -> tuple:
+    """Agent selection's fixed, seeded validation episodes: the training distribution
+    (fixed for F; fixed and squares for FM)."""
+    sets = [scenario_episodes("fixed", tc.n_validation, tc.validation_seed, cfg)]
+    if training == "FM":
+        sets.append(scenario_episodes("square", tc.n_validation, tc.validation_seed + 1, cfg))
+    return concat_episodes(sets)
+
+
+def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainConfig(),
+          td3_cfg: TD3Config = TD3Config(), env_cfg: EnvConfig = EnvConfig(),
+          reward_cfg: rw.RewardConfig = rw.RewardConfig(), progress=None) -> TrainResult:
+    """Algorithm 1 for one agent type (Table 4 label) and training type (F or FM).
+
+    The first PDExplrStps steps are flown by the PD (with noise) and only fill
+    the replay buffer; then TD3 flies y and z with Gaussian exploration noise,
+    one TD3 update per environment step.  Every `validate_every` steps the
+    current actor is scored on the validation set and the best one is kept.
+    """
+    if training not in ("F", "FM"):
+        raise ValueError(f"training must be F or FM, got {training!r}")
+    agent_type = rw.AGENTS[agent_label]
+    rng = np.random.default_rng(seed)
+    agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
+    moving_from = int(tc.total_steps * tc.fm_fixed_fraction) if training == "FM" else tc.total_steps
+    env = TrackingEnv(1, lambda r, n: training_episodes(False, r, env_cfg, tc.start_jitter_m), agent_type,
+                      env_cfg, reward_cfg)
+    val_eps = validation_set(training, env_cfg, tc)
+    result = TrainResult(actor_state=copy.deepcopy(agent.actor.state_dict()))
+    t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
+
+    def validate():
+        res = evaluate(actor_policy(agent), val_eps, env_cfg.max_epsd_stps, tc.validation_seed, env_cfg=env_cfg)
+        score = float(res["E"].mean())
+        result.curve.append((step, "M" if step > moving_from else "F", env.stage, score))
+        if score < result.best_score:
+            result.best_score, result.best_step = score, step
+            result.actor_state = copy.deepcopy(agent.actor.state_dict())
+        return score
+
+    while step < tc.total_steps:
+        moving = step >= moving_from
+        env.sampler = lambda r, n, m=moving: training_episodes(m, r, env_cfg, tc.start_jitter_m)
+        env.stage = rw.stage_at(step / tc.total_steps, reward_cfg)   # Algorithm 2: stage of this episode
+        s, info = env.reset()
+        episode += 1
+        done = False
+        while not done and step < tc.total_steps:
+            if step < tc.pd_explr_stps:      # Algorithm 1: PD exploration boost
+                a = pd_action(info["O"], env.pd_gains, env_cfg)
+                a = np.clip(a + rng.normal(0, tc.pd_explr_noise, a.shape), -1, 1)
+            else:
+                a = agent.explore(s, rng)
+            s2, r, terminated, truncated, info = env.step(a)
+            agent.buffer.add(s, a, s2, r, terminated)                 # Algorithm 1: AddExperienceToBuffer
+            s, step = s2, step + 1
+            done = bool(terminated[0] or truncated[0])
+            if step > tc.pd_explr_stps:
+                t_update = time.perf_counter()
+                agent.train()                                         # Algorithm 1: TD3 update
+                result.update_s += time.perf_counter() - t_update
+            if step >= next_val:
+                next_val += tc.validate_every
+                score = validate()
+                if progress is not None:
+                    progress(step=step, episode=episode, stage=env.stage, phase="M" if moving else "F",
+                             score=score, best=result.best_score, elapsed=time.perf_counter() - t0)
+    if not result.curve or result.curve[-1][0] != step:
+        validate()
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
+    agent = TD3(4, 2, 1.0, td3_cfg)
+    agent.actor.load_state_dict(actor_state)
+    return agent
+
+
+def set_torch_threads(n: int = 1) -> None:
+    """One torch thread per training process (processes go across cores)."""
+    torch.set_num_threads(n)
