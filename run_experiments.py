@@ -97,8 +97,12 @@ def train_and_test(job: dict) -> dict:
     name = run_name(job["agent"], job["training"], job["seed"])
     total, t_start = tc.total_steps, time.perf_counter()
 
+    last = {"step": 0, "elapsed": 0.0}
+
     def progress(step, episode, stage, phase, score, best, elapsed):
-        rate = step / max(elapsed, 1e-9)
+        # rate over the last interval: the PD exploration phase runs much faster than TD3's
+        rate = (step - last["step"]) / max(elapsed - last["elapsed"], 1e-9)
+        last.update(step=step, elapsed=elapsed)
         eta = (total - step) / max(rate, 1e-9)
         print(f"[{name}] phase {phase} stage {stage} episode {episode:4d} step {step:6d}/{total} "
               f"{rate:5.0f} steps/s  val E {score:6.2f} cm (best {best:6.2f})  ETA {eta / 60:4.1f} min",
