@@ -35,7 +35,6 @@ TRAININGS = ("F", "FM")
 TEST_SEEDS = {"fixed": 1, "square": 2, "blinking": 3}   # test episodes: the same for every agent
 BASELINES = ("PD", "PD-tuned")
 RESULT_FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
-RESULTS_VERSION = "1"
 QUICK = ut.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
 
 
@@ -132,6 +131,47 @@ def baseline_rows(n_test: int) -> dict:
     return {"rows": rows, "tuned": asdict(tuned)}
 
 
+# --------------------------------------------------------------------------- merged outputs
+
+def read_run_rows(path: Path) -> list:
+    rows = read_csv(path)
+    if not rows or list(rows[0]) != RESULT_FIELDS:
+        raise UsageError(f"{path} was written by an incompatible version of uavtrack (columns "
+                         f"{list(rows[0]) if rows else 'none'}): delete {path.parent} or use another --out")
+    return rows
+
+
+def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str) -> str:
+    """results.csv, tables.md and figures/ from the finished runs under out/agents/."""
+    import torch
+    import figures
+    import report
+    rows = read_run_rows(out / "agents" / "baselines" / "episodes.csv")
+    for r in runs:
+        rows += read_run_rows(out / "agents" / r / "episodes.csv")
+    write_csv(out / "results.csv", rows, RESULT_FIELDS)
+    agents, trainings, n_seeds = report.labels_present(runs)
+    md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s)
+    atomic_write(out / "tables.md", lambda tmp: Path(tmp).write_text(md))
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    figures.boxplots(cells, agents, trainings, fig_dir, command)
+    curves = {r: [(int(c["step"]), float(c["val_E_cm"])) for c in read_csv(out / "agents" / r / "curve.csv")]
+              for r in runs}
+    figures.learning_curves(curves, fig_dir, command)
+    for scenario in SCENARIOS:
+        # Figs. 7, 12, 17 show "the best agent": least mean of its E_y and E_z cells; its first seed's checkpoint.
+        agent, training = min(((ag, t) for ag in agents for t in trainings),
+                              key=lambda at: cells.point((*at, scenario, "mean")))
+        run = next(r for r in runs if r.startswith(f"{agent}-{training}-"))
+        ckpt = torch.load(out / "agents" / run / "actor.pt", weights_only=True)
+        episodes = ut.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
+        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"])), episodes, ut.TEST_STEPS[scenario],
+                          seed=TEST_SEEDS[scenario], record=True)
+        figures.time_series(res, run, scenario, fig_dir, command)
+    return md
+
+
 # --------------------------------------------------------------------------- command line
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -147,6 +187,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
     p.add_argument("--out", default="results", help="output folder (default: results/)")
     p.add_argument("--quick", action="store_true", help="smoke run: tiny budget, same code path")
+    p.add_argument("--no-report", action="store_true",
+                   help="train and test only (e.g. one task of a cluster job array); merge later without it")
     p.add_argument("--bench", action="store_true", help="run the performance benchmark instead")
     return p.parse_args(argv)
 
@@ -184,9 +226,13 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     try:
         check_args(a)
+        return run(a, argv)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+def run(a: argparse.Namespace, argv) -> int:
     out = Path(a.out)
     if a.bench:
         import benchmark
@@ -225,11 +271,12 @@ def main(argv=None) -> int:
             for fut in as_completed([pool.submit(train_and_test, j) for j in jobs]):
                 fut.result()
 
-    import report
     runs = [run_name(ag, tr, s) for ag in a.agent for tr in a.training for s in seeds]
-    tables = report.write_all(out, runs, n_test, wall_s=time.perf_counter() - t0,
-                              command="python run_experiments.py " + " ".join(argv if argv is not None else sys.argv[1:]))
-    print(tables)
+    if a.no_report:
+        print(f"trained and tested {len(jobs)} run(s); --no-report: merge later by rerunning without it")
+        return 0
+    command = "python run_experiments.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    print(write_outputs(out, runs, n_test, time.perf_counter() - t0, command))
     print(f"wrote {out}/results.csv, tables.md, figures/ in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 

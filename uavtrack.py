@@ -387,7 +387,7 @@ def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64),
 
 @dataclass(frozen=True)
 class TrainConfig:
-    total_steps: int = 25_000             # decision: env steps per training run (both phases); see README (budget)
+    total_steps: int = 20_000             # decision: env steps per training run (both phases); see README (budget)
     pd_explr_stps: int = 5_000            # decision (Table 2 lost): PDExplrStps, PD flies y, z
     pd_explr_noise: float = 0.3           # decision: Gaussian noise on the PD's action, in action units
     fm_fixed_fraction: float = 0.5        # decision: FM = fixed phase for this share of steps, then squares

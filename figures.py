@@ -1,0 +1,94 @@
+"""The paper's figures from our results: boxplots (Figs. 3-6, 8-11, 13-16), time
+series with the detection flag (Figs. 7, 12, 17) and learning curves.
+Every figure names the command that produced it."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from report import BASELINE_LABELS, Cells, SCENARIOS
+
+BOX_FIGURES = {("fixed", "F"): "3-4", ("fixed", "FM"): "5-6", ("square", "F"): "8-9",
+               ("square", "FM"): "10-11", ("blinking", "F"): "13-14", ("blinking", "FM"): "15-16"}
+SERIES_FIGURE = {"fixed": 7, "square": 12, "blinking": 17}
+
+
+def save(fig, path: Path, command: str) -> Path:
+    fig.text(0.01, 0.005, command, fontsize=7, color="gray")
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def boxplots(cells: Cells, agents: list, trainings: list, fig_dir: Path, command: str) -> list:
+    """One figure per scenario x training type, Y and Z side by side; all seeds' episodes pooled."""
+    paths = []
+    labels = agents + list(BASELINE_LABELS)
+    for scenario in SCENARIOS:
+        for t in trainings:
+            fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+            for ax, axis in zip(axes, ("y", "z")):
+                data = [cells.data[(a, t, scenario, axis)].ravel() for a in labels]
+                ax.boxplot(data, tick_labels=labels)
+                ax.set_ylabel(f"E_{axis}, RMS error (cm)")
+                ax.set_title(f"{axis.upper()} axis")
+                ax.tick_params(axis="x", rotation=45)
+                ax.grid(axis="y", alpha=0.3)
+            fig.suptitle(f"{scenario} target, {t}-trained agents (paper Figs. {BOX_FIGURES[(scenario, t)]})")
+            fig.tight_layout(rect=(0, 0.03, 1, 1))
+            paths.append(save(fig, fig_dir / f"boxplot_{scenario}_{t}.png", command))
+    return paths
+
+
+def learning_curves(curves: dict, fig_dir: Path, command: str) -> Path:
+    """curves: {run name: [(env step, validation E cm), ...]}; one panel per agent type."""
+    agents = list(dict.fromkeys(r.split("-")[0] for r in curves))
+    cols = min(4, len(agents))
+    rows = int(np.ceil(len(agents) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False, sharey=True)
+    for ax, agent in zip(axes.ravel(), agents):
+        for run, c in curves.items():
+            a, t, _ = run.split("-")
+            if a == agent:
+                ax.plot([x[0] for x in c], [x[1] for x in c], color="C0" if t == "F" else "C1", lw=1, alpha=0.8,
+                        label=t)
+        handles, names = ax.get_legend_handles_labels()
+        uniq = dict(zip(names, handles))
+        ax.legend(uniq.values(), uniq.keys(), fontsize=7)
+        ax.set_title(agent)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.set_xlabel("env steps")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("validation E (cm)")
+    for ax in axes.ravel()[len(agents):]:
+        ax.set_visible(False)
+    fig.suptitle("Learning curves: validation error per evaluation, one line per seed (agent selection keeps the minimum)")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    return save(fig, fig_dir / "learning_curves.png", command)
+
+
+def time_series(res: dict, label: str, scenario: str, fig_dir: Path, command: str) -> Path:
+    """UAV vs target in y and z for one test episode (uavtrack.evaluate(record=True)), detection flag below."""
+    s, t = res["series"], res["series"]["t_s"]
+    fig, axes = plt.subplots(3, 1, figsize=(9, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 3, 1]})
+    for ax, k, name in ((axes[0], 0, "y"), (axes[1], 1, "z")):
+        ax.plot(t, s["tag"][:, 0, k], "k--", label="target")
+        ax.plot(t, s["drone"][:, 0, k], "C0", label="UAV")
+        ax.set_ylabel(f"{name} (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[2].step(t, s["detected"][:, 0].astype(int), where="post", color="C3")
+    axes[2].set_ylabel("tag detected")
+    axes[2].set_yticks([0, 1])
+    axes[2].set_xlabel("time (s)")
+    fig.suptitle(f"{scenario} target, {label} (paper Fig. {SERIES_FIGURE[scenario]}): "
+                 f"E_y {res['E'][0, 0]:.1f} cm, E_z {res['E'][0, 1]:.1f} cm")
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    return save(fig, fig_dir / f"timeseries_{scenario}.png", command)
