@@ -92,6 +92,8 @@ def train_and_test(job: dict) -> dict:
     torch.use_deterministic_algorithms(True)
     run_dir = Path(job["run_dir"])
     run_dir.mkdir(parents=True, exist_ok=True)
+    for stale in run_dir.glob(".*.tmp*"):       # left by a run that was killed: it restarts from zero
+        stale.unlink()
     tc = ut.TrainConfig(**job["train_cfg"])
     name = run_name(job["agent"], job["training"], job["seed"])
     total, t_start = tc.total_steps, time.perf_counter()
@@ -141,6 +143,20 @@ def read_run_rows(path: Path) -> list:
     return rows
 
 
+def load_checkpoint(path: Path) -> dict:
+    """A selected agent written by train_and_test, or a UsageError saying what to do."""
+    import torch
+    try:
+        ckpt = torch.load(path, weights_only=True)
+        ok = isinstance(ckpt, dict) and {"actor", "agent", "training", "seed"} <= set(ckpt)
+    except Exception as e:               # truncated, corrupt, or not a torch file at all
+        raise UsageError(f"checkpoint {path} cannot be read ({type(e).__name__}): delete {path.parent} "
+                         "and rerun to retrain it")
+    if not ok:
+        raise UsageError(f"{path} is not a uavtrack checkpoint: delete {path.parent} and rerun to retrain it")
+    return ckpt
+
+
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str) -> str:
     """results.csv, tables.md and figures/ from the finished runs under out/agents/."""
     import torch
@@ -164,7 +180,7 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
         agent, training = min(((ag, t) for ag in agents for t in trainings),
                               key=lambda at: cells.point((*at, scenario, "mean")))
         run = next(r for r in runs if r.startswith(f"{agent}-{training}-"))
-        ckpt = torch.load(out / "agents" / run / "actor.pt", weights_only=True)
+        ckpt = load_checkpoint(out / "agents" / run / "actor.pt")
         episodes = ut.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
         res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"])), episodes, ut.TEST_STEPS[scenario],
                           seed=TEST_SEEDS[scenario], record=True)
@@ -230,6 +246,9 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except FloatingPointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 def run(a: argparse.Namespace, argv) -> int:
@@ -268,8 +287,14 @@ def run(a: argparse.Namespace, argv) -> int:
     if jobs:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(a.jobs, len(jobs)), mp_context=ctx) as pool:
-            for fut in as_completed([pool.submit(train_and_test, j) for j in jobs]):
-                fut.result()
+            futures = [pool.submit(train_and_test, j) for j in jobs]
+            try:
+                for fut in as_completed(futures):
+                    fut.result()
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
 
     runs = [run_name(ag, tr, s) for ag in a.agent for tr in a.training for s in seeds]
     if a.no_report:

@@ -212,7 +212,7 @@ class TrackingEnv:
     def __init__(self, n: int, sampler, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
-                 pd_gains: PDGains = PDGains(), max_steps: int | None = None):
+                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None):
         self.n, self.sampler = n, sampler
         self.agent = agent or rw.AGENTS["C"]
         self.cfg, self.reward_cfg, self.quad_cfg, self.camera_cfg = env_cfg, reward_cfg, quad_cfg, camera_cfg
@@ -221,7 +221,7 @@ class TrackingEnv:
         self.stage = 3                                  # Algorithm 2 stage, set by the trainer
         self.observation_space_high = np.array([*reward_cfg.max_rel_pos_m, np.inf, np.inf], np.float32)
         self.action_space_low, self.action_space_high = -np.ones(2, np.float32), np.ones(2, np.float32)
-        self.rng = np.random.default_rng()
+        self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
 
     # Gymnasium-style API ------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -429,11 +429,11 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     if training not in ("F", "FM"):
         raise ValueError(f"training must be F or FM, got {training!r}")
     agent_type = rw.AGENTS[agent_label]
-    rng = np.random.default_rng(seed)
+    run = f"{agent_label}-{training}-s{seed}"
+    rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
     agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
     moving_from = int(tc.total_steps * tc.fm_fixed_fraction) if training == "FM" else tc.total_steps
-    env = TrackingEnv(1, lambda r, n: training_episodes(False, r, env_cfg, tc.start_jitter_m), agent_type,
-                      env_cfg, reward_cfg)
+    env = TrackingEnv(1, None, agent_type, env_cfg, reward_cfg, seed=seed)
     val_eps = validation_set(training, env_cfg, tc)
     result = TrainResult(actor_state=copy.deepcopy(agent.actor.state_dict()))
     t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
@@ -461,13 +461,15 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
             else:
                 a = agent.explore(s, rng)
             s2, r, terminated, truncated, info = env.step(a)
+            check_finite(run, step + 1, observation=s2, reward=r)    # never train on a NaN
             agent.buffer.add(s, a, s2, r, terminated)                 # Algorithm 1: AddExperienceToBuffer
             s, step = s2, step + 1
             done = bool(terminated[0] or truncated[0])
             if step > tc.pd_explr_stps:
                 t_update = time.perf_counter()
-                agent.train()                                         # Algorithm 1: TD3 update
+                losses = agent.train()                                # Algorithm 1: TD3 update
                 result.update_s += time.perf_counter() - t_update
+                check_finite(run, step, **losses)
             if step >= next_val:
                 next_val += tc.validate_every
                 score = validate()
@@ -478,6 +480,15 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
         validate()
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+def check_finite(run: str, step: int, **quantities) -> None:
+    """Raise FloatingPointError naming the run, the env step and the quantity that is NaN or inf.
+
+    Losses are checked after every update, so non-finite weights surface at the update that made them."""
+    for name, value in quantities.items():
+        if not np.all(np.isfinite(value)):
+            raise FloatingPointError(f"run {run}: non-finite {name} at env step {step}")
 
 
 def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
