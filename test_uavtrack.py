@@ -12,6 +12,9 @@ import copy
 import csv
 import dataclasses
 import math
+import os
+import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings, strategies as st
 
 import quad_dynamics as qd
 import tag_camera as tc
@@ -877,23 +881,155 @@ def test_cli_rerun_skips_finished_runs(quick_run):
     assert (out / "agents" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns == before
 
 
+import run_experiments as rx
+
+
+def cli_in_process(args, capsys):
+    """run_experiments.main in this process: (exit code, stderr)."""
+    code = rx.main(list(args))
+    return code, capsys.readouterr().err
+
+
 @pytest.mark.parametrize("args, word", [
     (["--agent", "XYZ"], "unknown agent"),
     (["--training", "G"], "unknown training"),
     (["--steps", "0"], "--steps"),
     (["--steps", "-5"], "--steps"),
     (["--seeds", "0"], "--seeds"),
+    (["--seed", "-1"], "--seed"),
     (["--jobs", "0"], "--jobs"),
+    (["--test-episodes", "0"], "--test-episodes"),
+    (["--quick", "--steps", "100"], "conflict"),
 ])
-def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, word):
-    p = run_cli(*args, "--out", str(tmp_path / "o"))
-    assert p.returncode == 2
-    assert word in p.stderr and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, word):
+    code, err = cli_in_process([*args, "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert word in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
-def test_cli_out_that_is_a_file_is_refused(tmp_path):
+def test_cli_out_that_is_a_file_is_refused(tmp_path, capsys):
     f = tmp_path / "afile"
     f.write_text("keep me")
-    p = run_cli("--quick", "--out", str(f))
-    assert p.returncode == 2 and "is a file" in p.stderr and "Traceback" not in p.stderr
+    code, err = cli_in_process(["--quick", "--out", str(f)], capsys)
+    assert code == 2 and "is a file" in err
     assert f.read_text() == "keep me"
+
+
+def test_cli_out_not_writable_is_refused(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):          # root ignores permission bits: use a path under a file instead
+            (tmp_path / "f").write_text("")
+            target = tmp_path / "f" / "sub"
+        else:
+            target = ro / "out"
+        code, err = cli_in_process(["--quick", "--out", str(target)], capsys)
+        assert code == 2 and ("cannot be written" in err or "is a file" in err)
+    finally:
+        ro.chmod(0o700)
+
+
+def copy_of(quick_run, tmp_path) -> Path:
+    out = tmp_path / "copy"
+    shutil.copytree(quick_run[0], out)
+    return out
+
+
+def test_cli_corrupt_or_foreign_checkpoint_is_refused(quick_run, tmp_path, capsys):
+    out = copy_of(quick_run, tmp_path)
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # truncate both: the report loads the best one
+        p = out / "agents" / run / "actor.pt"
+        p.write_bytes(p.read_bytes()[:100])
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "cannot be read" in err and "delete" in err
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # a torch file that is not ours
+        torch.save({"something": torch.zeros(1)}, out / "agents" / run / "actor.pt")
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "not a uavtrack checkpoint" in err
+
+
+def test_cli_results_of_an_incompatible_version_are_refused(quick_run, tmp_path, capsys):
+    out = copy_of(quick_run, tmp_path)
+    p = out / "agents" / "MLAE-F-s0" / "episodes.csv"
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join([lines[0].replace("E_y,", "Ey_old,")] + lines[1:]) + "\n")
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "incompatible version" in err
+
+
+# --------------------------------------------------------------------------- reliability
+
+TINY = ut.TrainConfig(total_steps=400, pd_explr_stps=150, validate_every=200, n_validation=4)
+
+
+def test_training_is_bit_identical_for_a_seed_and_differs_across_seeds():
+    a, b, c = (ut.train("MLAE", "F", seed, TINY) for seed in (0, 0, 1))
+    assert a.curve == b.curve
+    assert all(torch.equal(a.actor_state[k], b.actor_state[k]) for k in a.actor_state)
+    assert not all(torch.equal(a.actor_state[k], c.actor_state[k]) for k in a.actor_state)
+
+
+def test_non_finite_observation_is_caught_at_its_step(monkeypatch):
+    real_step = ut.TrackingEnv.step
+    calls = {"n": 0}
+
+    def poisoned(self, action):
+        s, r, te, tr, info = real_step(self, action)
+        calls["n"] += 1
+        if calls["n"] == 37:
+            s = s.copy()
+            s[0, 2] = np.nan
+        return s, r, te, tr, info
+
+    monkeypatch.setattr(ut.TrackingEnv, "step", poisoned)
+    with pytest.raises(FloatingPointError, match=r"run MLAE-F-s0: non-finite observation at env step 37"):
+        ut.train("MLAE", "F", 0, TINY)
+
+
+def test_non_finite_loss_is_caught(monkeypatch):
+    real_train = TD3.train
+    monkeypatch.setattr(TD3, "train", lambda self: {**real_train(self), "critic_loss": float("inf")})
+    with pytest.raises(FloatingPointError, match=r"non-finite critic_loss at env step 151"):
+        ut.train("C", "F", 0, TINY)
+
+
+def test_cli_killed_run_resumes_to_identical_results(quick_run, tmp_path):
+    """SIGKILL the whole command at a random moment, start it again: same results as uninterrupted."""
+    ref, _ = quick_run
+    out = tmp_path / "killed"
+    delay = np.random.default_rng().uniform(3.0, 15.0)
+    p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        p.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    done = run_cli("--quick", "--out", str(out))
+    assert done.returncode == 0, (delay, done.stderr)
+    for f in ("agents/MLAE-F-s0/episodes.csv", "agents/MLAE-FM-s0/episodes.csv", "agents/baselines/episodes.csv",
+              "results.csv"):
+        assert (out / f).read_bytes() == (ref / f).read_bytes(), (delay, f)
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
+        a = torch.load(out / "agents" / run / "actor.pt", weights_only=True)["actor"]
+        b = torch.load(ref / "agents" / run / "actor.pt", weights_only=True)["actor"]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not list(out.rglob(".*.tmp*"))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1),
+       actions=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=1, max_size=60))
+def test_env_property_random_actions_keep_the_contract(seed, actions):
+    env = make_env([[0, 0.3, 0.8], [0, -0.5, 1.5], [0, 0.0, 1.0]], agent="MLAE", max_steps=40)
+    s, info = env.reset(seed=seed)
+    for a in actions:
+        s, r, terminated, truncated, info = env.step(np.tile(a, (3, 1)))    # out-of-range actions are clipped
+        assert s.shape == (3, 4) and s.dtype == np.float32 and np.all(np.isfinite(s))
+        assert r.shape == (3,) and np.all(np.isfinite(r))
+        assert terminated.dtype == bool and truncated.dtype == bool and not np.any(terminated & truncated)
+        assert np.all(np.abs(env.quad.pos) < 50) and np.all(np.abs(env.quad.vel) < 20)
+        assert np.all(np.abs(env.quad.roll) <= np.deg2rad(25) + 1e-9)
+        assert np.all(np.isfinite(info["O"]))
