@@ -8,6 +8,7 @@ from pathlib import Path
 import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 
 from report import BASELINE_LABELS, Cells, SCENARIOS
@@ -46,30 +47,37 @@ def boxplots(cells: Cells, agents: list, trainings: list, fig_dir: Path, command
     return paths
 
 
-def learning_curves(curves: dict, fig_dir: Path, command: str) -> Path:
-    """curves: {run name: [(env step, validation E cm), ...]}; one panel per agent type."""
+def learning_curves(curves: dict, references: dict, fig_dir: Path, command: str) -> Path:
+    """curves: {run name: [(env step, validation E cm), ...]}, one panel per agent type;
+    references: {label: validation E cm} drawn as horizontal lines (the PD baselines)."""
     agents = list(dict.fromkeys(r.split("-")[0] for r in curves))
     cols = min(4, len(agents))
     rows = int(np.ceil(len(agents) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(rows, cols, figsize=(max(3.6 * cols, 7.5), 3.0 * rows + 0.6), squeeze=False,
+                             sharey=True)
     for ax, agent in zip(axes.ravel(), agents):
         for run, c in curves.items():
             a, t, _ = run.split("-")
             if a == agent:
                 ax.plot([x[0] for x in c], [x[1] for x in c], color="C0" if t == "F" else "C1", lw=1, alpha=0.8,
                         label=t)
+        for (label, value), style in zip(references.items(), ("k--", "k:")):
+            ax.axhline(value, color=style[0], ls=style[1:], lw=0.8, label=label)
         handles, names = ax.get_legend_handles_labels()
         uniq = dict(zip(names, handles))
         ax.legend(uniq.values(), uniq.keys(), fontsize=7)
         ax.set_title(agent)
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.grid(alpha=0.3, which="both")
         ax.set_xlabel("env steps")
     for ax in axes[:, 0]:
         ax.set_ylabel("validation E (cm)")
     for ax in axes.ravel()[len(agents):]:
         ax.set_visible(False)
-    fig.suptitle("Learning curves: validation error per evaluation, one line per seed (agent selection keeps the minimum)")
+    fig.suptitle("Validation error per evaluation, one line per seed (agent selection keeps the minimum);\n"
+                 "PD lines: the F validation set (FM runs are validated on fixed + square episodes)", fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     return save(fig, fig_dir / "learning_curves.png", command)
 

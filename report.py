@@ -211,21 +211,26 @@ def claims_table(cells: Cells) -> str:
              f"Verdict rule: *holds* if the bootstrap probability is ≥ {HOLDS}, *does not hold* if ≤ {FAILS}, "
              "else *inconclusive* (see the top of `report.py`). Numbers: cell medians in cm.", "",
              "| claim | paper | here | P | verdict |", "|---|---|---|---|---|"]
+    skipped = 0
     for text, evidence, kind, args in paper_claims():
         got = evaluate_claim(cells, kind, args)
         if got is None:
-            lines.append(f"| {text} | {evidence} | not run | – | – |")
-        else:
-            p, numbers = got
-            lines.append(f"| {text} | {evidence} | {numbers} | {p:.2f} | {verdict(p)} |")
+            skipped += 1
+            continue
+        p, numbers = got
+        lines.append(f"| {text} | {evidence} | {numbers} | {p:.2f} | {verdict(p)} |")
+    if skipped:
+        lines += ["", f"{skipped} more claims need agents that this command did not run "
+                  "(`--agent all` runs them all)."]
     return "\n".join(lines)
 
 
 def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_test: int,
-                    command: str, wall_s: float) -> tuple:
+                    command: str, wall_s: float, reused: int = 0) -> tuple:
     """The whole tables.md, and the Cells it was computed from."""
     cells = Cells(rows)
-    head = (f"# uavtrack results\n\nProduced by `{command}` in {wall_s / 60:.1f} min. {n_seeds} seed(s) per "
+    took = f"in {wall_s / 60:.1f} min" + (f" (reusing {reused} runs finished earlier)" if reused else "")
+    head = (f"# uavtrack results\n\nProduced by `{command}` {took}. {n_seeds} seed(s) per "
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
             "test episodes" + (", with a 95 % stratified-bootstrap interval." if n_seeds > 1 else ".") + "\n")

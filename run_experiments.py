@@ -157,7 +157,7 @@ def load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
-def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str) -> str:
+def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
     """results.csv, tables.md and figures/ from the finished runs under out/agents/."""
     import torch
     import figures
@@ -167,14 +167,19 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
         rows += read_run_rows(out / "agents" / r / "episodes.csv")
     write_csv(out / "results.csv", rows, RESULT_FIELDS)
     agents, trainings, n_seeds = report.labels_present(runs)
-    md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s)
+    md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused)
     atomic_write(out / "tables.md", lambda tmp: Path(tmp).write_text(md))
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     figures.boxplots(cells, agents, trainings, fig_dir, command)
     curves = {r: [(int(c["step"]), float(c["val_E_cm"])) for c in read_csv(out / "agents" / r / "curve.csv")]
               for r in runs}
-    figures.learning_curves(curves, fig_dir, command)
+    val = ut.validation_set("F", ut.EnvConfig(), ut.TrainConfig())
+    tuned = ut.PDGains(**json.loads((out / "agents" / "baselines" / "tuned_pd.json").read_text()))
+    references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
+                                          ut.TrainConfig().validation_seed)["E"].mean())
+                  for name, g in (("PD", ut.PDGains()), ("PD-tuned", tuned))}
+    figures.learning_curves(curves, references, fig_dir, command)
     for scenario in SCENARIOS:
         # Figs. 7, 12, 17 show "the best agent": least mean of its E_y and E_z cells; its first seed's checkpoint.
         agent, training = min(((ag, t) for ag in agents for t in trainings),
@@ -301,7 +306,7 @@ def run(a: argparse.Namespace, argv) -> int:
         print(f"trained and tested {len(jobs)} run(s); --no-report: merge later by rerunning without it")
         return 0
     command = "python run_experiments.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    print(write_outputs(out, runs, n_test, time.perf_counter() - t0, command))
+    print(write_outputs(out, runs, n_test, time.perf_counter() - t0, command, reused=len(runs) - len(jobs)))
     print(f"wrote {out}/results.csv, tables.md, figures/ in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 
