@@ -3,17 +3,21 @@
 Statistics (beyond the paper, which reports single runs):
   * a cell (agent x training x scenario x axis) is the median over training
     seeds of each seed's median over the test episodes;
-  * its 95 % interval comes from a stratified bootstrap as in rliable: resample
-    the seeds, then the episodes within each resampled seed;
+  * its 95 % interval comes from a hierarchical bootstrap: resample the
+    training seeds of the cell, and the test episodes; every agent flies the
+    same test episodes, so the episode resample is shared by all cells (paired
+    comparisons), while seeds are resampled per agent (independent runs);
   * a claim "A has less error than B" holds when the bootstrap probability
     P(cell_A < cell_B) is at least 0.95, does not hold when it is at most 0.05,
     and is inconclusive in between; "A is best among S" uses P(A is the
     minimum of S) the same way.  Claims that name no axis use E = (E_y + E_z) / 2
-    per episode.
+    per episode.  With one seed the probability covers test-episode noise only,
+    and the verdict says so.
 """
 from __future__ import annotations
 
 import csv
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -47,8 +51,12 @@ class Cells:
                     data.setdefault(key, {}).setdefault(int(r["seed"]), []).append(v)
         # (seeds, episodes) arrays; every seed of a cell has the same test episodes
         self.data = {k: np.array([v[s] for s in sorted(v)]) for k, v in data.items()}
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self._boot = {}
+
+    def _rng(self, *parts: str) -> np.random.Generator:
+        """A generator fixed by its purpose, so results do not depend on the order of calls."""
+        return np.random.default_rng([self.seed, zlib.crc32("/".join(parts).encode())])
 
     def __contains__(self, key) -> bool:
         return key in self.data
@@ -57,12 +65,14 @@ class Cells:
         return float(np.median(np.median(self.data[key], axis=1)))
 
     def resampled(self, key) -> np.ndarray:
-        """Stratified bootstrap resamples of a cell's episodes, (N_BOOT, seeds, episodes)."""
+        """Bootstrap resamples of a cell's errors, (N_BOOT, seeds, episodes): seeds per
+        (agent, training, scenario), episodes shared by every cell of the scenario."""
+        agent, training, scenario, _ = key
         d = self.data[key]
         k, n = d.shape
-        seeds = self.rng.integers(k, size=(N_BOOT, k)) if k > 1 else np.zeros((N_BOOT, 1), int)
-        eps = self.rng.integers(n, size=(N_BOOT, k, n))
-        return d[seeds[..., None], eps]
+        seeds = self._rng("seeds", agent, training, scenario).integers(k, size=(N_BOOT, k))
+        eps = self._rng("episodes", scenario).integers(n, size=(N_BOOT, n))
+        return d[seeds[..., None], eps[:, None, :]]
 
     def boot(self, key) -> np.ndarray:
         """Bootstrap replicates of the cell statistic, (N_BOOT,)."""
@@ -130,58 +140,74 @@ def verdict(p: float) -> str:
 
 def paper_claims() -> list:
     """(claim, paper's evidence, kind, arguments) for every comparative claim of Sec. IV and V.
-    "Best/worst of the agents" claims need all eight agents; without them they are "not run"."""
+    Claims about "the best/worst of the agents" need all eight agents, else they are skipped."""
     agents = list(rw.AGENTS)
-    A = ["CA", "CAE", "MLA", "MLAE"]
-    C = [("fixed", "F"), ("square", "F")]
-    claims = [
-        ("MLAE-F has the least error of the F agents on the fixed target", "Table 5: 39.5 / 51.4",
-         "best", ("MLAE", "F", "fixed", "mean", agents)),
-        ("MLAE-F has the least error of the F agents on the square target", "Table 6: 43.3 / 54.4",
-         "best", ("MLAE", "F", "square", "mean", agents)),
+    achievement = ["CA", "CAE", "MLA", "MLAE"]
+    plain = ["C", "CE", "ML", "MLE"]
+    cell = lambda a, t, sc, ax="mean": (a, t, sc, ax)
+    claims = []
+    for sc, table, nums in (("fixed", 5, ("39.5", "51.4")), ("square", 6, ("43.3", "54.4"))):
+        for ax, num in zip(("y", "z"), nums):
+            claims.append((f"MLAE-F has the least {ax.upper()} error of the F agents on the {sc} target",
+                           f"Table {table}: {num}", "best", ("MLAE", "F", sc, ax, agents)))
+    claims += [
         ("CE-F has the most error of the F agents on the fixed target", "Sec. IV.A.1, Figs. 3-4",
          "worst", ("CE", "F", "fixed", "mean", agents)),
-        ("PD has the most error on the square target (vs every F agent)", "Table 6: 300 / 319",
-         "worst", ("PD", "F", "square", "mean", agents + ["PD"])),
+        ("achievement agents (CA, CAE, MLA, MLAE) spread narrower than the others on the fixed target, F",
+         "Sec. IV.A.1: narrower boxes", "wider", ([cell(a, "F", "fixed") for a in plain],
+                                                  [cell(a, "F", "fixed") for a in achievement])),
         ("MLA has the least error of the FM agents on the fixed target", "Table 5: 64.9 / 114.0",
          "best", ("MLA", "FM", "fixed", "mean", agents)),
+        ("MLAE-F beats MLAE-FM on the fixed target (FM training hurt MLAE)", "Table 5: 39.5/51.4 vs 125/123",
+         "less", (cell("MLAE", "F", "fixed"), cell("MLAE", "FM", "fixed"))),
+        ("PD has the most error on the square target (vs every F agent)", "Table 6: 300 / 319",
+         "worst", ("PD", "F", "square", "mean", agents + ["PD"])),
+        ("FM agents do worse than F agents on the square target (mean over the eight)", "Sec. IV.B.1: decline",
+         "group_less", ([cell(a, "F", "square") for a in agents], [cell(a, "FM", "square") for a in agents])),
         ("MLA has the least error of the FM agents on the square target", "Sec. IV.B.1, Table 6: 80.0 / 118.1",
          "best", ("MLA", "FM", "square", "mean", agents)),
+        ("CE has the most error of the FM agents on the square target", "Sec. IV.B.1",
+         "worst", ("CE", "FM", "square", "mean", agents)),
+        ("CAE-F has the least error of the F agents on the blinking target",
+         "Abstract, Sec. V (Table 7's mean favours MLE-F: 54.6 vs 59.4)", "best", ("CAE", "F", "blinking", "mean", agents)),
         ("CAE-F has the least Y error of the F agents on the blinking target", "Table 7: 51.6",
          "best", ("CAE", "F", "blinking", "y", agents)),
         ("MLE-F has the least Z error of the F agents on the blinking target", "Table 7: 52.8",
          "best", ("MLE", "F", "blinking", "z", agents)),
         ("CAE-FM has the least Y error of the FM agents on the blinking target", "Table 7: 60.6",
          "best", ("CAE", "FM", "blinking", "y", agents)),
+        ("CE-FM has the least Z error of the FM agents on the blinking target", "Table 7: 56.1",
+         "best", ("CE", "FM", "blinking", "z", agents)),
+        ("MLAE-F is not the best F agent on the blinking target", "Sec. IV.D",
+         "not_best", ("MLAE", "F", "blinking", "mean", agents)),
+        ("MLA-F is not the best F agent on the blinking target", "Sec. IV.D",
+         "not_best", ("MLA", "F", "blinking", "mean", agents)),
         ("FM agents spread wider than F agents on the blinking target", "Sec. IV.C.1, Figs. 13-16",
-         "wider", ("blinking",)),
-        ("MLAE-F beats MLAE-FM on the fixed target (FM training hurt MLAE)", "Table 5: 39.5/51.4 vs 125/123",
-         "less", (("MLAE", "F", "fixed", "mean"), ("MLAE", "FM", "fixed", "mean"))),
+         "wider", ([cell(a, "FM", "blinking") for a in agents], [cell(a, "F", "blinking") for a in agents])),
     ]
-    for a in A:   # "CA, CAE, MLA, MLAE have much better performance than both PD and C" (fixed, F)
-        claims.append((f"{a}-F beats C-F on the fixed target", "Sec. IV.A.1", "less",
-                       ((a, "F", "fixed", "mean"), ("C", "F", "fixed", "mean"))))
-        claims.append((f"{a}-F beats PD on the fixed target", "Sec. IV.A.1", "less",
-                       ((a, "F", "fixed", "mean"), ("PD", "F", "fixed", "mean"))))
+    for a in ("CA", "CAE", "MLA"):   # "MLA, CAE and CA have much better performances than both PD and C"
+        for b in ("C", "PD"):
+            claims.append((f"{a}-F beats {b} on the fixed target", "Sec. IV.A.1", "less",
+                           (cell(a, "F", "fixed"), cell(b, "F", "fixed"))))
     for with_e, without in (("CAE", "CA"), ("MLAE", "MLA")):   # "achievement + exponential beats achievement alone"
         claims.append((f"{with_e}-F beats {without}-F on the fixed target", "Sec. IV.A.1", "less",
-                       ((with_e, "F", "fixed", "mean"), (without, "F", "fixed", "mean"))))
+                       (cell(with_e, "F", "fixed"), cell(without, "F", "fixed"))))
     for ml, c in (("ML", "C"), ("MLE", "CE"), ("MLA", "CA"), ("MLAE", "CAE")):   # Sec. IV.E: multistage > combined
-        for scenario, t in C:
-            claims.append((f"multistage {ml}-{t} beats combined {c}-{t} on the {scenario} target", "Sec. IV.E",
-                           "less", ((ml, t, scenario, "mean"), (c, t, scenario, "mean"))))
-    for scenario, t in C:                                         # Sec. IV.E: achievement (CA) > continuous (C)
-        claims.append((f"achievement CA-{t} beats classical C-{t} on the {scenario} target", "Sec. IV.E", "less",
-                       (("CA", t, scenario, "mean"), ("C", t, scenario, "mean"))))
-    for scenario in SCENARIOS:                                    # beyond the paper: the tuned classical baseline
-        claims.append((f"MLAE-F beats the tuned PD on the {scenario} target (not a paper claim)", "—", "less",
-                       (("MLAE", "F", scenario, "mean"), ("PD-tuned", "F", scenario, "mean"))))
+        for sc in ("fixed", "square"):
+            claims.append((f"multistage {ml}-F beats combined {c}-F on the {sc} target", "Sec. IV.E",
+                           "less", (cell(ml, "F", sc), cell(c, "F", sc))))
+    for sc in ("fixed", "square"):                                # Sec. IV.E: achievement (CA) > continuous (C)
+        claims.append((f"achievement CA-F beats classical C-F on the {sc} target", "Sec. IV.E", "less",
+                       (cell("CA", "F", sc), cell("C", "F", sc))))
+    for sc in SCENARIOS:                                          # beyond the paper: the tuned classical baseline
+        claims.append((f"MLAE-F beats the tuned PD on the {sc} target (not a paper claim)", "—", "less",
+                       (cell("MLAE", "F", sc), cell("PD-tuned", "F", sc))))
     return claims
 
 
 def evaluate_claim(cells: Cells, kind: str, args):
-    """(probability, the numbers behind it) or None when the needed runs are missing."""
-    if kind in ("best", "worst"):
+    """(probability that the claim is true, the numbers behind it), or None when runs are missing."""
+    if kind in ("best", "worst", "not_best"):
         x, t, scenario, axis, group = args
         keys = [(g, t, scenario, axis) for g in group]
         if any(k not in cells for k in keys):
@@ -189,27 +215,35 @@ def evaluate_claim(cells: Cells, kind: str, args):
         p = p_best(cells, (x, t, scenario, axis), keys, worst=kind == "worst")
         ranked = sorted(keys, key=cells.point)
         pick = ranked[-1] if kind == "worst" else ranked[0]
-        return p, f"{x}: {cells.point((x, t, scenario, axis)):.2f}; {kind} here: {pick[0]} {cells.point(pick):.2f}"
+        numbers = f"{x}: {cells.point((x, t, scenario, axis)):.2f}; {'worst' if kind == 'worst' else 'best'} " \
+                  f"here: {pick[0]} {cells.point(pick):.2f}"
+        return (1.0 - p if kind == "not_best" else p), numbers
     if kind == "less":
         a, b = args
         if a not in cells or b not in cells:
             return None
         return p_less(cells, a, b), f"{cells.point(a):.2f} vs {cells.point(b):.2f}"
+    if kind == "group_less":
+        a, b = args
+        if any(k not in cells for k in a + b):
+            return None
+        mean = lambda ks: np.mean([cells.boot(k) for k in ks], axis=0)
+        return float(np.mean(mean(a) < mean(b))), \
+            f"mean {np.mean([cells.point(k) for k in a]):.2f} vs {np.mean([cells.point(k) for k in b]):.2f}"
     if kind == "wider":
-        (scenario,) = args
-        wide = [(a, "FM", scenario, "mean") for a in rw.AGENTS]
-        narrow = [(a, "F", scenario, "mean") for a in rw.AGENTS]
+        wide, narrow = args
         if any(k not in cells for k in wide + narrow):
             return None
         iqr = lambda ks: np.mean([np.subtract(*np.percentile(cells.data[k], [75, 25])) for k in ks])
-        return p_wider(cells, wide, narrow), f"mean IQR FM {iqr(wide):.2f} vs F {iqr(narrow):.2f}"
+        return p_wider(cells, wide, narrow), f"mean IQR {iqr(wide):.2f} vs {iqr(narrow):.2f}"
     raise ValueError(kind)
 
 
-def claims_table(cells: Cells) -> str:
+def claims_table(cells: Cells, n_seeds: int) -> str:
     lines = ["### The paper's claims", "",
              f"Verdict rule: *holds* if the bootstrap probability is ≥ {HOLDS}, *does not hold* if ≤ {FAILS}, "
-             "else *inconclusive* (see the top of `report.py`). Numbers: cell medians in cm.", "",
+             "else *inconclusive* (see the top of `report.py`). Numbers: cell medians in cm. \"(1 seed)\": "
+             "the probability covers test-episode noise only, not training noise.", "",
              "| claim | paper | here | P | verdict |", "|---|---|---|---|---|"]
     skipped = 0
     for text, evidence, kind, args in paper_claims():
@@ -218,7 +252,8 @@ def claims_table(cells: Cells) -> str:
             skipped += 1
             continue
         p, numbers = got
-        lines.append(f"| {text} | {evidence} | {numbers} | {p:.2f} | {verdict(p)} |")
+        v = verdict(p) + (" (1 seed)" if n_seeds < 2 else "")
+        lines.append(f"| {text} | {evidence} | {numbers} | {p:.2f} | {v} |")
     if skipped:
         lines += ["", f"{skipped} more claims need agents that this command did not run "
                   "(`--agent all` runs them all)."]
@@ -235,7 +270,7 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
             "test episodes" + (", with a 95 % stratified-bootstrap interval." if n_seeds > 1 else ".") + "\n")
     parts = [head] + [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
-    parts.append(claims_table(cells) + "\n")
+    parts.append(claims_table(cells, n_seeds) + "\n")
     return "\n".join(parts), cells
 
 

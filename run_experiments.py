@@ -157,6 +157,16 @@ def load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
+def check_finished_run(run_dir: Path, train_cfg: dict, n_test: int) -> None:
+    """A finished run is reused only if it was made with this budget and number of test episodes."""
+    ckpt = load_checkpoint(run_dir / "actor.pt")
+    n_done = sum(r["scenario"] == "fixed" for r in read_run_rows(run_dir / "episodes.csv"))
+    if ckpt.get("train_cfg") != train_cfg or n_done != n_test:
+        raise UsageError(f"{run_dir} was made with another budget or number of test episodes "
+                         f"({ckpt.get('train_cfg', {}).get('total_steps')} steps, {n_done} episodes): "
+                         "use another --out, or delete it to redo it")
+
+
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
     """results.csv, tables.md and figures/ from the finished runs under out/agents/."""
     import torch
@@ -206,7 +216,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, help=f"env steps per training run (default: {ut.TrainConfig().total_steps})")
     p.add_argument("--test-episodes", type=int, default=32, help="test episodes per scenario (default: 32)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
-    p.add_argument("--out", default="results", help="output folder (default: results/)")
+    p.add_argument("--out", help="output folder (default: results/, or results/quick with --quick)")
     p.add_argument("--quick", action="store_true", help="smoke run: tiny budget, same code path")
     p.add_argument("--no-report", action="store_true",
                    help="train and test only (e.g. one task of a cluster job array); merge later without it")
@@ -231,6 +241,7 @@ def check_args(a: argparse.Namespace) -> None:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
     if a.quick and a.steps is not None:
         raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
+    a.out = a.out or ("results/quick" if a.quick else "results")
     out = Path(a.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is a file: give a folder")
@@ -275,6 +286,7 @@ def run(a: argparse.Namespace, argv) -> int:
             for seed in seeds:
                 run_dir = out / "agents" / run_name(agent, training, seed)
                 if (run_dir / "episodes.csv").exists():
+                    check_finished_run(run_dir, asdict(tc), n_test)
                     print(f"[{run_name(agent, training, seed)}] finished earlier: skipped")
                     continue
                 jobs.append({"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
@@ -283,7 +295,11 @@ def run(a: argparse.Namespace, argv) -> int:
           f"at a time; testing on {n_test} episodes per scenario", flush=True)
 
     base_dir = out / "agents" / "baselines"
-    if not (base_dir / "episodes.csv").exists():
+    if (base_dir / "episodes.csv").exists():
+        rows = read_run_rows(base_dir / "episodes.csv")
+        if sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows) != n_test:
+            raise UsageError(f"{base_dir} holds another number of test episodes: use another --out")
+    else:
         base_dir.mkdir(parents=True, exist_ok=True)
         b = baseline_rows(n_test)
         atomic_write(base_dir / "tuned_pd.json", lambda tmp: Path(tmp).write_text(json.dumps(b["tuned"])))

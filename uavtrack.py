@@ -60,7 +60,8 @@ class Targets:
     def position(self, t_s: float) -> np.ndarray:
         pos = self.center.copy()
         # Square: constant speed along the perimeter, sharp corners, starting at
-        # the lower-left corner and going counter-clockwise as seen from the UAV.
+        # (y, z) = (-h, -h), the lower right corner as seen from the UAV (y points
+        # left), and going clockwise as seen from the UAV.
         side = np.maximum(self.side_m, 1e-9)         # side 0 (not a square) stays finite
         h = 0.5 * self.side_m
         s = np.mod(self.speed_mps * t_s, 4 * side) / side    # edges travelled
@@ -441,7 +442,7 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     def validate():
         res = evaluate(actor_policy(agent), val_eps, env_cfg.max_epsd_stps, tc.validation_seed, env_cfg=env_cfg)
         score = float(res["E"].mean())
-        result.curve.append((step, "M" if step > moving_from else "F", env.stage, score))
+        result.curve.append((step, "M" if env.episodes.moving else "F", env.stage, score))
         if score < result.best_score:
             result.best_score, result.best_step = score, step
             result.actor_state = copy.deepcopy(agent.actor.state_dict())
