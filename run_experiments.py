@@ -109,19 +109,28 @@ def train_and_test(job: dict) -> dict:
               f"{rate:5.0f} steps/s  val E {score:6.2f} cm (best {best:6.2f})  ETA {eta / 60:4.1f} min",
               flush=True)
 
-    result = ut.train(job["agent"], job["training"], job["seed"], tc, progress=progress)
-    agent = ut.load_actor(result.actor_state)
-    atomic_write(run_dir / "actor.pt", lambda tmp: torch.save(
-        {"actor": result.actor_state, "agent": job["agent"], "training": job["training"],
-         "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"]}, tmp))
-    write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
-              ["step", "phase", "stage", "val_E_cm"])
-    rows = test_rows(ut.actor_policy(agent), job["agent"], job["training"], job["seed"], job["n_test"])
-    # results last: its presence marks the run finished
-    write_csv(run_dir / "episodes.csv", rows, RESULT_FIELDS)
+    ckpt_path = run_dir / "actor.pt"
+    if ckpt_path.exists():
+        # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
+        ckpt = load_checkpoint(ckpt_path)
+        if ckpt["train_cfg"] != job["train_cfg"]:
+            raise UsageError(f"{run_dir} was trained with another budget: use another --out, or delete it")
+        actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
+    else:
+        result = ut.train(job["agent"], job["training"], job["seed"], tc, progress=progress)
+        write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
+                  ["step", "phase", "stage", "val_E_cm"])
+        atomic_write(ckpt_path, lambda tmp: torch.save(
+            {"actor": result.actor_state, "agent": job["agent"], "training": job["training"],
+             "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"]}, tmp))
+        actor_state = result.actor_state
+        note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
+                f"val E {result.best_score:.2f} cm")
+    rows = test_rows(ut.actor_policy(ut.load_actor(actor_state)), job["agent"], job["training"], job["seed"],
+                     job["n_test"])
+    write_csv(run_dir / "episodes.csv", rows, RESULT_FIELDS)    # last: its presence marks the run finished
     wall = time.perf_counter() - t_start
-    print(f"[{name}] done in {wall / 60:.1f} min (train {result.wall_s / 60:.1f} min), "
-          f"selected step {result.best_step}, val E {result.best_score:.2f} cm", flush=True)
+    print(f"[{name}] done in {wall / 60:.1f} min ({note})", flush=True)
     return {"name": name, "wall_s": wall}
 
 

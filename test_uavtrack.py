@@ -1113,3 +1113,14 @@ def test_report_claim_verdicts_follow_the_data():
     assert verdicts["MLAE-F is not the best F agent on the blinking target"] == "does not hold"
     assert verdicts["CA-F beats C on the fixed target"] == "inconclusive"       # equal by construction
     assert verdicts["MLAE-F beats the tuned PD on the fixed target (not a paper claim)"] == "holds"
+
+
+def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
+    out = copy_of(quick_run, tmp_path)
+    results = out / "agents" / "MLAE-F-s0" / "episodes.csv"
+    before = results.read_bytes()
+    results.unlink()
+    p = run_cli("--quick", "--out", str(out), "--training", "F", "--no-report")
+    assert p.returncode == 0, p.stderr
+    assert "tested the checkpoint" in p.stdout and "steps/s" not in p.stdout      # no training happened
+    assert results.read_bytes() == before
