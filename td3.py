@@ -118,11 +118,12 @@ class TD3:
                  cfg: TD3Config = TD3Config(), seed: int = 0):
         self.cfg, self.max_action = cfg, max_action
         self.generator = torch.Generator().manual_seed(seed)   # replay sampling and target noise
-        torch.manual_seed(seed)                                  # network initialisation
-        self.actor = Actor(state_dim, action_dim, cfg.hidden, max_action)
+        with torch.random.fork_rng(devices=[]):                  # network initialisation from `seed`,
+            torch.manual_seed(seed)                              # leaving the global generator untouched
+            self.actor = Actor(state_dim, action_dim, cfg.hidden, max_action)
+            self.critic = TwinCritic(state_dim, action_dim, cfg.hidden)
         self.actor_target = copy.deepcopy(self.actor)
         self.actor_optimizer = _adam(self.actor.parameters(), cfg.actor_lr)
-        self.critic = TwinCritic(state_dim, action_dim, cfg.hidden)
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_optimizer = _adam(self.critic.parameters(), cfg.critic_lr)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):

@@ -7,6 +7,7 @@ x = x_tag; relative quantities are target minus UAV, in the level heading frame.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -493,7 +494,8 @@ def check_finite(run: str, step: int, **quantities) -> None:
 
 
 def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
-    agent = TD3(4, 2, 1.0, td3_cfg)
+    """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of)."""
+    agent = TD3(4, 2, 1.0, dataclasses.replace(td3_cfg, buffer_size=1))
     agent.actor.load_state_dict(actor_state)
     return agent
 
