@@ -430,6 +430,8 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     """
     if training not in ("F", "FM"):
         raise ValueError(f"training must be F or FM, got {training!r}")
+    if env_cfg.discount != td3_cfg.discount:
+        raise ValueError("EnvConfig.discount prices the terminal endings and must equal TD3Config.discount")
     agent_type = rw.AGENTS[agent_label]
     run = f"{agent_label}-{training}-s{seed}"
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
