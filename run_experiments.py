@@ -87,8 +87,8 @@ def test_rows(policy, agent: str, training: str, seed: int, n_test: int) -> list
 
 def train_and_test(job: dict) -> dict:
     """Worker: Algorithm 1 for one run, then the tests; writes agents/<run>/."""
-    ut.set_torch_threads(1)
     import torch
+    torch.set_num_threads(1)                  # one thread per process; processes go across cores
     torch.use_deterministic_algorithms(True)
     run_dir = Path(job["run_dir"])
     run_dir.mkdir(parents=True, exist_ok=True)

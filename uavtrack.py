@@ -12,7 +12,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 import quad_dynamics as qd
 import rewards as rw
@@ -501,7 +500,3 @@ def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
     agent.actor.load_state_dict(actor_state)
     return agent
 
-
-def set_torch_threads(n: int = 1) -> None:
-    """One torch thread per training process (processes go across cores)."""
-    torch.set_num_threads(n)
