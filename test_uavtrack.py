@@ -1002,14 +1002,13 @@ def test_cli_killed_run_resumes_to_identical_results(quick_run, tmp_path):
     """SIGKILL the whole command at a random moment, start it again: same results as uninterrupted."""
     ref, _ = quick_run
     out = tmp_path / "killed"
-    delay = np.random.default_rng().uniform(3.0, 15.0)
+    delay = np.random.default_rng().uniform(2.0, 7.0)       # a quick run takes 10-30 s: always mid-way
     p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        p.wait(timeout=delay)
-    except subprocess.TimeoutExpired:
-        os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
+    with pytest.raises(subprocess.TimeoutExpired):
+        p.wait(timeout=delay)                                 # still running: kill it and its workers
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
     done = run_cli("--quick", "--out", str(out))
     assert done.returncode == 0, (delay, done.stderr)
     for f in ("agents/MLAE-F-s0/episodes.csv", "agents/MLAE-FM-s0/episodes.csv", "agents/baselines/episodes.csv",
