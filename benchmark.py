@@ -144,7 +144,7 @@ def end_to_end(steps: int) -> dict:
             "two_run_speedup": sum(r["steps_per_s"] for r in two) / one["steps_per_s"]}
 
 
-def main(out: Path, repeats: int = 5) -> dict:
+def main(out: Path, repeats: int = 3) -> dict:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     np.random.seed(0)
@@ -158,7 +158,7 @@ def main(out: Path, repeats: int = 5) -> dict:
         mm.append(matmul_gflops())
     ours_ups, plain_ups, gflops = map(float, (np.median(ours_rates), np.median(plain_rates), np.median(mm)))
     ceiling = gflops / update_gflop()
-    e2e = end_to_end(3000)
+    e2e = end_to_end(2500)
     table = {
         "sim_vehicle_steps_per_s_N1": float(sim1), "sim_us_per_step_N1": 1e6 / float(sim1),
         "sim_vehicle_steps_per_s_N1024": float(sim1024),
@@ -171,6 +171,8 @@ def main(out: Path, repeats: int = 5) -> dict:
     for k, v in table.items():
         print(f"  {k:<{width}}  {v:12.3f}")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench.json").write_text(json.dumps(table, indent=2))
+    tmp = out / ".bench.json.tmp"
+    tmp.write_text(json.dumps(table, indent=2))
+    tmp.replace(out / "bench.json")
     print(f"wrote {out / 'bench.json'}")
     return table
