@@ -113,16 +113,18 @@ def train_and_test(job: dict) -> dict:
     if ckpt_path.exists():
         # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["train_cfg"] != job["train_cfg"]:
+        if ckpt["train_cfg"] != job["train_cfg"] or ckpt_reward_scale(ckpt) != job["reward_scale"]:
             raise UsageError(f"{run_dir} was trained with another budget: use another --out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
-        result = ut.train(job["agent"], job["training"], job["seed"], tc, progress=progress)
+        result = ut.train(job["agent"], job["training"], job["seed"], tc, progress=progress,
+                          reward_cfg=replace(rw.RewardConfig(), reward_scale=job["reward_scale"]))
         write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
                   ["step", "phase", "stage", "val_E_cm"])
         atomic_write(ckpt_path, lambda tmp: torch.save(
             {"actor": result.actor_state, "agent": job["agent"], "training": job["training"],
-             "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"]}, tmp))
+             "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"],
+             "reward_scale": job["reward_scale"]}, tmp))
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
@@ -166,13 +168,18 @@ def load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
-def check_finished_run(run_dir: Path, train_cfg: dict, n_test: int) -> None:
-    """A finished run is reused only if it was made with this budget and number of test episodes."""
+def ckpt_reward_scale(ckpt: dict) -> float:
+    return ckpt.get("reward_scale", rw.RewardConfig().reward_scale)   # checkpoints before the flag: default
+
+
+def check_finished_run(run_dir: Path, train_cfg: dict, n_test: int, reward_scale: float) -> None:
+    """A finished run is reused only if it was made with this budget, reward scale and number of test episodes."""
     ckpt = load_checkpoint(run_dir / "actor.pt")
     n_done = sum(r["scenario"] == "fixed" for r in read_run_rows(run_dir / "episodes.csv"))
-    if ckpt.get("train_cfg") != train_cfg or n_done != n_test:
-        raise UsageError(f"{run_dir} was made with another budget or number of test episodes "
-                         f"({ckpt.get('train_cfg', {}).get('total_steps')} steps, {n_done} episodes): "
+    if ckpt.get("train_cfg") != train_cfg or n_done != n_test or ckpt_reward_scale(ckpt) != reward_scale:
+        raise UsageError(f"{run_dir} was made with another budget, reward scale or number of test episodes "
+                         f"({ckpt.get('train_cfg', {}).get('total_steps')} steps, {n_done} episodes, reward scale "
+                         f"{ckpt_reward_scale(ckpt)}): "
                          "use another --out, or delete it to redo it")
 
 
@@ -223,6 +230,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, default=1, help="train seeds 0..N-1 (default: 1)")
     p.add_argument("--seed", type=int, nargs="+", help="explicit train seeds (instead of --seeds)")
     p.add_argument("--steps", type=int, help=f"env steps per training run (default: {ut.TrainConfig().total_steps})")
+    p.add_argument("--reward-scale", type=float, default=rw.RewardConfig().reward_scale,
+                   help="uniform reward scale for every agent (default: %(default)s; see README)")
     p.add_argument("--test-episodes", type=int, default=32, help="test episodes per scenario (default: 32)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
     p.add_argument("--out", help="output folder (default: results/, or results/quick with --quick)")
@@ -242,10 +251,10 @@ def check_args(a: argparse.Namespace) -> None:
     bad = [x for x in a.training if x not in TRAININGS]
     if bad:
         raise UsageError(f"unknown training {bad[0]!r}: use F and/or FM")
-    for flag in ("seeds", "steps", "test_episodes", "jobs"):
+    for flag in ("seeds", "steps", "test_episodes", "jobs", "reward_scale"):
         v = getattr(a, flag)
         if v is not None and v <= 0:
-            raise UsageError(f"--{flag.replace('_', '-')} must be a positive integer, got {v}")
+            raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")
     if a.seed is not None and min(a.seed) < 0:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
     if a.quick and a.steps is not None:
@@ -295,11 +304,11 @@ def run(a: argparse.Namespace, argv) -> int:
             for seed in seeds:
                 run_dir = out / "agents" / run_name(agent, training, seed)
                 if (run_dir / "episodes.csv").exists():
-                    check_finished_run(run_dir, asdict(tc), n_test)
+                    check_finished_run(run_dir, asdict(tc), n_test, a.reward_scale)
                     print(f"[{run_name(agent, training, seed)}] finished earlier: skipped")
                     continue
                 jobs.append({"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
-                             "train_cfg": asdict(tc), "n_test": n_test})
+                             "train_cfg": asdict(tc), "n_test": n_test, "reward_scale": a.reward_scale})
     print(f"{len(jobs)} training run(s) of {tc.total_steps} env steps, {min(a.jobs, max(len(jobs), 1))} "
           f"at a time; testing on {n_test} episodes per scenario", flush=True)
 
