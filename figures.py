@@ -47,7 +47,7 @@ def boxplots(cells: Cells, agents: list, trainings: list, fig_dir: Path, command
     return paths
 
 
-def learning_curves(curves: dict, references: dict, fig_dir: Path, command: str) -> Path:
+def learning_curves(curves: dict, fig_dir: Path, command: str, references: dict | None = None) -> Path:
     """curves: {run name: [(env step, validation E cm), ...]}, one panel per agent type;
     references: {label: validation E cm} drawn as horizontal lines (the PD baselines)."""
     agents = list(dict.fromkeys(r.split("-")[0] for r in curves))
@@ -61,7 +61,7 @@ def learning_curves(curves: dict, references: dict, fig_dir: Path, command: str)
             if a == agent:
                 ax.plot([x[0] for x in c], [x[1] for x in c], color="C0" if t == "F" else "C1", lw=1, alpha=0.8,
                         label=t)
-        for (label, value), style in zip(references.items(), ("k--", "k:")):
+        for (label, value), style in zip((references or {}).items(), ("k--", "k:")):
             ax.axhline(value, color=style[0], ls=style[1:], lw=0.8, label=label)
         handles, names = ax.get_legend_handles_labels()
         uniq = dict(zip(names, handles))

@@ -205,7 +205,7 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
                                           ut.TrainConfig().validation_seed)["E"].mean())
                   for name, g in (("PD", ut.PDGains()), ("PD-tuned", tuned))}
-    figures.learning_curves(curves, references, fig_dir, command)
+    figures.learning_curves(curves, fig_dir, command, references)
     for scenario in SCENARIOS:
         # Figs. 7, 12, 17 show "the best agent": least mean of its E_y and E_z cells; its first seed's checkpoint.
         agent, training = min(((ag, t) for ag in agents for t in trainings),
