@@ -268,7 +268,7 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
     head = (f"# uavtrack results\n\nProduced by `{command}` {took}. {n_seeds} seed(s) per "
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
-            "test episodes" + (", with a 95 % stratified-bootstrap interval." if n_seeds > 1 else ".") + "\n")
+            "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`report.py`)." if n_seeds > 1 else ".") + "\n")
     parts = [head] + [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
     parts.append(claims_table(cells, n_seeds) + "\n")
     return "\n".join(parts), cells
