@@ -54,11 +54,6 @@ class QuadState:
         """The vehicles selected by `i` (an index array or mask), as copies."""
         return QuadState(*(getattr(self, f)[i].copy() for f in self.__dataclass_fields__))
 
-    def assign(self, i, other: "QuadState") -> None:
-        """Overwrite the vehicles selected by `i` with `other`."""
-        for f in self.__dataclass_fields__:
-            getattr(self, f)[i] = getattr(other, f)
-
 
 def inverse_kinematics(accel_cmd: np.ndarray, cfg: QuadConfig):
     """Fig. 2 inverse kinematics: level-frame acceleration -> thrust, roll, pitch.

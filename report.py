@@ -16,7 +16,6 @@ Statistics (beyond the paper, which reports single runs):
 """
 from __future__ import annotations
 
-import csv
 import zlib
 from pathlib import Path
 
@@ -29,11 +28,6 @@ TABLE_NUMBER = {"fixed": 5, "square": 6, "blinking": 7}
 BASELINE_LABELS = ("PD", "PD-tuned")
 N_BOOT = 1000
 HOLDS, FAILS = 0.95, 0.05
-
-
-def read_rows(path: Path) -> list:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 class Cells:

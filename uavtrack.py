@@ -241,7 +241,7 @@ class TrackingEnv:
         self.rel_vel = np.zeros((self.n, 3))
         self.rel_acc = np.zeros((self.n, 3))
         self.prev_drone_vel = self._drone_vel_heading()
-        info = self._info(np.ones(self.n, bool))
+        info = self._info(np.ones(self.n, bool), tag)
         return self._state(), info
 
     def step(self, action: np.ndarray):
@@ -274,7 +274,7 @@ class TrackingEnv:
         r = np.where(area_exceeded, worst / (1 - g), r)
         terminated = success | area_exceeded
         truncated = ~terminated & (self.steps >= self.max_steps)
-        info = self._info(detected, success=success, area_exceeded=area_exceeded)
+        info = self._info(detected, tag, success=success, area_exceeded=area_exceeded)
         return self._state(), (self.reward_cfg.reward_scale * r).astype(np.float32), terminated, truncated, info
 
     # internals ------------------------------------------------------------------
@@ -312,10 +312,9 @@ class TrackingEnv:
         """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4)."""
         return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1).astype(np.float32)
 
-    def _info(self, detected, success=None, area_exceeded=None) -> dict:
+    def _info(self, detected, tag, success=None, area_exceeded=None) -> dict:
         z = np.zeros(self.n, bool)
-        return {"O": self.observation(), "detected": detected,
-                "true_rel": self.episodes.targets.position(self.t_s) - self.quad.pos,
+        return {"O": self.observation(), "detected": detected, "true_rel": tag - self.quad.pos,
                 "success": z if success is None else success,
                 "area_exceeded": z if area_exceeded is None else area_exceeded}
 
