@@ -8,7 +8,9 @@ Prints one table and writes it to DIR/bench.json:
   (c) the FLOP ceiling of one update from the layer sizes and the matmul rate
       measured in the same run, and the fraction td3.py reaches;
   (d) end-to-end training env-steps/s, one run on one core and two runs on two
-      cores, and the share of wall time spent inside TD3 updates.
+      cores, and the share of wall time spent inside TD3 updates;
+and the same (b)-(d) for the opt-in bfloat16 hidden layers (TD3Config.bf16_hidden),
+with the ceiling also from the bf16 matmul rate.
 Medians of several repeats; on a shared machine the ratios are what count.
 """
 from __future__ import annotations
@@ -86,8 +88,8 @@ class PlainTD3:
                     pt.data.copy_(0.005 * p.data + 0.995 * pt.data)
 
 
-def shipped_td3() -> TD3:
-    agent = TD3(STATE_DIM, ACTION_DIM, 1.0, TD3Config(buffer_size=100_000), seed=0)
+def shipped_td3(bf16_hidden: bool = False) -> TD3:
+    agent = TD3(STATE_DIM, ACTION_DIM, 1.0, TD3Config(buffer_size=100_000, bf16_hidden=bf16_hidden), seed=0)
     n = 100_000
     agent.buffer.add(np.random.randn(n, STATE_DIM), np.random.uniform(-1, 1, (n, ACTION_DIM)),
                      np.random.randn(n, STATE_DIM), np.random.randn(n), np.zeros(n))
@@ -103,8 +105,8 @@ def updates_per_s(train, n: int) -> float:
     return n / (time.perf_counter() - t)
 
 
-def matmul_gflops(size: int = 256, reps: int = 2000) -> float:
-    a, b = torch.randn(size, size), torch.randn(size, size)
+def matmul_gflops(dtype=torch.float32, size: int = 256, reps: int = 2000) -> float:
+    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
     for _ in range(50):
         a @ b
     t = time.perf_counter()
@@ -124,52 +126,72 @@ def update_gflop() -> float:
 
 # --------------------------------------------------------------------------- (d) end to end
 
-def _train_job(steps: int) -> dict:
+def _train_job(steps: int, bf16_hidden: bool = False) -> dict:
     torch.set_num_threads(1)
-    tc = ut.TrainConfig(total_steps=steps, pd_explr_stps=500, validate_every=steps)
+    tc = ut.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps)
     t = time.perf_counter()
-    res = ut.train("MLAE", "F", 0, tc)
+    res = ut.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(bf16_hidden=bf16_hidden))
     wall = time.perf_counter() - t
     return {"steps_per_s": steps / wall, "update_share": res.update_s / wall}
 
 
-def end_to_end(steps: int) -> dict:
+def end_to_end(steps: int, bf16_hidden: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
-        one = pool.apply(_train_job, (steps,))
+        one = pool.apply(_train_job, (steps, bf16_hidden))
     with ctx.Pool(2) as pool:
-        two = pool.map(_train_job, [steps, steps])
+        two = pool.starmap(_train_job, [(steps, bf16_hidden)] * 2)
     return {"one_run_steps_per_s": one["steps_per_s"], "one_run_update_share": one["update_share"],
             "two_runs_total_steps_per_s": sum(r["steps_per_s"] for r in two),
             "two_run_speedup": sum(r["steps_per_s"] for r in two) / one["steps_per_s"]}
 
 
-def main(out: Path, repeats: int = 3) -> dict:
+# Issue 5's targets: (key, comparison, bound).
+TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", "<=", 100.0),
+           ("td3_vs_plain", ">=", 1.5), ("td3_fraction_of_ceiling", ">=", 0.5),
+           ("one_run_update_share", ">=", 0.85), ("two_run_speedup", ">=", 1.8)]
+
+
+def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500) -> dict:
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)             # as in training (uavtrack.train)
     torch.manual_seed(0)
     np.random.seed(0)
-    sim1 = np.median([sim_steps_per_s(1, 2000) for _ in range(repeats)])
-    sim1024 = np.median([sim_steps_per_s(1024, 200) for _ in range(repeats)])
-    ours, plain = shipped_td3(), PlainTD3()
-    ours_rates, plain_rates, mm = [], [], []
+    sim1 = np.median([sim_steps_per_s(1, sim_steps[0]) for _ in range(repeats)])
+    sim1024 = np.median([sim_steps_per_s(1024, sim_steps[1]) for _ in range(repeats)])
+    trains = {"td3": shipped_td3().train, "td3_bf16": shipped_td3(bf16_hidden=True).train,
+              "plain": PlainTD3().train}
+    rates = {k: [] for k in (*trains, "mm32", "mm16")}
     for _ in range(repeats):                                   # interleaved, same conditions
-        ours_rates.append(updates_per_s(ours.train, 200))
-        plain_rates.append(updates_per_s(plain.train, 200))
-        mm.append(matmul_gflops())
-    ours_ups, plain_ups, gflops = map(float, (np.median(ours_rates), np.median(plain_rates), np.median(mm)))
-    ceiling = gflops / update_gflop()
-    e2e = end_to_end(2500)
+        for k, train in trains.items():
+            rates[k].append(updates_per_s(train, updates))
+        rates["mm32"].append(matmul_gflops(torch.float32))
+        rates["mm16"].append(matmul_gflops(torch.bfloat16))
+    ups = {k: float(np.median(v)) for k, v in rates.items()}
+    ceiling32, ceiling16 = ups["mm32"] / update_gflop(), ups["mm16"] / update_gflop()
+    e2e = end_to_end(e2e_steps)
+    e2e16 = end_to_end(e2e_steps, bf16_hidden=True)
     table = {
         "sim_vehicle_steps_per_s_N1": float(sim1), "sim_us_per_step_N1": 1e6 / float(sim1),
         "sim_vehicle_steps_per_s_N1024": float(sim1024),
-        "td3_updates_per_s": ours_ups, "plain_updates_per_s": plain_ups, "td3_vs_plain": ours_ups / plain_ups,
-        "matmul_gflops_256": gflops, "update_gflop": update_gflop(), "flop_ceiling_updates_per_s": ceiling,
-        "td3_fraction_of_ceiling": ours_ups / ceiling, **e2e,
+        "td3_updates_per_s": ups["td3"], "plain_updates_per_s": ups["plain"], "td3_vs_plain": ups["td3"] / ups["plain"],
+        "matmul_gflops_256": ups["mm32"], "update_gflop": update_gflop(), "flop_ceiling_updates_per_s": ceiling32,
+        "td3_fraction_of_ceiling": ups["td3"] / ceiling32, **e2e,
+        "bf16_td3_updates_per_s": ups["td3_bf16"], "bf16_td3_vs_plain": ups["td3_bf16"] / ups["plain"],
+        "bf16_matmul_gflops_256": ups["mm16"], "bf16_flop_ceiling_updates_per_s": ceiling16,
+        "bf16_td3_fraction_of_fp32_ceiling": ups["td3_bf16"] / ceiling32,
+        **{"bf16_" + k: v for k, v in e2e16.items()},
     }
     width = max(map(len, table))
-    print("benchmark (1 torch thread per process; medians of", repeats, "repeats)")
+    print(f"benchmark (1 torch thread per process; medians of {repeats} repeats; issue 5 targets on the right)")
+    bounds = {k: (op, b) for k, op, b in TARGETS}
     for k, v in table.items():
-        print(f"  {k:<{width}}  {v:12.3f}")
+        target = ""
+        if k in bounds:
+            op, b = bounds[k]
+            met = v >= b if op == ">=" else v <= b
+            target = f"  target {op} {b:g}: {'met' if met else 'NOT met'}"
+        print(f"  {k:<{width}}  {v:12.3f}{target}")
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / ".bench.json.tmp"
     tmp.write_text(json.dumps(table, indent=2))

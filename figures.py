@@ -82,6 +82,38 @@ def learning_curves(curves: dict, fig_dir: Path, command: str, references: dict 
     return save(fig, fig_dir / "learning_curves.png", command)
 
 
+def curves_by_run(rows: list) -> dict:
+    """curves.csv rows -> {run: [(env step, validation E cm), ...]}."""
+    curves = {}
+    for r in rows:
+        curves.setdefault(r["run"], []).append((int(r["step"]), float(r["val_E_cm"])))
+    return curves
+
+
+def before_after(before: dict, after: dict, prefix: str, path: Path, command: str, labels=("before", "after")) -> Path:
+    """Learning curves of the runs named prefix-s*, from two versions of the code, seeds as thin lines
+    and the median over seeds as a thick one (issue 5: a faster TD3 must learn as well)."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for curves, label, color in ((before, labels[0], "0.45"), (after, labels[1], "C0")):
+        runs = sorted(r for r in curves if r.startswith(prefix + "-s"))
+        if not runs:
+            raise ValueError(f"no runs {prefix}-s* among {sorted(curves)[:4]}...")
+        for r in runs:
+            ax.plot(*zip(*curves[r]), color=color, lw=0.7, alpha=0.6)
+        steps = [x[0] for x in curves[runs[0]]]
+        median = np.median([[x[1] for x in curves[r]] for r in runs], axis=0)
+        ax.plot(steps, median, color=color, lw=2.2, label=f"{label}: median of {len(runs)} seeds")
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.grid(alpha=0.3, which="both")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("validation E (cm)")
+    ax.set_title(f"{prefix}: validation error during training, {labels[0]} vs {labels[1]}", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    return save(fig, path, command)
+
+
 def time_series(res: dict, label: str, scenario: str, fig_dir: Path, command: str) -> Path:
     """UAV vs target in y and z for one test episode (uavtrack.evaluate(record=True)), detection flag below."""
     s, t = res["series"], res["series"]["t_s"]
@@ -100,3 +132,15 @@ def time_series(res: dict, label: str, scenario: str, fig_dir: Path, command: st
                  f"E_y {res['E'][0, 0]:.1f} cm, E_z {res['E'][0, 1]:.1f} cm")
     fig.tight_layout(rect=(0, 0.02, 1, 1))
     return save(fig, fig_dir / f"timeseries_{scenario}.png", command)
+
+
+if __name__ == "__main__":
+    import argparse
+    import csv
+    import sys
+    p = argparse.ArgumentParser(description="Learning curves of one agent and training type from two curves.csv files")
+    p.add_argument("before"), p.add_argument("after"), p.add_argument("run", help="e.g. MLAE-F")
+    p.add_argument("out", help="PNG to write")
+    a = p.parse_args()
+    read = lambda f: curves_by_run(list(csv.DictReader(open(f))))
+    print(before_after(read(a.before), read(a.after), a.run, Path(a.out), "python figures.py " + " ".join(sys.argv[1:])))

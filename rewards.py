@@ -25,6 +25,12 @@ class RewardConfig:
     stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)             # decision: Algorithm 2 stage lengths
     cumulative_stages: bool = True    # SPEC: stage k rewards terms 1..k; False -> only term k
 
+    def __post_init__(self):
+        if list(self.frame_half_widths_m) != sorted(self.frame_half_widths_m, reverse=True):
+            raise ValueError("frame_half_widths_m must decrease: the frames f_1..f_K are nested, outermost first")
+        if len(self.frame_bonuses) != len(self.frame_half_widths_m):
+            raise ValueError("one bonus c_k per frame f_k")
+
     @property
     def R_p(self) -> float:
         """Max of y^2 + z^2 inside the area (Eq. (2) normaliser)."""
@@ -57,6 +63,11 @@ AGENTS = {a.label: a for a in [
 ]}
 
 
+def _squared_norm(yz: np.ndarray) -> np.ndarray:
+    """y^2 + z^2 of (N, 2) rows (written out: numpy's reductions along a short last axis are slow)."""
+    return yz[:, 0] * yz[:, 0] + yz[:, 1] * yz[:, 1]
+
+
 def normalised_terms(rel_pos, rel_vel, rel_acc, cfg: RewardConfig):
     """Eq. (2)-(4): r̄_p, r̄_v, r̄_a, each (N,).
 
@@ -64,9 +75,9 @@ def normalised_terms(rel_pos, rel_vel, rel_acc, cfg: RewardConfig):
     at the normalising maximum, so a step reward is bounded below by
     -(w_p + w_v + w_a); the exit penalty relies on that bound.
     """
-    r_p = np.sum(rel_pos ** 2, axis=-1) / cfg.R_p
-    r_v = np.sum(rel_vel ** 2, axis=-1) / cfg.R_v
-    r_a = np.sum(rel_acc ** 2, axis=-1) / cfg.R_a
+    r_p = _squared_norm(rel_pos) / cfg.R_p
+    r_v = _squared_norm(rel_vel) / cfg.R_v
+    r_a = _squared_norm(rel_acc) / cfg.R_a
     return np.minimum(r_p, 1.0), np.minimum(r_v, 1.0), np.minimum(r_a, 1.0)
 
 
@@ -75,8 +86,8 @@ def weights(rel_vel, rel_acc, exponential: bool, cfg: RewardConfig):
     n = rel_vel.shape[0]
     if not exponential:
         return np.full(n, cfg.w0_v), np.full(n, cfg.w0_a)
-    w_v = cfg.w0_v * np.exp(-np.linalg.norm(rel_vel, axis=-1))   # Eq. (5)
-    w_a = cfg.w0_a * np.exp(-np.linalg.norm(rel_acc, axis=-1))   # Eq. (6)
+    w_v = cfg.w0_v * np.exp(-np.sqrt(_squared_norm(rel_vel)))   # Eq. (5), e^{-|v_rel|}
+    w_a = cfg.w0_a * np.exp(-np.sqrt(_squared_norm(rel_acc)))   # Eq. (6), e^{-|a_rel|}
     return w_v, w_a
 
 
@@ -99,13 +110,12 @@ def achievement_bonus(rel_pos, cfg: RewardConfig) -> np.ndarray:
     """Eq. (7): c_k of the innermost frame f_k that contains the target, else 0. (N,)
 
     Frame f_k is the square |y|, |z| <= half_width_k around the UAV's aim point.
+    The frames are nested (f_1 outermost), so the target lies in exactly the
+    first `count` of them, and the innermost is f_count.
     """
-    inside = np.max(np.abs(rel_pos), axis=-1)[:, None] <= np.asarray(cfg.frame_half_widths_m)[None]
-    bonuses = np.asarray(cfg.frame_bonuses)
-    # Frames are nested and the bonuses increase, so the innermost frame holding
-    # the target is the last True in each row.
-    k = inside.shape[1] - 1 - np.argmax(inside[:, ::-1], axis=1)
-    return np.where(inside.any(axis=1), bonuses[k], 0.0)
+    m = np.maximum(np.abs(rel_pos[:, 0]), np.abs(rel_pos[:, 1]))          # in f_k iff m <= half_width_k
+    count = (m <= np.asarray(cfg.frame_half_widths_m)[:, None]).sum(axis=0)
+    return np.asarray((0.0,) + tuple(cfg.frame_bonuses))[count]
 
 
 def reward(rel_pos, rel_vel, rel_acc, agent: AgentType, stage: int, cfg: RewardConfig) -> np.ndarray:

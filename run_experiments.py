@@ -29,12 +29,15 @@ import numpy as np
 
 import rewards as rw
 import uavtrack as ut
+from td3 import TD3Config
 
 SCENARIOS = ("fixed", "square", "blinking")
 TRAININGS = ("F", "FM")
 TEST_SEEDS = {"fixed": 1, "square": 2, "blinking": 3}   # test episodes: the same for every agent
 BASELINES = ("PD", "PD-tuned")
 RESULT_FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
+# 2: networks in nets.py (flat parameter vectors; format 1 was torch.nn state dicts, before the performance work)
+CHECKPOINT_FORMAT = 2
 QUICK = ut.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
 
 
@@ -95,6 +98,7 @@ def train_and_test(job: dict) -> dict:
     for stale in run_dir.glob(".*.tmp*"):       # left by a run that was killed: it restarts from zero
         stale.unlink()
     tc = ut.TrainConfig(**job["train_cfg"])
+    td3_cfg = TD3Config(bf16_hidden=job["bf16"])
     name = run_name(job["agent"], job["training"], job["seed"])
     total, t_start = tc.total_steps, time.perf_counter()
 
@@ -113,22 +117,22 @@ def train_and_test(job: dict) -> dict:
     if ckpt_path.exists():
         # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["train_cfg"] != job["train_cfg"] or ckpt_reward_scale(ckpt) != job["reward_scale"]:
+        if not same_settings(ckpt, job):
             raise UsageError(f"{run_dir} was trained with another budget: use another --out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
-        result = ut.train(job["agent"], job["training"], job["seed"], tc, progress=progress,
+        result = ut.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, progress=progress,
                           reward_cfg=replace(rw.RewardConfig(), reward_scale=job["reward_scale"]))
         write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
                   ["step", "phase", "stage", "val_E_cm"])
         atomic_write(ckpt_path, lambda tmp: torch.save(
-            {"actor": result.actor_state, "agent": job["agent"], "training": job["training"],
+            {"format": CHECKPOINT_FORMAT, "actor": result.actor_state, "agent": job["agent"], "training": job["training"],
              "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"],
-             "reward_scale": job["reward_scale"]}, tmp))
+             "reward_scale": job["reward_scale"], "bf16": job["bf16"]}, tmp))
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
-    rows = test_rows(ut.actor_policy(ut.load_actor(actor_state)), job["agent"], job["training"], job["seed"],
+    rows = test_rows(ut.actor_policy(ut.load_actor(actor_state, td3_cfg)), job["agent"], job["training"], job["seed"],
                      job["n_test"])
     write_csv(run_dir / "episodes.csv", rows, RESULT_FIELDS)    # last: its presence marks the run finished
     wall = time.perf_counter() - t_start
@@ -165,22 +169,26 @@ def load_checkpoint(path: Path) -> dict:
                          "and rerun to retrain it")
     if not ok:
         raise UsageError(f"{path} is not a uavtrack checkpoint: delete {path.parent} and rerun to retrain it")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise UsageError(f"{path} was written by an incompatible version of uavtrack (checkpoint format "
+                         f"{ckpt.get('format', 1)}, expected {CHECKPOINT_FORMAT}): delete {path.parent} "
+                         "and rerun to retrain it")
     return ckpt
 
 
-def ckpt_reward_scale(ckpt: dict) -> float:
-    return ckpt.get("reward_scale", rw.RewardConfig().reward_scale)   # checkpoints before the flag: default
+def same_settings(ckpt: dict, job: dict) -> bool:
+    """Was this checkpoint trained with the job's budget, reward scale and precision?"""
+    return all(ckpt.get(k) == job[k] for k in ("train_cfg", "reward_scale", "bf16"))
 
 
-def check_finished_run(run_dir: Path, train_cfg: dict, n_test: int, reward_scale: float) -> None:
-    """A finished run is reused only if it was made with this budget, reward scale and number of test episodes."""
+def check_finished_run(run_dir: Path, job: dict) -> None:
+    """A finished run is reused only if it was made with the job's settings and number of test episodes."""
     ckpt = load_checkpoint(run_dir / "actor.pt")
     n_done = sum(r["scenario"] == "fixed" for r in read_run_rows(run_dir / "episodes.csv"))
-    if ckpt.get("train_cfg") != train_cfg or n_done != n_test or ckpt_reward_scale(ckpt) != reward_scale:
-        raise UsageError(f"{run_dir} was made with another budget, reward scale or number of test episodes "
-                         f"({ckpt.get('train_cfg', {}).get('total_steps')} steps, {n_done} episodes, reward scale "
-                         f"{ckpt_reward_scale(ckpt)}): "
-                         "use another --out, or delete it to redo it")
+    if not same_settings(ckpt, job) or n_done != job["n_test"]:
+        raise UsageError(f"{run_dir} was made with another budget, reward scale, precision or number of test "
+                         f"episodes ({ckpt['train_cfg']['total_steps']} steps, {n_done} episodes, reward scale "
+                         f"{ckpt['reward_scale']}, bf16 {ckpt['bf16']}): use another --out, or delete it to redo it")
 
 
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
@@ -198,8 +206,9 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     figures.boxplots(cells, agents, trainings, fig_dir, command)
-    curves = {r: [(int(c["step"]), float(c["val_E_cm"])) for c in read_csv(out / "agents" / r / "curve.csv")]
-              for r in runs}
+    curve_rows = [{"run": r, **c} for r in runs for c in read_csv(out / "agents" / r / "curve.csv")]
+    write_csv(out / "curves.csv", curve_rows, ["run", "step", "phase", "stage", "val_E_cm"])
+    curves = figures.curves_by_run(curve_rows)
     val = ut.validation_set("F", ut.EnvConfig(), ut.TrainConfig())
     tuned = ut.PDGains(**json.loads((out / "agents" / "baselines" / "tuned_pd.json").read_text()))
     references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
@@ -213,7 +222,7 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
         run = next(r for r in runs if r.startswith(f"{agent}-{training}-"))
         ckpt = load_checkpoint(out / "agents" / run / "actor.pt")
         episodes = ut.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"])), episodes, ut.TEST_STEPS[scenario],
+        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["bf16"]))), episodes, ut.TEST_STEPS[scenario],
                           seed=TEST_SEEDS[scenario], record=True)
         figures.time_series(res, run, scenario, fig_dir, command)
     return md
@@ -233,6 +242,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--reward-scale", type=float, default=rw.RewardConfig().reward_scale,
                    help="uniform reward scale for every agent (default: %(default)s; see README)")
     p.add_argument("--test-episodes", type=int, default=32, help="test episodes per scenario (default: 32)")
+    p.add_argument("--bf16", action="store_true",
+                   help="hidden-layer matmuls in bfloat16 (opt-in, faster on CPUs with AMX; see README, performance)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
     p.add_argument("--out", help="output folder (default: results/, or results/quick with --quick)")
     p.add_argument("--quick", action="store_true", help="smoke run: tiny budget, same code path")
@@ -303,12 +314,13 @@ def run(a: argparse.Namespace, argv) -> int:
         for training in a.training:
             for seed in seeds:
                 run_dir = out / "agents" / run_name(agent, training, seed)
+                job = {"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
+                       "train_cfg": asdict(tc), "n_test": n_test, "reward_scale": a.reward_scale, "bf16": a.bf16}
                 if (run_dir / "episodes.csv").exists():
-                    check_finished_run(run_dir, asdict(tc), n_test, a.reward_scale)
+                    check_finished_run(run_dir, job)
                     print(f"[{run_name(agent, training, seed)}] finished earlier: skipped")
                     continue
-                jobs.append({"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
-                             "train_cfg": asdict(tc), "n_test": n_test, "reward_scale": a.reward_scale})
+                jobs.append(job)
     print(f"{len(jobs)} training run(s) of {tc.total_steps} env steps, {min(a.jobs, max(len(jobs), 1))} "
           f"at a time; testing on {n_test} episodes per scenario", flush=True)
 

@@ -52,51 +52,67 @@ class CameraConfig:
 
 
 def rotation_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """ZYX Euler rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll), shape (N, 3, 3)."""
+    """ZYX Euler rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll), shape (N, 3, 3).
+
+    Its columns are the body axes in the world frame."""
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], axis=-2)
+    R = np.empty(np.shape(roll) + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -sp, cp * sr, cp * cr
+    return R
+
+
+# Corner offsets of a tag facing -x (towards the UAV), in units of half its side: (4, 3).
+_CORNERS = np.array([[0, 1, 1], [0, -1, 1], [0, -1, -1], [0, 1, -1]], dtype=float)
+_PREVIOUS_CORNER = [3, 0, 1, 2]
 
 
 def tag_corners_world(tag_center: np.ndarray, side_m: float) -> np.ndarray:
     """Corners of a tag facing -x (towards the UAV) centred at tag_center (N, 3): (N, 4, 3)."""
-    h = 0.5 * side_m
-    offsets = np.array([[0, h, h], [0, -h, h], [0, -h, -h], [0, h, -h]], dtype=float)
-    return tag_center[:, None, :] + offsets[None]
+    return tag_center[:, None, :] + (0.5 * side_m) * _CORNERS
+
+
+def _pixels(points_body: np.ndarray, cfg: CameraConfig) -> tuple:
+    """Pinhole model: optical axis = body +x; u grows to the right (body -y), v down (body -z),
+    principal point at the image centre.  Returns (u, v), each of shape points_body.shape[:-1]."""
+    f, depth = cfg.focal_px, points_body[..., 0]
+    return (0.5 * cfg.image_w_px - f * points_body[..., 1] / depth,
+            0.5 * cfg.image_h_px - f * points_body[..., 2] / depth)
 
 
 def project(points_body: np.ndarray, cfg: CameraConfig) -> np.ndarray:
-    """Pinhole projection of body-frame points (..., 3) to pixels (..., 2).
-
-    Optical axis = body +x; image u grows to the right (body -y), v grows down
-    (body -z); the principal point is the image centre.
-    """
-    f = cfg.focal_px
-    depth = points_body[..., 0]
-    u = 0.5 * cfg.image_w_px - f * points_body[..., 1] / depth
-    v = 0.5 * cfg.image_h_px - f * points_body[..., 2] / depth
-    return np.stack([u, v], axis=-1)
+    """Pinhole projection of body-frame points (..., 3) to pixels (..., 2)."""
+    return np.stack(_pixels(points_body, cfg), axis=-1)
 
 
 def tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> np.ndarray:
     """Geometric detectability of the tag for N vehicles, bool (N,)."""
-    R = rotation_matrix(roll, pitch, yaw)                                    # (N, 3, 3)
-    corners = tag_corners_world(tag_center, cfg.tag_side_m) - drone_pos[:, None, :]
-    corners_body = np.einsum("nji,nkj->nki", R, corners)                     # R^T (p - p_drone)
+    return _visible(rotation_matrix(roll, pitch, yaw), tag_center - drone_pos, cfg)
+
+
+def _visible(R: np.ndarray, rel_world: np.ndarray, cfg: CameraConfig) -> np.ndarray:
+    """tag_visible from the rotations R (N, 3, 3) and the tag centre relative to the UAV (N, 3).
+
+    Corners are the leading axis (4, N, ...): reductions over them are then fast in numpy."""
+    corners = rel_world[None] + (0.5 * cfg.tag_side_m) * _CORNERS[:, None, :]   # (4, N, 3), world, from the UAV
+    corners_body = np.einsum("knj,nji->kni", corners, R)                          # R^T (c - p)
     depth = corners_body[..., 0]
-    in_front = np.all(depth > 1e-3, axis=1)
-    uv = project(np.where(depth[..., None] > 1e-3, corners_body, 1.0), cfg)  # (N, 4, 2)
-    inside = np.all((uv[..., 0] >= 0) & (uv[..., 0] <= cfg.image_w_px)
-                    & (uv[..., 1] >= 0) & (uv[..., 1] <= cfg.image_h_px), axis=1)
-    dist = np.linalg.norm(tag_center - drone_pos, axis=1)
+    in_front = depth.min(axis=0) > 1e-3
+    corners_body[..., 0] = np.where(depth > 1e-3, depth, 1.0)                    # behind the camera: any finite value
+    u, v = _pixels(corners_body, cfg)                                             # (4, N) each
+    inside = ((u >= 0) & (u <= cfg.image_w_px) & (v >= 0) & (v <= cfg.image_h_px)).all(axis=0)
+    dist = _norm3(rel_world)
     in_range = (dist >= cfg.range_min_m) & (dist <= cfg.range_max_m)
-    side_px = np.min(np.linalg.norm(uv - np.roll(uv, 1, axis=1), axis=2), axis=1)
+    side_px = np.hypot(u - u[_PREVIOUS_CORNER], v - v[_PREVIOUS_CORNER]).min(axis=0)
     return in_front & inside & in_range & (side_px >= cfg.min_tag_px)
+
+
+def _norm3(p: np.ndarray) -> np.ndarray:
+    """Euclidean norm of (N, 3) rows, written out (numpy reduces a short last axis slowly)."""
+    return np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1] + p[:, 2] * p[:, 2])
 
 
 class TagDetector:
@@ -121,13 +137,13 @@ class TagDetector:
         cfg, n = self.cfg, drone_pos.shape[0]
         u = self.rng.random(n)
         self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
-        detected = ~self.channel_bad & tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg)
         rel_world = tag_center - drone_pos
+        detected = ~self.channel_bad & _visible(rotation_matrix(roll, pitch, yaw), rel_world, cfg)
         cy, sy = np.cos(yaw), np.sin(yaw)
-        rel_heading = np.stack([cy * rel_world[:, 0] + sy * rel_world[:, 1],
-                                -sy * rel_world[:, 0] + cy * rel_world[:, 1],
-                                rel_world[:, 2]], axis=1)
-        sigma = cfg.noise_base_m + cfg.noise_per_m * np.linalg.norm(rel_world, axis=1)
+        rel_heading = rel_world.copy()                                 # rotate by -yaw about z
+        rel_heading[:, 0] = cy * rel_world[:, 0] + sy * rel_world[:, 1]
+        rel_heading[:, 1] = -sy * rel_world[:, 0] + cy * rel_world[:, 1]
+        sigma = cfg.noise_base_m + cfg.noise_per_m * _norm3(rel_world)
         noisy = rel_heading + sigma[:, None] * self.rng.standard_normal((n, 3))
         self.held = np.where(detected[:, None], noisy, self.held)
         return self.held.copy(), detected

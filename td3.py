@@ -17,8 +17,8 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
+
+from nets import Adam, StackedMLP
 
 
 @dataclass(frozen=True)
@@ -34,104 +34,90 @@ class TD3Config:
     policy_delay: int = 2        # Fujimoto default, critic updates per actor update
     expl_noise: float = 0.1      # Fujimoto default, Gaussian exploration noise (x max_action)
     buffer_size: int = 1_000_000  # Fujimoto default
+    bf16_hidden: bool = False    # experiment: hidden-layer matmuls in bfloat16 (AMX); see README (performance)
 
 
-class Actor(nn.Module):
-    def __init__(self, state_dim: int, action_dim: int, hidden: int, max_action: float):
-        super().__init__()
-        self.l1, self.l2 = nn.Linear(state_dim, hidden), nn.Linear(hidden, hidden)
-        self.l3 = nn.Linear(hidden, action_dim)
+class Actor(StackedMLP):
+    """mu(s) = max_action * tanh(MLP(s)): state_dim -> hidden -> hidden -> action_dim."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, max_action: float, generator, bf16=False):
+        super().__init__([state_dim, hidden, hidden, action_dim], 1, generator, bf16)
         self.max_action = max_action
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        a = F.relu(self.l1(state))
-        a = F.relu(self.l2(a))
-        return self.max_action * torch.tanh(self.l3(a))
+    def __call__(self, state: torch.Tensor) -> torch.Tensor:
+        """Actions (B, action_dim) for states (B, state_dim)."""
+        self._action = self.max_action * torch.tanh(self.forward(state)[0])
+        return self._action
+
+    def backward_from_action(self, grad_action: torch.Tensor) -> None:
+        """Parameter gradients from d loss / d action of the last call (d tanh(z)/dz = 1 - tanh^2)."""
+        a, m = self._action, self.max_action
+        self.backward((grad_action * (m - a * a / m))[None])
 
 
-class TwinCritic(nn.Module):
-    """Q1 and Q2 as one network with stacked weights: each layer is one batched
-    matmul for the pair instead of two (faster on CPU, same mathematics)."""
+class TwinCritic(StackedMLP):
+    """Q1 and Q2 on [s, a]: two independent (state+action) -> hidden -> hidden -> 1 networks,
+    stacked so that each layer is one batched matmul for the pair (~10 % faster than two)."""
 
-    def __init__(self, state_dim: int, action_dim: int, hidden: int):
-        super().__init__()
-        sizes = [state_dim + action_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            # Two independent nn.Linear initialisations, stacked as (2, in, out).
-            layers = [nn.Linear(fan_in, fan_out) for _ in range(2)]
-            self.weights.append(nn.Parameter(torch.stack([l.weight.T.detach() for l in layers])))
-            self.biases.append(nn.Parameter(torch.stack([l.bias.detach()[None] for l in layers])))
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, generator, bf16=False):
+        super().__init__([state_dim + action_dim, hidden, hidden, 1], 2, generator, bf16)
 
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def __call__(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """(Q1, Q2) stacked: shape (2, B, 1)."""
-        h = torch.cat([state, action], dim=1).expand(2, -1, -1)     # (2, B, in)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = F.relu(h)
-        return h
+        return self.forward(torch.cat([state, action], dim=1))
 
     def q1(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.forward(state, action)[0]
+        return self.forward(torch.cat([state, action], dim=1), nets=1)[0]
 
 
 class ReplayBuffer:
-    """Ring buffer in preallocated torch tensors (no per-sample numpy -> torch copies)."""
+    """Ring buffer of transitions, one preallocated row per transition:
+    [state | action | reward | not_done | next_state].  A minibatch is one gather
+    (one index op instead of five) whose columns are the fields."""
 
     def __init__(self, state_dim: int, action_dim: int, size: int):
         self.size, self.ptr, self.count = size, 0, 0
-        self.state = torch.zeros(size, state_dim)
-        self.action = torch.zeros(size, action_dim)
-        self.next_state = torch.zeros(size, state_dim)
-        self.reward = torch.zeros(size, 1)
-        self.not_done = torch.zeros(size, 1)
+        self.state_dim, self.action_dim = state_dim, action_dim
+        self.rows = torch.zeros(size, 2 * state_dim + action_dim + 2)
 
     def add(self, state, action, next_state, reward, terminated) -> None:
         """Add a batch of transitions (leading axis) or a single one."""
-        s = torch.as_tensor(np.asarray(state, np.float32)).reshape(-1, self.state.shape[1])
+        s = np.asarray(state, np.float32).reshape(-1, self.state_dim)
         n = s.shape[0]
-        idx = (self.ptr + torch.arange(n)) % self.size
-        self.state[idx] = s
-        self.action[idx] = torch.as_tensor(np.asarray(action, np.float32)).reshape(n, -1)
-        self.next_state[idx] = torch.as_tensor(np.asarray(next_state, np.float32)).reshape(n, -1)
-        self.reward[idx] = torch.as_tensor(np.asarray(reward, np.float32)).reshape(n, 1)
-        self.not_done[idx] = 1.0 - torch.as_tensor(np.asarray(terminated, np.float32)).reshape(n, 1)
+        rows = np.concatenate([s, np.asarray(action, np.float32).reshape(n, self.action_dim),
+                               np.asarray(reward, np.float32).reshape(n, 1),
+                               1.0 - np.asarray(terminated, np.float32).reshape(n, 1),
+                               np.asarray(next_state, np.float32).reshape(n, self.state_dim)], axis=1)
+        idx = (self.ptr + np.arange(n)) % self.size
+        if n == 1 or idx[-1] == idx[0] + n - 1:                    # contiguous: a slice copy
+            self.rows[idx[0]:idx[0] + n] = torch.from_numpy(rows)
+        else:
+            self.rows[torch.from_numpy(idx)] = torch.from_numpy(rows)
         self.ptr = (self.ptr + n) % self.size
         self.count = min(self.count + n, self.size)
 
     def sample(self, batch_size: int, generator: torch.Generator):
-        idx = torch.randint(0, self.count, (batch_size,), generator=generator)
-        return (self.state[idx], self.action[idx], self.next_state[idx],
-                self.reward[idx], self.not_done[idx])
-
-
-def _adam(params, lr: float) -> torch.optim.Adam:
-    # fused Adam: one kernel for all parameters, ~2.5x faster than the default per-parameter loop on CPU.
-    return torch.optim.Adam(params, lr=lr, fused=True)
+        """(state, action, next_state, reward, not_done, state_action) of a uniform minibatch."""
+        batch = self.rows[torch.randint(0, self.count, (batch_size,), generator=generator)]
+        sd, ad = self.state_dim, self.action_dim
+        return (batch[:, :sd], batch[:, sd:sd + ad], batch[:, sd + ad + 2:], batch[:, sd + ad:sd + ad + 1],
+                batch[:, sd + ad + 1:sd + ad + 2], batch[:, :sd + ad])
 
 
 class TD3:
     def __init__(self, state_dim: int, action_dim: int, max_action: float = 1.0,
                  cfg: TD3Config = TD3Config(), seed: int = 0):
-        self.cfg, self.max_action = cfg, max_action
+        self.cfg, self.max_action, self.state_dim = cfg, max_action, state_dim
         self.generator = torch.Generator().manual_seed(seed)   # replay sampling and target noise
-        with torch.random.fork_rng(devices=[]):                  # network initialisation from `seed`,
-            torch.manual_seed(seed)                              # leaving the global generator untouched
-            self.actor = Actor(state_dim, action_dim, cfg.hidden, max_action)
-            self.critic = TwinCritic(state_dim, action_dim, cfg.hidden)
-        self.actor_target = copy.deepcopy(self.actor)
-        self.actor_optimizer = _adam(self.actor.parameters(), cfg.actor_lr)
-        self.critic_target = copy.deepcopy(self.critic)
-        self.critic_optimizer = _adam(self.critic.parameters(), cfg.critic_lr)
-        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
-            p.requires_grad_(False)
+        init = torch.Generator().manual_seed(seed)             # network initialisation
+        self.actor = Actor(state_dim, action_dim, cfg.hidden, max_action, init, cfg.bf16_hidden)
+        self.critic = TwinCritic(state_dim, action_dim, cfg.hidden, init, cfg.bf16_hidden)
+        self.actor_target, self.critic_target = self.actor.copy(), self.critic.copy()
+        self.actor_optimizer = Adam(self.actor.flat, self.actor.grad, cfg.actor_lr)
+        self.critic_optimizer = Adam(self.critic.flat, self.critic.grad, cfg.critic_lr)
         self.buffer = ReplayBuffer(state_dim, action_dim, cfg.buffer_size)
         self.total_it = 0
 
-    @torch.no_grad()
     def select_action(self, state: np.ndarray) -> np.ndarray:
         """Deterministic policy mu(s) for one state (dim,) or a batch (N, dim)."""
         s = torch.as_tensor(np.asarray(state, np.float32))
@@ -144,43 +130,43 @@ class TD3:
         return np.clip(a, -self.max_action, self.max_action)
 
     def train(self) -> dict:
-        """One TD3 iteration on a minibatch from the replay buffer; returns losses."""
-        cfg = self.cfg
-        self.total_it += 1
-        state, action, next_state, reward, not_done = self.buffer.sample(cfg.batch_size, self.generator)
+        """One TD3 iteration on a minibatch from the replay buffer; returns losses.
 
-        with torch.no_grad():
-            # Target policy smoothing: a' = clip(mu'(s') + clip(eps, -c, c), -max, max).
-            noise = torch.randn(action.shape, generator=self.generator) * (cfg.policy_noise * self.max_action)
-            noise = noise.clamp(-cfg.noise_clip * self.max_action, cfg.noise_clip * self.max_action)
-            next_action = (self.actor_target(next_state) + noise).clamp(-self.max_action, self.max_action)
-            # Clipped double-Q target: y = r + gamma (1 - terminated) min(Q1', Q2').
-            target_q = self.critic_target(next_state, next_action).min(dim=0).values
-            target_q = reward + not_done * cfg.discount * target_q
+        Gradients are written out (nets.py): for L = sum_k mean_B (Q_k - y)^2,
+        dL/dQ_k = 2 (Q_k - y) / B; for the actor, L = -mean_B Q1(s, mu(s)),
+        dL/dQ1 = -1 / B, back through Q1 to the action and on through mu."""
+        cfg, m = self.cfg, self.max_action
+        self.total_it += 1
+        state, action, next_state, reward, not_done, state_action = self.buffer.sample(
+            cfg.batch_size, self.generator)
+        B = state.shape[0]
+
+        # Target policy smoothing: a' = clip(mu'(s') + clip(eps, -c, c), -max, max).
+        noise = torch.randn(action.shape, generator=self.generator) * (cfg.policy_noise * m)
+        noise = noise.clamp_(-cfg.noise_clip * m, cfg.noise_clip * m)
+        next_action = (self.actor_target(next_state) + noise).clamp_(-m, m)
+        # Clipped double-Q target: y = r + gamma (1 - terminated) min(Q1', Q2').
+        target_q = self.critic_target(next_state, next_action).amin(dim=0)
+        target_q = torch.addcmul(reward, not_done, target_q, value=cfg.discount)
 
         # Critic step: both critics regress onto the same target.
-        current_q = self.critic(state, action)                      # (2, B, 1)
-        critic_loss = F.mse_loss(current_q, target_q.expand(2, -1, -1), reduction="none").mean(dim=(1, 2)).sum()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        td_error = self.critic.forward(state_action) - target_q                  # (2, B, 1)
+        critic_loss = td_error.square().sum() / B
+        self.critic.backward(td_error.mul_(2.0 / B))
         self.critic_optimizer.step()
         out = {"critic_loss": critic_loss.item()}
 
         # Delayed policy update: the actor and the targets move every policy_delay critic steps.
         if self.total_it % cfg.policy_delay == 0:
-            for p in self.critic.parameters():        # the actor loss needs no critic gradients
-                p.requires_grad_(False)
-            actor_loss = -self.critic.q1(state, self.actor(state)).mean()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            q1 = self.critic.q1(state, self.actor(state))
+            grad_x = self.critic.backward(torch.full_like(q1, -1.0 / B)[None], param_grads=False,
+                                          input_grad=True)                         # d(-mean Q1)/d[s, a]
+            self.actor.backward_from_action(grad_x[0, :, self.state_dim:])
             self.actor_optimizer.step()
-            for p in self.critic.parameters():
-                p.requires_grad_(True)
-            # Soft target updates: theta' <- tau theta + (1 - tau) theta', one fused call per network.
-            with torch.no_grad():
-                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), cfg.tau)
-                torch._foreach_lerp_(list(self.actor_target.parameters()), list(self.actor.parameters()), cfg.tau)
-            out["actor_loss"] = actor_loss.item()
+            # Soft target updates: theta' <- tau theta + (1 - tau) theta', one vector op per network.
+            self.critic_target.flat.lerp_(self.critic.flat, cfg.tau)
+            self.actor_target.flat.lerp_(self.actor.flat, cfg.tau)
+            out["actor_loss"] = -q1.mean().item()
         return out
 
     def state_dict(self) -> dict:

@@ -1,0 +1,149 @@
+"""TD3's networks with the chain rule written out, and Adam on a flat parameter vector.
+
+Why by hand: at TD3's sizes (batch 256, two hidden layers of 256) one update
+is about a dozen 256x256x256 matmuls, ~2.5 ms of arithmetic on one core, and
+autograd plus torch.optim add ~1 ms of bookkeeping and copies around them.
+Here a network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2:
+the twin critics Q1 and Q2, one batched matmul per layer for the pair) whose
+parameters are views into one flat tensor, so that Adam and the soft target
+update are a few vector operations each (as fast as torch.optim.Adam(fused=True)
+on the flat vector, and without its one-off ~1.5 s import of torch._dynamo).  Measured gains are in td3.py and
+README (performance); `test_uavtrack.py` checks every gradient against autograd.
+
+Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out),
+biases b_l (G, 1, out); layer l computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l)
+except after the last layer, which is returned as is.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+# relu'(z) g as one kernel: g where the layer's output is > 0 (the same as z > 0), else 0.
+# (~10x faster here than g * (x > 0), which materialises a boolean mask and promotes it.)
+_relu_backward = torch.ops.aten.threshold_backward
+
+
+class StackedMLP:
+    """G fully connected ReLU networks of the same sizes, evaluated together."""
+
+    def __init__(self, sizes: list, stack: int, generator: torch.Generator, bf16_hidden: bool = False):
+        self.sizes, self.stack, self.bf16_hidden = list(sizes), stack, bf16_hidden
+        shapes = [s for i, o in zip(sizes[:-1], sizes[1:]) for s in ((stack, i, o), (stack, 1, o))]
+        self.flat = torch.empty(sum(math.prod(s) for s in shapes))
+        self.grad = torch.zeros_like(self.flat)      # d loss / d flat, written by backward()
+        self.weights, self.biases = self._views(self.flat, shapes)
+        self.grad_weights, self.grad_biases = self._views(self.grad, shapes)
+        # nn.Linear's default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), each net independently.
+        for w, b in zip(self.weights, self.biases):
+            bound = 1.0 / math.sqrt(w.shape[1])
+            for p in (w, b):
+                p.copy_(torch.rand(p.shape, generator=generator) * (2 * bound) - bound)
+        self._inputs = [None] * len(self.weights)   # x_l of the last forward pass, for backward()
+
+    @staticmethod
+    def _views(flat: torch.Tensor, shapes: list) -> tuple:
+        views, at = [], 0
+        for s in shapes:
+            views.append(flat[at:at + math.prod(s)].view(s))
+            at += math.prod(s)
+        return views[0::2], views[1::2]
+
+    def parameters(self) -> list:
+        return self.weights + self.biases
+
+    def forward(self, x: torch.Tensor, nets: int | None = None) -> torch.Tensor:
+        """Output of the first `nets` networks (default all), shape (nets, B, out)."""
+        nets = self.stack if nets is None else nets
+        if x.dim() == 2:
+            x = x.expand(nets, -1, -1)
+        last = len(self.weights) - 1
+        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if self.bf16_hidden and 0 < l < last:
+                self._inputs[l] = x
+                x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
+            else:
+                self._inputs[l] = x
+                x = torch.bmm(x, w[:nets]).add_(b[:nets])
+            if l < last:
+                x.relu_()
+        return x
+
+    __call__ = forward
+
+    def backward(self, grad_out: torch.Tensor, param_grads: bool = True, input_grad: bool = False):
+        """Back-propagate d loss / d output (nets, B, out) through the last forward pass.
+
+        Writes d loss / d parameters into `grad` when `param_grads` (networks not
+        in that forward pass get no gradient written); returns d loss / d input
+        (nets, B, in) when `input_grad`, else None.
+        """
+        g = grad_out
+        nets = g.shape[0]
+        for l in reversed(range(len(self.weights))):
+            x = self._inputs[l]
+            low = self.bf16_hidden and 0 < l < len(self.weights) - 1
+            if param_grads:
+                if low:
+                    self.grad_weights[l][:nets] = torch.bmm(x.bfloat16().transpose(1, 2), g.bfloat16())
+                else:
+                    torch.bmm(x.transpose(1, 2), g, out=self.grad_weights[l][:nets])   # dL/dW = x^T g
+                torch.sum(g, dim=1, keepdim=True, out=self.grad_biases[l][:nets])  # dL/db = sum_B g
+            if l == 0 and not input_grad:
+                return None
+            if low:
+                g = torch.bmm(g.bfloat16(), self.weights[l][:nets].bfloat16().transpose(1, 2)).float()
+            elif g.shape[2] == 1:                                                   # one output: an outer product
+                g = g * self.weights[l][:nets].transpose(1, 2)
+            else:
+                g = torch.bmm(g, self.weights[l][:nets].transpose(1, 2))               # dL/dx = g W^T
+            if l > 0:
+                g = _relu_backward(g, x, 0)                                         # through the ReLU
+        return g
+
+    def copy(self) -> "StackedMLP":
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        shapes = [tuple(p.shape) for pair in zip(self.weights, self.biases) for p in pair]
+        new.flat, new.grad = self.flat.clone(), torch.zeros_like(self.grad)
+        new.weights, new.biases = self._views(new.flat, shapes)
+        new.grad_weights, new.grad_biases = self._views(new.grad, shapes)
+        new._inputs = [None] * len(self.weights)
+        return new
+
+    def state_dict(self) -> dict:
+        return {"sizes": list(self.sizes), "stack": self.stack, "flat": self.flat.clone()}
+
+    def load_state_dict(self, d: dict) -> None:
+        if list(d["sizes"]) != self.sizes or d["stack"] != self.stack:
+            raise ValueError(f"network of sizes {d['sizes']} x{d['stack']} cannot be loaded into "
+                             f"one of sizes {self.sizes} x{self.stack}")
+        self.flat.copy_(d["flat"])
+
+
+class Adam:
+    """Adam (Kingma & Ba, 2015) on one flat parameter vector, torch.optim.Adam's arithmetic
+    (bias-corrected moments, eps outside the square root): five vector operations per step."""
+
+    def __init__(self, param: torch.Tensor, grad: torch.Tensor, lr: float,
+                 betas: tuple = (0.9, 0.999), eps: float = 1e-8):
+        self.param, self.grad, self.lr, self.betas, self.eps = param, grad, lr, betas, eps
+        self.m, self.v, self.t = torch.zeros_like(param), torch.zeros_like(param), 0
+        self._denom = torch.empty_like(param)        # preallocated: no large temporary per step
+
+    def step(self) -> None:
+        b1, b2 = self.betas
+        self.t += 1
+        self.m.lerp_(self.grad, 1 - b1)                                # m = b1 m + (1 - b1) g
+        self.v.mul_(b2).addcmul_(self.grad, self.grad, value=1 - b2)   # v = b2 v + (1 - b2) g^2
+        denom = torch.sqrt(self.v, out=self._denom).div_(math.sqrt(1 - b2 ** self.t)).add_(self.eps)
+        self.param.addcdiv_(self.m, denom, value=-self.lr / (1 - b1 ** self.t))     # -lr m_hat / (sqrt(v_hat) + eps)
+
+    def state_dict(self) -> dict:
+        return {"m": self.m.clone(), "v": self.v.clone(), "t": self.t}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.m.copy_(d["m"])
+        self.v.copy_(d["v"])
+        self.t = d["t"]
