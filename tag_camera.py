@@ -96,13 +96,14 @@ def tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> n
 def _visible(R: np.ndarray, rel_world: np.ndarray, cfg: CameraConfig) -> np.ndarray:
     """tag_visible from the rotations R (N, 3, 3) and the tag centre relative to the UAV (N, 3).
 
-    Corners are the leading axis (4, N, ...): reductions over them are then fast in numpy."""
-    corners = rel_world[None] + (0.5 * cfg.tag_side_m) * _CORNERS[:, None, :]   # (4, N, 3), world, from the UAV
-    corners_body = np.einsum("knj,nji->kni", corners, R)                          # R^T (c - p)
+    Corners go to the leading axis, (4, N): numpy reduces over a short leading axis
+    fast, over a short last one slowly (and einsum is ~7x slower than matmul here)."""
+    corners = rel_world[:, None, :] + (0.5 * cfg.tag_side_m) * _CORNERS        # (N, 4, 3), world, from the UAV
+    corners_body = np.ascontiguousarray((corners @ R).transpose(1, 0, 2))      # R^T (c - p), (4, N, 3)
     depth = corners_body[..., 0]
     in_front = depth.min(axis=0) > 1e-3
-    corners_body[..., 0] = np.where(depth > 1e-3, depth, 1.0)                    # behind the camera: any finite value
-    u, v = _pixels(corners_body, cfg)                                             # (4, N) each
+    corners_body[..., 0] = np.where(depth > 1e-3, depth, 1.0)                 # behind the camera: any finite value
+    u, v = _pixels(corners_body, cfg)                                          # (4, N) each
     inside = ((u >= 0) & (u <= cfg.image_w_px) & (v >= 0) & (v <= cfg.image_h_px)).all(axis=0)
     dist = _norm3(rel_world)
     in_range = (dist >= cfg.range_min_m) & (dist <= cfg.range_max_m)
