@@ -1,14 +1,15 @@
 """TD3's networks with the chain rule written out, and Adam on a flat parameter vector.
 
 Why by hand: at TD3's sizes (batch 256, two hidden layers of 256) one update
-is about a dozen 256x256x256 matmuls, ~2.5 ms of arithmetic on one core, and
-autograd plus torch.optim add ~1 ms of bookkeeping and copies around them.
-Here a network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2:
-the twin critics Q1 and Q2, one batched matmul per layer for the pair) whose
-parameters are views into one flat tensor, so that Adam and the soft target
-update are a few vector operations each (as fast as torch.optim.Adam(fused=True)
-on the flat vector, and without its one-off ~1.5 s import of torch._dynamo).  Measured gains are in td3.py and
-README (performance); `test_uavtrack.py` checks every gradient against autograd.
+is about a dozen 256x256x256 matmuls, ~2.7 ms of arithmetic on one core here,
+and autograd plus torch.optim add milliseconds of bookkeeping around them.
+A network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2: the
+twin critics Q1 and Q2) whose parameters are views into one flat tensor, so
+that Adam and the soft target update are a few vector operations each.
+Measured (interleaved A/B in one process, `python run_experiments.py --bench`
+for the totals): the whole of it 1.26-1.40x the autograd version it replaced;
+the items below say what each piece bought.  `test_uavtrack.py` checks every
+gradient against autograd and a whole TD3 iteration against torch.optim.
 
 Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out),
 biases b_l (G, 1, out); layer l computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l)
@@ -20,8 +21,8 @@ import math
 
 import torch
 
-# relu'(z) g as one kernel: g where the layer's output is > 0 (the same as z > 0), else 0.
-# (~10x faster here than g * (x > 0), which materialises a boolean mask and promotes it.)
+# relu'(z) g as one kernel: g where the layer's output is > 0 (the same as z > 0), else 0
+# (10x faster here than g * (x > 0), which materialises a boolean mask and promotes it).
 _relu_backward = torch.ops.aten.threshold_backward
 
 
@@ -65,7 +66,7 @@ class StackedMLP:
                 x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
             else:
                 self._inputs[l] = x
-                x = torch.bmm(x, w[:nets]).add_(b[:nets])
+                x = torch.bmm(x, w[:nets]).add_(b[:nets])          # with the next two: 1.06x over baddbmm
             if l < last:
                 x.relu_()
         return x
@@ -94,7 +95,7 @@ class StackedMLP:
                 return None
             if low:
                 g = torch.bmm(g.bfloat16(), self.weights[l][:nets].bfloat16().transpose(1, 2)).float()
-            elif g.shape[2] == 1:                                                   # one output: an outer product
+            elif g.shape[2] == 1:                                   # one output: an outer product, not a matmul
                 g = g * self.weights[l][:nets].transpose(1, 2)
             else:
                 g = torch.bmm(g, self.weights[l][:nets].transpose(1, 2))               # dL/dx = g W^T
@@ -124,7 +125,10 @@ class StackedMLP:
 
 class Adam:
     """Adam (Kingma & Ba, 2015) on one flat parameter vector, torch.optim.Adam's arithmetic
-    (bias-corrected moments, eps outside the square root): five vector operations per step."""
+    (bias-corrected moments, eps outside the square root): five vector operations per step.
+
+    As fast as torch.optim.Adam(fused=True) on the same flat vector (0.99x, measured), and
+    unlike it does not import torch._dynamo (~1.5 s per process) on construction."""
 
     def __init__(self, param: torch.Tensor, grad: torch.Tensor, lr: float,
                  betas: tuple = (0.9, 0.999), eps: float = 1e-8):

@@ -1,6 +1,7 @@
 """TD3: Twin Delayed Deep Deterministic policy gradient (Fujimoto et al., 2018).
 
-Depends on nothing of uavtrack's: any continuous-control environment with
+Depends on nothing of uavtrack's but nets.py (the networks, with their
+gradients written out for speed): any continuous-control environment with
 Gymnasium's `reset`/`step` can be trained with it (see README).  The update in
 `TD3.train` reads in the order of the TD3 algorithm:
 target policy smoothing -> clipped double-Q target -> critic step ->
@@ -34,7 +35,7 @@ class TD3Config:
     policy_delay: int = 2        # Fujimoto default, critic updates per actor update
     expl_noise: float = 0.1      # Fujimoto default, Gaussian exploration noise (x max_action)
     buffer_size: int = 1_000_000  # Fujimoto default
-    bf16_hidden: bool = False    # experiment: hidden-layer matmuls in bfloat16 (AMX); see README (performance)
+    bf16_hidden: bool = False    # opt-in: hidden-layer matmuls in bfloat16 (AMX), 1.3x the fp32 updates; README (performance)
 
 
 class Actor(StackedMLP):
@@ -57,7 +58,8 @@ class Actor(StackedMLP):
 
 class TwinCritic(StackedMLP):
     """Q1 and Q2 on [s, a]: two independent (state+action) -> hidden -> hidden -> 1 networks,
-    stacked so that each layer is one batched matmul for the pair (~10 % faster than two)."""
+    stacked so that each layer is one batched matmul for the pair (measured: the same speed
+    as two separate matmuls, 0.99x; kept because the pair is then one line per layer)."""
 
     def __init__(self, state_dim: int, action_dim: int, hidden: int, generator, bf16=False):
         super().__init__([state_dim + action_dim, hidden, hidden, 1], 2, generator, bf16)
@@ -73,7 +75,7 @@ class TwinCritic(StackedMLP):
 class ReplayBuffer:
     """Ring buffer of transitions, one preallocated row per transition:
     [state | action | reward | not_done | next_state].  A minibatch is one gather
-    (one index op instead of five) whose columns are the fields."""
+    whose columns are the fields (one index op instead of five: ~80 us, ~2 % of an update)."""
 
     def __init__(self, state_dim: int, action_dim: int, size: int):
         self.size, self.ptr, self.count = size, 0, 0
