@@ -152,6 +152,9 @@ TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", 
            ("one_run_update_share", ">=", 0.85), ("two_run_speedup", ">=", 1.8)]
 
 
+QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=300)   # `--bench --quick`: a smoke run
+
+
 def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500) -> dict:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)             # as in training (uavtrack.train)

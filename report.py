@@ -274,3 +274,40 @@ def labels_present(runs: list) -> tuple:
     agents = [a for a in rw.AGENTS if any(p[0] == a for p in parsed)]
     trainings = [t for t in ("F", "FM") if any(p[1] == t for p in parsed)]
     return agents, trainings, len({p[2] for p in parsed})
+
+
+# --------------------------------------------------------------------------- two versions of the code
+
+def versions_table(before: list, after: list, labels=("before", "after")) -> str:
+    """Markdown: every agent x training x scenario cell (E = (E_y + E_z) / 2) of two results.csv row
+    lists made by two versions of the code on the same test episodes, with P(after < before).
+
+    The rows are pooled as agents "A|before" and "A|after": seeds are resampled per version,
+    test episodes jointly (paired).  If the versions learn alike, about 5 % of the cells fall
+    outside [0.025, 0.975] by chance."""
+    tag = lambda rows, label: [{**r, "agent": f"{r['agent']}|{label}"} for r in rows if r["training"] != "-"]
+    cells = Cells(tag(before, labels[0]) + tag(after, labels[1]))
+    keys = sorted({(r["agent"], r["training"]) for r in after if r["training"] != "-"},
+                  key=lambda at: (list(rw.AGENTS).index(at[0]), at[1]))
+    lines = [f"| run | scenario | {labels[0]} | {labels[1]} | P({labels[1]} < {labels[0]}) |", "|---|---|---|---|---|"]
+    outside = total = 0
+    for agent, t in keys:
+        for s in SCENARIOS:
+            b, a = (f"{agent}|{labels[0]}", t, s, "mean"), (f"{agent}|{labels[1]}", t, s, "mean")
+            if b not in cells or a not in cells:
+                continue
+            p = p_less(cells, a, b)
+            total += 1
+            outside += not 0.025 <= p <= 0.975
+            lines.append(f"| {agent}-{t} | {s} | {fmt_cell(cells, b)} | {fmt_cell(cells, a)} | {p:.2f} |")
+    lines += ["", f"{outside} of {total} cells outside [0.025, 0.975] (about {0.05 * total:.1f} expected by chance)."]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    import csv
+    import sys
+    if len(sys.argv) != 3:
+        sys.exit("usage: python report.py BEFORE_results.csv AFTER_results.csv")
+    read = lambda f: list(csv.DictReader(open(f, newline="")))
+    print(versions_table(read(sys.argv[1]), read(sys.argv[2])))

@@ -300,7 +300,7 @@ def run(a: argparse.Namespace, argv) -> int:
     out = Path(a.out)
     if a.bench:
         import benchmark
-        benchmark.main(out)
+        benchmark.main(out, **(benchmark.QUICK if a.quick else {}))    # --quick: a smoke test of it
         return 0
     tc = QUICK if a.quick else ut.TrainConfig()
     if a.steps:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import dataclasses
 import math
 import os
@@ -991,6 +992,18 @@ def test_cli_rerun_skips_finished_runs(quick_run):
 import run_experiments as rx
 
 
+def test_cli_bench_quick_writes_the_table(tmp_path):
+    import benchmark
+    p = run_cli("--bench", "--quick", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    table = json.loads((tmp_path / "bench.json").read_text())
+    for key, _, _ in benchmark.TARGETS:
+        assert math.isfinite(table[key]) and table[key] > 0, key
+        assert key in p.stdout
+    assert p.stdout.count("target ") == len(benchmark.TARGETS)
+    assert 0 < table["one_run_update_share"] < 1 and 0 < table["bf16_one_run_update_share"] < 1
+
+
 def cli_in_process(args, capsys):
     """run_experiments.main in this process: (exit code, stderr)."""
     code = rx.main(list(args))
@@ -1221,6 +1234,15 @@ def test_report_claim_verdicts_follow_the_data():
     assert verdicts["MLAE-F is not the best F agent on the blinking target"] == "does not hold"
     assert verdicts["CA-F beats C on the fixed target"] == "inconclusive"       # equal by construction
     assert verdicts["MLAE-F beats the tuned PD on the fixed target (not a paper claim)"] == "holds"
+
+
+def test_report_versions_table_flags_a_real_change_only():
+    before = synthetic_rows({"MLAE": 4.0, "C": 10.0})
+    same = report.versions_table(before, synthetic_rows({"MLAE": 4.0, "C": 10.0}))
+    assert "\n0 of 12 cells outside" in same
+    better = report.versions_table(before, synthetic_rows({"MLAE": 3.0, "C": 10.0}))
+    assert "| MLAE-F | fixed | 4.0" in better and "| 1.00 |" in better
+    assert "\n6 of 12 cells outside" in better                 # the six MLAE cells moved, the six C cells did not
 
 
 def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
