@@ -27,6 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import rewards as rw
+import scenarios as sc
 import uavtrack as ut
 from td3 import TD3, TD3Config
 
@@ -36,8 +37,8 @@ STATE_DIM, ACTION_DIM, HIDDEN, BATCH = 4, 2, 256, 256
 # --------------------------------------------------------------------------- (a) simulator
 
 def sim_steps_per_s(n: int, steps: int) -> float:
-    env = ut.TrackingEnv(n, lambda r, k: ut.training_episodes(False, r, ut.EnvConfig()) if k == 1 else
-                         ut.scenario_episodes("fixed", k, 0, ut.EnvConfig()), rw.AGENTS["MLAE"], max_steps=10 ** 9)
+    env = ut.TrackingEnv(n, lambda r, k: sc.training_episodes(False, r, ut.EnvConfig()) if k == 1 else
+                         sc.scenario_episodes("fixed", k, 0, ut.EnvConfig()), rw.AGENTS["MLAE"], max_steps=10 ** 9)
     env.reset(seed=0)
     a = np.zeros((n, 2))
     t = time.perf_counter()

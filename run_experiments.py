@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 import rewards as rw
+import scenarios as sc
 import uavtrack as ut
 from td3 import TD3Config
 
@@ -78,8 +79,8 @@ def test_rows(policy, agent: str, training: str, seed: int, n_test: int) -> list
     """Evaluate `policy` on every scenario's seeded test episodes: rows of results.csv."""
     rows = []
     for scenario in SCENARIOS:
-        episodes = ut.scenario_episodes(scenario, n_test, TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(policy, episodes, ut.TEST_STEPS[scenario], seed=TEST_SEEDS[scenario])
+        episodes = sc.scenario_episodes(scenario, n_test, TEST_SEEDS[scenario], ut.EnvConfig())
+        res = ut.evaluate(policy, episodes, sc.TEST_STEPS[scenario], seed=TEST_SEEDS[scenario])
         for i in range(n_test):
             rows.append({"agent": agent, "training": training, "seed": seed, "scenario": scenario,
                          "episode": i, "E_y": f"{res['E'][i, 0]:.4f}", "E_z": f"{res['E'][i, 1]:.4f}",
@@ -221,8 +222,8 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
                               key=lambda at: cells.point((*at, scenario, "mean")))
         run = next(r for r in runs if r.startswith(f"{agent}-{training}-"))
         ckpt = load_checkpoint(out / "agents" / run / "actor.pt")
-        episodes = ut.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["bf16"]))), episodes, ut.TEST_STEPS[scenario],
+        episodes = sc.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
+        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["bf16"]))), episodes, sc.TEST_STEPS[scenario],
                           seed=TEST_SEEDS[scenario], record=True)
         figures.time_series(res, run, scenario, fig_dir, command)
     return md

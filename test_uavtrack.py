@@ -28,6 +28,7 @@ from hypothesis import given, settings, strategies as st
 import quad_dynamics as qd
 import tag_camera as tc
 import rewards as rw
+import scenarios as sc
 import uavtrack as ut
 from td3 import TD3, TD3Config
 
@@ -850,7 +851,7 @@ def test_square_target_path_hand_computed():
     # t = 0 s at (-0.5, -0.5), t = 2.5 s half-way along the bottom edge (0, -0.5),
     # t = 5 s at (0.5, -0.5), t = 7.5 s at (0.5, 0), t = 20 s back at the start.
     cfg = ut.EnvConfig()
-    tg = ut.make_targets(ut.SQUARE, ut.nominal_center(cfg, 1), side_m=1.0, speed_mps=0.2)
+    tg = sc.make_targets(sc.SQUARE, sc.nominal_center(cfg, 1), side_m=1.0, speed_mps=0.2)
     for t, (y, z) in [(0, (-0.5, -0.5)), (2.5, (0, -0.5)), (5, (0.5, -0.5)), (7.5, (0.5, 0)), (20, (-0.5, -0.5))]:
         np.testing.assert_allclose(tg.position(t)[0], [1.5, y, 1.0 + z], atol=1e-9)
 
@@ -858,14 +859,14 @@ def test_square_target_path_hand_computed():
 def test_blinking_target_jumps_each_period():
     cfg = ut.EnvConfig()
     jumps = np.array([[[0.0, 0.0], [0.3, -0.2], [-0.1, 0.1]]])
-    tg = ut.make_targets(ut.BLINKING, ut.nominal_center(cfg, 1), jumps=jumps)
+    tg = sc.make_targets(sc.BLINKING, sc.nominal_center(cfg, 1), jumps=jumps)
     np.testing.assert_allclose(tg.position(2.9)[0], [1.5, 0.0, 1.0])
     np.testing.assert_allclose(tg.position(3.0)[0], [1.5, 0.3, 0.8])
     np.testing.assert_allclose(tg.position(6.5)[0], [1.5, -0.1, 1.1])
 
 
 def test_rp_starts_are_the_papers_nine_positions():
-    rp = ut.rp_starts()
+    rp = sc.rp_starts()
     assert rp.shape == (9, 3)
     assert {tuple(p) for p in rp} == {(0, y, z) for y in (0.15, 0.5, -0.5) for z in (0.5, 1.15, 1.5)}
 
@@ -873,7 +874,7 @@ def test_rp_starts_are_the_papers_nine_positions():
 def make_env(drone_start, moving=False, agent="MLAE", max_steps=200, **kw):
     cfg = ut.EnvConfig()
     start = np.atleast_2d(np.asarray(drone_start, float))
-    eps = ut.fixed_episodes(start, cfg)
+    eps = sc.fixed_episodes(start, cfg)
     eps.moving = moving
     env = ut.TrackingEnv(len(start), lambda r, n: eps, rw.AGENTS[agent], max_steps=max_steps, **kw)
     return env
@@ -928,7 +929,7 @@ def test_endings_success_only_for_fixed_targets_and_pays_hovering_value():
 
 def test_pd_closes_the_loop_on_a_fixed_target():
     cfg = ut.EnvConfig()
-    eps = ut.fixed_episodes(np.array([[0, 0.4, 0.6], [0, -0.4, 1.4]]), cfg)
+    eps = sc.fixed_episodes(np.array([[0, 0.4, 0.6], [0, -0.4, 1.4]]), cfg)
     res = ut.evaluate(ut.pd_policy(ut.PDGains()), eps, 200, seed=0, record=True)
     final = res["series"]["true_rel"][-20:]
     assert np.all(np.abs(final) < 0.05), final.max()

@@ -1,0 +1,144 @@
+"""The paper's tag trajectories and episode sets (Sec. IV): fixed, square and
+blinking targets, the RP training starts, and the seeded test scenarios.
+
+Everything is vectorised over N episodes.  `cfg` is a uavtrack.EnvConfig (the
+tag plane x_tag_m, the nominal tag height tag_center_z_m and the control step
+dt_s are all these functions read from it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from uavtrack import EnvConfig
+
+FIXED, SQUARE, BLINKING = 0, 1, 2
+
+
+@dataclass
+class Targets:
+    """Tag trajectories of N episodes, vectorised.  position(t) -> (N, 3)."""
+    kind: np.ndarray            # (N,) FIXED / SQUARE / BLINKING
+    center: np.ndarray          # (N, 3) fixed position, square centre, or blinking base
+    side_m: np.ndarray          # (N,) square side
+    speed_mps: np.ndarray       # (N,) speed along the square
+    jumps: np.ndarray           # (N, M, 2) blinking (y, z) offsets, one per period
+    blink_period_s: float = 3.0
+
+    def position(self, t_s: float) -> np.ndarray:
+        pos = self.center.copy()
+        sq = self.kind == SQUARE
+        if sq.any():
+            # Square: constant speed along the perimeter, sharp corners, starting at
+            # (y, z) = (-h, -h), the lower right corner as seen from the UAV (y points
+            # left), and going clockwise as seen from the UAV.
+            side = np.maximum(self.side_m[sq], 1e-9)         # side 0 (not a square) stays finite
+            s = np.mod(self.speed_mps[sq] * t_s, 4 * side) / side    # edges travelled
+            edge = np.floor(s)
+            e = edge.astype(int) % 4
+            yz = _SQUARE_CORNERS[e] + (_SQUARE_CORNERS[e + 1] - _SQUARE_CORNERS[e]) * (s - edge)[:, None]
+            pos[sq, 1:] += yz * (0.5 * self.side_m[sq])[:, None]
+        bl = self.kind == BLINKING
+        if bl.any():
+            k = int(t_s // self.blink_period_s) % self.jumps.shape[1]
+            pos[bl, 1:] += self.jumps[bl, k]
+        return pos
+
+
+_SQUARE_CORNERS = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=float)  # (y, z), units of side/2
+
+
+@dataclass
+class EpisodeSet:
+    """N episodes: where each UAV starts and how each tag moves (Algorithm 3's TagTrajType)."""
+    drone_start: np.ndarray      # (N, 3)
+    targets: Targets
+    moving: bool                 # Algorithm 3: 'moving' episodes never end on success
+
+    def __len__(self) -> int:
+        return self.drone_start.shape[0]
+
+
+def nominal_center(cfg: EnvConfig, n: int) -> np.ndarray:
+    return np.tile([cfg.x_tag_m, 0.0, cfg.tag_center_z_m], (n, 1))
+
+
+def rp_starts() -> np.ndarray:
+    """Paper Sec. IV: the N = 9 training starts RP, absolute (x, y, z) UAV positions."""
+    return np.array([(0, y, z) for y in (0.15, 0.5, -0.5) for z in (0.5, 1.15, 1.5)], dtype=float)
+
+
+def make_targets(kind: int, center: np.ndarray, side_m=0.0, speed_mps=0.0, jumps=None) -> Targets:
+    n = center.shape[0]
+    jumps = np.zeros((n, 1, 2)) if jumps is None else jumps
+    return Targets(np.full(n, kind), center, np.broadcast_to(side_m, n).astype(float),
+                   np.broadcast_to(speed_mps, n).astype(float), jumps)
+
+
+def fixed_episodes(drone_start: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+    return EpisodeSet(drone_start, make_targets(FIXED, nominal_center(cfg, len(drone_start))), moving=False)
+
+
+def square_episodes(side_m: np.ndarray, speed_mps: float, start_offset: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+    """Tag on squares of the given sides; each UAV starts facing the tag's first corner plus an offset."""
+    n = len(side_m)
+    targets = make_targets(SQUARE, nominal_center(cfg, n), side_m, speed_mps)
+    start = targets.position(0.0) + start_offset
+    start[:, 0] = 0.0
+    return EpisodeSet(start, targets, moving=True)
+
+
+def blinking_episodes(jumps: np.ndarray, start_offset: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+    n = jumps.shape[0]
+    targets = make_targets(BLINKING, nominal_center(cfg, n), jumps=jumps)
+    start = targets.position(0.0) + start_offset
+    start[:, 0] = 0.0
+    return EpisodeSet(start, targets, moving=True)
+
+
+def concat_episodes(sets: list) -> EpisodeSet:
+    """Several episode sets as one batch (used for the FM validation set)."""
+    m = max(s.targets.jumps.shape[1] for s in sets)
+    pad = lambda j: np.concatenate([j, np.zeros((j.shape[0], m - j.shape[1], 2))], axis=1)
+    t = Targets(*(np.concatenate([getattr(s.targets, f) for s in sets])
+                  for f in ("kind", "center", "side_m", "speed_mps")),
+                np.concatenate([pad(s.targets.jumps) for s in sets]))
+    return EpisodeSet(np.concatenate([s.drone_start for s in sets]), t, moving=any(s.moving for s in sets))
+
+
+# Test scenarios (Sec. IV.A-C).  Test starts are drawn from their own seeds, not the RP.
+TEST_STEPS = {"fixed": 200, "square": 200, "blinking": 300}   # decision: 20 s, one 1 m lap at 0.2 m/s, 30 s
+SQUARE_TEST = dict(side_m=1.0, speed_mps=0.2)                 # SPEC: side 1 m, ~0.2 m/s
+TRAIN_SQUARE_SIDES_M = (0.5, 1.0, 1.5)                         # paper: FM squares of 0.5, 1 and 1.5 m
+TRAIN_SQUARE_SPEED_MPS = 0.2                                   # decision: same speed as the test square
+
+
+def scenario_episodes(scenario: str, n: int, seed: int, cfg: EnvConfig) -> EpisodeSet:
+    """The seeded episodes of a test (or validation) scenario: the same for every agent."""
+    rng = np.random.default_rng(seed)
+    if scenario == "fixed":
+        start = nominal_center(cfg, n) + np.c_[np.zeros(n), rng.uniform(-0.5, 0.5, (n, 2))]
+        start[:, 0] = 0.0
+        return fixed_episodes(start, cfg)
+    offset = np.c_[np.zeros(n), rng.uniform(-0.1, 0.1, (n, 2))]
+    if scenario == "square":
+        return square_episodes(np.full(n, SQUARE_TEST["side_m"]), SQUARE_TEST["speed_mps"], offset, cfg)
+    if scenario == "blinking":
+        periods = int(np.ceil(TEST_STEPS["blinking"] * cfg.dt_s / 3.0)) + 1
+        jumps = np.stack([rng.uniform(-0.4, 0.4, (n, periods)), rng.uniform(-0.3, 0.3, (n, periods))], -1)
+        jumps[:, 0] = 0.0
+        return blinking_episodes(jumps, offset, cfg)
+    raise ValueError(f"unknown scenario {scenario!r}; expected fixed, square or blinking")
+
+
+def training_episodes(moving: bool, rng: np.random.Generator, cfg: EnvConfig, jitter_m: float = 0.05) -> EpisodeSet:
+    """One training episode: an RP start (F), or a square of random side (M), with jitter."""
+    if not moving:
+        start = rp_starts()[rng.integers(9)][None] + np.c_[0.0, rng.uniform(-jitter_m, jitter_m, (1, 2))]
+        return fixed_episodes(start, cfg)
+    side = np.array([rng.choice(TRAIN_SQUARE_SIDES_M)])
+    offset = np.c_[0.0, rng.uniform(-0.1, 0.1, (1, 2))]
+    return square_episodes(side, TRAIN_SQUARE_SPEED_MPS, offset, cfg)
