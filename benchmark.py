@@ -136,15 +136,18 @@ def _train_job(steps: int, bf16_hidden: bool = False) -> dict:
     return {"steps_per_s": steps / wall, "update_share": res.update_s / wall}
 
 
-def end_to_end(steps: int, bf16_hidden: bool = False) -> dict:
+def end_to_end(steps: int, bf16_hidden: bool = False, repeats: int = 1) -> dict:
+    """One run alone, then two side by side (fresh processes each time); medians over repeats."""
     ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        one = pool.apply(_train_job, (steps, bf16_hidden))
-    with ctx.Pool(2) as pool:
-        two = pool.starmap(_train_job, [(steps, bf16_hidden)] * 2)
-    return {"one_run_steps_per_s": one["steps_per_s"], "one_run_update_share": one["update_share"],
-            "two_runs_total_steps_per_s": sum(r["steps_per_s"] for r in two),
-            "two_run_speedup": sum(r["steps_per_s"] for r in two) / one["steps_per_s"]}
+    reps = []
+    for _ in range(repeats):
+        with ctx.Pool(1) as pool:
+            one = pool.apply(_train_job, (steps, bf16_hidden))
+        with ctx.Pool(2) as pool:
+            two = sum(r["steps_per_s"] for r in pool.starmap(_train_job, [(steps, bf16_hidden)] * 2))
+        reps.append({"one_run_steps_per_s": one["steps_per_s"], "one_run_update_share": one["update_share"],
+                     "two_runs_total_steps_per_s": two, "two_run_speedup": two / one["steps_per_s"]})
+    return {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
 
 
 # Issue 5's targets: (key, comparison, bound).
@@ -173,8 +176,8 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
         rates["mm16"].append(matmul_gflops(torch.bfloat16))
     ups = {k: float(np.median(v)) for k, v in rates.items()}
     ceiling32, ceiling16 = ups["mm32"] / update_gflop(), ups["mm16"] / update_gflop()
-    e2e = end_to_end(e2e_steps)
-    e2e16 = end_to_end(e2e_steps, bf16_hidden=True)
+    e2e = end_to_end(e2e_steps, repeats=min(repeats, 3))
+    e2e16 = end_to_end(e2e_steps, bf16_hidden=True, repeats=min(repeats, 3))
     table = {
         "sim_vehicle_steps_per_s_N1": float(sim1), "sim_us_per_step_N1": 1e6 / float(sim1),
         "sim_vehicle_steps_per_s_N1024": float(sim1024),
@@ -187,7 +190,8 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
         **{"bf16_" + k: v for k, v in e2e16.items()},
     }
     width = max(map(len, table))
-    print(f"benchmark (1 torch thread per process; medians of {repeats} repeats; issue 5 targets on the right)")
+    print(f"benchmark (1 torch thread per process; medians of {repeats} repeats, end to end of "
+          f"{min(repeats, 3)}; issue 5's targets on the right)")
     bounds = {k: (op, b) for k, op, b in TARGETS}
     for k, v in table.items():
         target = ""
