@@ -61,12 +61,11 @@ class StackedMLP:
             x = x.expand(nets, -1, -1)
         last = len(self.weights) - 1
         for l, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if self.bf16_hidden and 0 < l < last:
-                self._inputs[l] = x
+            self._inputs[l] = x
+            if self.bf16_hidden and 0 < l < last:      # operands rounded to bfloat16, product returned in fp32
                 x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
-            else:
-                self._inputs[l] = x
-                x = torch.bmm(x, w[:nets]).add_(b[:nets])          # with the next two: 1.06x over baddbmm
+            else:                                      # bmm + in-place bias: 1.06x over baddbmm (with the
+                x = torch.bmm(x, w[:nets]).add_(b[:nets])   # outer product in backward)
             if l < last:
                 x.relu_()
         return x
@@ -104,6 +103,7 @@ class StackedMLP:
         return g
 
     def copy(self) -> "StackedMLP":
+        """An independent copy (the target networks): own parameters, own gradient and buffers."""
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         shapes = [tuple(p.shape) for pair in zip(self.weights, self.biases) for p in pair]
