@@ -258,8 +258,9 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
                     command: str, wall_s: float, reused: int = 0) -> tuple:
     """The whole tables.md, and the Cells it was computed from."""
     cells = Cells(rows)
-    took = f"in {wall_s / 60:.1f} min" + (f" (reusing {reused} runs finished earlier)" if reused else "")
-    head = (f"# uavtrack results\n\nProduced by `{command}` {took}. {n_seeds} seed(s) per "
+    took = ("" if wall_s is None else f"in {wall_s / 60:.1f} min"
+            + (f" (reusing {reused} runs finished earlier)" if reused else ""))
+    head = (f"# uavtrack results\n\nProduced by `{command}`{' ' + took if took else ''}. {n_seeds} seed(s) per "
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
             "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`report.py`)." if n_seeds > 1 else ".") + "\n")
@@ -304,10 +305,28 @@ def versions_table(before: list, after: list, labels=("before", "after")) -> str
     return "\n".join(lines)
 
 
+def pooled_rows(first: list, second: list) -> list:
+    """Two grids made on the same test episodes as one with more seeds: the second grid's seeds
+    are renumbered after the first's; the (deterministic) baselines are taken once, from the first."""
+    shift = 1 + max(int(r["seed"]) for r in first)
+    return first + [{**r, "seed": str(int(r["seed"]) + shift)} for r in second if r["training"] != "-"]
+
+
 if __name__ == "__main__":
     import csv
     import sys
-    if len(sys.argv) != 3:
-        sys.exit("usage: python report.py BEFORE_results.csv AFTER_results.csv")
+    args = sys.argv[1:]
+    pooled = args[:1] == ["--pooled"]
+    if len(args) != 2 + pooled:
+        sys.exit("usage: python report.py [--pooled] FIRST_results.csv SECOND_results.csv\n"
+                 "  compares two versions cell by cell, or (--pooled) reports them as one grid of more seeds")
     read = lambda f: list(csv.DictReader(open(f, newline="")))
-    print(versions_table(read(sys.argv[1]), read(sys.argv[2])))
+    first, second = read(args[-2]), read(args[-1])
+    if not pooled:
+        print(versions_table(first, second))
+    else:
+        rows = pooled_rows(first, second)
+        runs = sorted({f"{r['agent']}-{r['training']}-s{r['seed']}" for r in rows if r["training"] != "-"})
+        agents, trainings, n_seeds = labels_present(runs)
+        n_test = sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows)
+        print(tables_markdown(rows, agents, trainings, n_seeds, n_test, "python report.py " + " ".join(args), None)[0])

@@ -1246,6 +1246,14 @@ def test_report_versions_table_flags_a_real_change_only():
     assert "\n6 of 12 cells outside" in better                 # the six MLAE cells moved, the six C cells did not
 
 
+def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
+    a, b = synthetic_rows({"MLAE": 4.0, "PD": 10.0}), synthetic_rows({"MLAE": 5.0, "PD": 10.0})
+    pooled = report.pooled_rows(a, b)
+    assert {int(r["seed"]) for r in pooled if r["agent"] == "MLAE"} == {0, 1, 2, 3, 4, 5}
+    assert sum(r["agent"] == "PD" for r in pooled) == sum(r["agent"] == "PD" for r in a)
+    assert abs(report.Cells(pooled).point(("MLAE", "F", "fixed", "y")) - 4.5) < 0.6     # between the two grids
+
+
 def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
     out = copy_of(quick_run, tmp_path)
     results = out / "agents" / "MLAE-F-s0" / "episodes.csv"
