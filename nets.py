@@ -62,7 +62,7 @@ class StackedMLP:
         last = len(self.weights) - 1
         for l, (w, b) in enumerate(zip(self.weights, self.biases)):
             self._inputs[l] = x
-            if self.bf16_hidden and 0 < l < last:      # operands rounded to bfloat16, product returned in fp32
+            if self.bf16_hidden and 0 < l < last:      # bfloat16 operands and product (fp32 accumulation), back to fp32
                 x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
             else:                                      # bmm + in-place bias: 1.06x over baddbmm (with the
                 x = torch.bmm(x, w[:nets]).add_(b[:nets])   # outer product in backward)
