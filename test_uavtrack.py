@@ -65,6 +65,36 @@ def test_step_does_not_modify_input_state():
         np.testing.assert_array_equal(getattr(s, f), getattr(before, f))
 
 
+def test_unrolled_substeps_equal_the_substep_loop():
+    # qd.step computes its K substeps in closed form; here they are written as the plain loop:
+    # exact first-order lags per substep, then semi-implicit Euler (velocity first, then position).
+    cfg = qd.QuadConfig()
+    rng = np.random.default_rng(0)
+    n, dt, k_sub = 4, cfg.physics_dt_s, 10
+    s0 = qd.QuadState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), 0.2 * rng.normal(size=n),
+                      0.2 * rng.normal(size=n), rng.normal(size=n), rng.normal(size=n), 9.0 + rng.normal(size=n))
+    cmd, yaw_cmd, wind = 3 * rng.normal(size=(n, 3)), rng.normal(size=n), 0.1 * rng.normal(size=(n, 3))
+    thrust_sp, roll_sp, pitch_sp = qd.inverse_kinematics(cmd, cfg)
+    pos, vel, roll, pitch = s0.pos.copy(), s0.vel.copy(), s0.roll.copy(), s0.pitch.copy()
+    yaw, yaw_rate, thrust = s0.yaw.copy(), s0.yaw_rate.copy(), s0.thrust.copy()
+    lag = lambda x, sp, tau: sp + (x - sp) * math.exp(-dt / tau)
+    for _ in range(k_sub):
+        roll, pitch = lag(roll, roll_sp, cfg.tau_attitude_s), lag(pitch, pitch_sp, cfg.tau_attitude_s)
+        thrust, yaw_rate = lag(thrust, thrust_sp, cfg.tau_thrust_s), lag(yaw_rate, yaw_cmd, cfg.tau_yaw_rate_s)
+        yaw = yaw + yaw_rate * dt
+        body_z = np.stack([np.cos(yaw) * np.sin(pitch) * np.cos(roll) + np.sin(yaw) * np.sin(roll),
+                           np.sin(yaw) * np.sin(pitch) * np.cos(roll) - np.cos(yaw) * np.sin(roll),
+                           np.cos(pitch) * np.cos(roll)], axis=1)
+        acc = body_z * thrust[:, None] - cfg.drag_coeff_kgps / cfg.mass_kg * vel + wind
+        acc[:, 2] -= G
+        vel = vel + acc * dt
+        pos = pos + vel * dt
+    s1 = qd.step(s0, cmd, yaw_cmd, k_sub * dt, cfg, wind_accel=wind)
+    for got, want in ((s1.pos, pos), (s1.vel, vel), (s1.roll, roll), (s1.pitch, pitch), (s1.yaw, yaw),
+                      (s1.yaw_rate, yaw_rate), (s1.thrust, thrust)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
 def test_attitude_first_order_step_response():
     cfg = qd.QuadConfig()
     assert cfg.tau_attitude_s == 0.15 and cfg.physics_dt_s == 0.01
@@ -602,7 +632,8 @@ def test_twin_critic_heads_independent_and_shape():
     for w, b in zip(c.weights, c.biases):
         assert w.shape[0] == 2 and b.shape[0] == 2
         assert not torch.allclose(w[0], w[1])
-    s, a = torch.randn(7, 4), torch.rand(7, 2) * 2 - 1
+    gen = torch.Generator().manual_seed(1)
+    s, a = torch.randn(7, 4, generator=gen), torch.rand(7, 2, generator=gen) * 2 - 1
     q = c(s, a)
     assert q.shape == (2, 7, 1)
     assert not torch.allclose(q[0], q[1])
@@ -636,8 +667,9 @@ def _autograd_mlp(params, x, n_layers):
 def test_hand_written_backward_matches_autograd(nets):
     from nets import StackedMLP
     net = StackedMLP([6, 32, 16, 3], 2, torch.Generator().manual_seed(0))
-    x = torch.randn(nets, 11, 6)
-    grad_out = torch.randn(nets, 11, 3)
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(nets, 11, 6, generator=gen)
+    grad_out = torch.randn(nets, 11, 3, generator=gen)
     net.grad.zero_()
     out = net.forward(x, nets=nets)
     grad_x = net.backward(grad_out, input_grad=True)
@@ -656,6 +688,24 @@ def test_hand_written_backward_matches_autograd(nets):
     net.forward(x, nets=nets)
     torch.testing.assert_close(net.backward(grad_out, param_grads=False, input_grad=True), ref_x.grad)
     assert torch.equal(net.grad, before)
+
+
+def test_bf16_hidden_layers_stay_close_to_fp32():
+    # The opt-in bfloat16 path rounds the hidden matmul to 8 mantissa bits: outputs agree with fp32 to
+    # ~0.2 % and the whole gradient vector to 2-4 % (measured over 8 seeds); bounds with a 2x margin.
+    from nets import StackedMLP
+    fp32 = StackedMLP([6, 64, 64, 1], 2, torch.Generator().manual_seed(0))
+    bf16 = StackedMLP([6, 64, 64, 1], 2, torch.Generator().manual_seed(0), bf16_hidden=True)
+    assert torch.equal(fp32.flat, bf16.flat)
+    gen = torch.Generator().manual_seed(0)
+    x, g = torch.randn(2, 256, 6, generator=gen), torch.randn(2, 256, 1, generator=gen)
+    out32, out16 = fp32.forward(x), bf16.forward(x)
+    fp32.backward(g)
+    bf16.backward(g)
+    rel = lambda a, b: float((a - b).norm() / b.norm())
+    assert rel(out16, out32) < 5e-3 and rel(bf16.grad, fp32.grad) < 8e-2
+    assert not torch.equal(out16, out32)                          # it really ran in bf16
+    assert bf16._inputs[1].dtype == torch.float32                 # activations between layers stay fp32
 
 
 def test_flat_adam_matches_torch_optim_adam():
