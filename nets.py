@@ -62,7 +62,7 @@ class StackedMLP:
         last = len(self.weights) - 1
         for l, (w, b) in enumerate(zip(self.weights, self.biases)):
             self._inputs[l] = x
-            if self.bf16_hidden and 0 < l < last:      # bfloat16 operands and product (fp32 accumulation), back to fp32
+            if self._low(l):                           # bfloat16 operands and product (fp32 accumulation), back to fp32
                 x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
             else:                                      # bmm + in-place bias: 1.06x over baddbmm (with the
                 x = torch.bmm(x, w[:nets]).add_(b[:nets])   # outer product in backward)
@@ -71,6 +71,10 @@ class StackedMLP:
         return x
 
     __call__ = forward
+
+    def _low(self, l: int) -> bool:
+        """Is layer l computed in bfloat16?  Only the hidden-to-hidden layers, and only when asked."""
+        return self.bf16_hidden and 0 < l < len(self.weights) - 1
 
     def backward(self, grad_out: torch.Tensor, param_grads: bool = True, input_grad: bool = False):
         """Back-propagate d loss / d output (nets, B, out) through the last forward pass.
@@ -83,7 +87,7 @@ class StackedMLP:
         nets = g.shape[0]
         for l in reversed(range(len(self.weights))):
             x = self._inputs[l]
-            low = self.bf16_hidden and 0 < l < len(self.weights) - 1
+            low = self._low(l)
             if param_grads:
                 if low:
                     self.grad_weights[l][:nets] = torch.bmm(x.bfloat16().transpose(1, 2), g.bfloat16())

@@ -17,7 +17,6 @@ Statistics (beyond the paper, which reports single runs):
 from __future__ import annotations
 
 import zlib
-from pathlib import Path
 
 import numpy as np
 

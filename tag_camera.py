@@ -90,11 +90,13 @@ def project(points_body: np.ndarray, cfg: CameraConfig) -> np.ndarray:
 
 def tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> np.ndarray:
     """Geometric detectability of the tag for N vehicles, bool (N,)."""
-    return _visible(rotation_matrix(roll, pitch, yaw), tag_center - drone_pos, cfg)
+    rel_world = tag_center - drone_pos
+    return _visible(rotation_matrix(roll, pitch, yaw), rel_world, _norm3(rel_world), cfg)
 
 
-def _visible(R: np.ndarray, rel_world: np.ndarray, cfg: CameraConfig) -> np.ndarray:
-    """tag_visible from the rotations R (N, 3, 3) and the tag centre relative to the UAV (N, 3).
+def _visible(R: np.ndarray, rel_world: np.ndarray, dist: np.ndarray, cfg: CameraConfig) -> np.ndarray:
+    """tag_visible from the rotations R (N, 3, 3), the tag centre relative to the UAV (N, 3)
+    and its distance (N,).
 
     Corners go to the leading axis, (4, N): numpy reduces over a short leading axis
     fast, over a short last one slowly (and einsum is ~7x slower than matmul here)."""
@@ -105,7 +107,6 @@ def _visible(R: np.ndarray, rel_world: np.ndarray, cfg: CameraConfig) -> np.ndar
     corners_body[..., 0] = np.where(depth > 1e-3, depth, 1.0)                 # behind the camera: any finite value
     u, v = _pixels(corners_body, cfg)                                          # (4, N) each
     inside = ((u >= 0) & (u <= cfg.image_w_px) & (v >= 0) & (v <= cfg.image_h_px)).all(axis=0)
-    dist = _norm3(rel_world)
     in_range = (dist >= cfg.range_min_m) & (dist <= cfg.range_max_m)
     side_px = np.hypot(u - u[_PREVIOUS_CORNER], v - v[_PREVIOUS_CORNER]).min(axis=0)
     return in_front & inside & in_range & (side_px >= cfg.min_tag_px)
@@ -139,12 +140,13 @@ class TagDetector:
         u = self.rng.random(n)
         self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
         rel_world = tag_center - drone_pos
-        detected = ~self.channel_bad & _visible(rotation_matrix(roll, pitch, yaw), rel_world, cfg)
+        dist = _norm3(rel_world)
+        detected = ~self.channel_bad & _visible(rotation_matrix(roll, pitch, yaw), rel_world, dist, cfg)
         cy, sy = np.cos(yaw), np.sin(yaw)
         rel_heading = rel_world.copy()                                 # rotate by -yaw about z
         rel_heading[:, 0] = cy * rel_world[:, 0] + sy * rel_world[:, 1]
         rel_heading[:, 1] = -sy * rel_world[:, 0] + cy * rel_world[:, 1]
-        sigma = cfg.noise_base_m + cfg.noise_per_m * _norm3(rel_world)
+        sigma = cfg.noise_base_m + cfg.noise_per_m * dist
         noisy = rel_heading + sigma[:, None] * self.rng.standard_normal((n, 3))
         self.held = np.where(detected[:, None], noisy, self.held)
         return self.held.copy(), detected

@@ -5,6 +5,13 @@ test: numbers worked out by hand (shown in the comments), closed-form
 responses (first-order lags, free fall, pinhole geometry, Markov-chain
 statistics), or an explicit second computation written out here.  No test
 re-computes a value by calling the same function it checks.
+
+One file, as the layout fixes it (`pytest test_uavtrack.py`), in sections that
+follow the modules: quad_dynamics; tag_camera; rewards; td3 and nets (units,
+hand-written gradients against autograd); TD3 learns a small task; targets,
+environment and Algorithm 3; the command line end to end (and the benchmark's
+smoke run); reliability (determinism, resume, bad input, numerical faults);
+the estimator; report (tables, claims, version comparison).
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ from hypothesis import given, settings, strategies as st
 
 import quad_dynamics as qd
 import tag_camera as tc
+import report
 import rewards as rw
 import scenarios as sc
 import uavtrack as ut
@@ -570,7 +578,7 @@ def test_reward_bounds():
 
 
 # =============================================================================
-# td3 (units; learning is tested elsewhere)
+# td3 and nets (units and gradients; learning is tested in the next section)
 # =============================================================================
 
 SMALL = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
@@ -1240,8 +1248,6 @@ def test_estimator_tracks_a_constant_velocity_and_coasts_through_misses():
 
 
 # --------------------------------------------------------------------------- report: tables and claims
-
-import report
 
 
 def synthetic_rows(errors: dict, n_episodes=20, seeds=(0, 1, 2)):

@@ -117,7 +117,7 @@ class TrackingEnv:
         self.rel_vel = np.zeros((self.n, 3))
         self.rel_acc = np.zeros((self.n, 3))
         self.prev_drone_vel = self._drone_vel_heading()
-        info = self._info(np.ones(self.n, bool), tag)
+        info = self._info(np.ones(self.n, bool), tag - self.quad.pos)
         return self._state(), info
 
     def step(self, action: np.ndarray):
@@ -136,7 +136,8 @@ class TrackingEnv:
         yz, v_yz, a_yz = self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.rel_acc[:, 1:]
         r = rw.reward(yz, v_yz, a_yz, self.agent, self.stage, self.reward_cfg)
         # Algorithm 3 on the true relative state.
-        err_y, err_z = np.abs(tag[:, 1] - self.quad.pos[:, 1]), np.abs(tag[:, 2] - self.quad.pos[:, 2])
+        true_rel = tag - self.quad.pos
+        err_y, err_z = np.abs(true_rel[:, 1]), np.abs(true_rel[:, 2])
         pos_thr, vel_thr = cfg.trmnl_sta_thrshld
         if self.episodes.moving:                   # success is only checked for fixed (static) tags
             success = np.zeros(self.n, bool)
@@ -150,7 +151,7 @@ class TrackingEnv:
         r = np.where(area_exceeded, self._r_worst / (1 - g), r)
         terminated = success | area_exceeded
         truncated = ~terminated & (self.steps >= self.max_steps)
-        info = self._info(detected, tag, success=success, area_exceeded=area_exceeded)
+        info = self._info(detected, true_rel, success=success, area_exceeded=area_exceeded)
         return self._state(), (self.reward_cfg.reward_scale * r).astype(np.float32), terminated, truncated, info
 
     # internals ------------------------------------------------------------------
@@ -190,9 +191,9 @@ class TrackingEnv:
         """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4)."""
         return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1).astype(np.float32)
 
-    def _info(self, detected, tag, success=None, area_exceeded=None) -> dict:
+    def _info(self, detected, true_rel, success=None, area_exceeded=None) -> dict:
         z = np.zeros(self.n, bool)
-        return {"O": self.observation(), "detected": detected, "true_rel": tag - self.quad.pos,
+        return {"O": self.observation(), "detected": detected, "true_rel": true_rel,
                 "success": z if success is None else success,
                 "area_exceeded": z if area_exceeded is None else area_exceeded}
 
