@@ -37,7 +37,7 @@ STATE_DIM, ACTION_DIM, HIDDEN, BATCH = 4, 2, 256, 256
 # --------------------------------------------------------------------------- (a) simulator
 
 def sim_steps_per_s(n: int, steps: int) -> float:
-    env = ut.TrackingEnv(n, lambda r, k: sc.training_episodes(False, r, ut.EnvConfig()) if k == 1 else
+    env = ut.TrackingEnv(n, lambda r, k: sc.training_episodes(False, r, ut.EnvConfig(), n=k) if k == 1 else
                          sc.scenario_episodes("fixed", k, 0, ut.EnvConfig()), rw.AGENTS["MLAE"], max_steps=10 ** 9)
     env.reset(seed=0)
     a = np.zeros((n, 2))

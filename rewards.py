@@ -100,9 +100,9 @@ def stage_mask(stage: int, cfg: RewardConfig) -> tuple:
     return tuple(k == stage - 1 for k in range(3))
 
 
-def stage_at(progress: float, cfg: RewardConfig) -> int:
-    """Algorithm 2 stage (1, 2 or 3) for a training progress in [0, 1]."""
-    edges = np.cumsum(cfg.stage_fractions)
+def stage_at(progress: float, stage_fractions: tuple) -> int:
+    """Algorithm 2 stage (1, 2 or 3) for a training progress in [0, 1] (RewardConfig.stage_fractions)."""
+    edges = np.cumsum(stage_fractions)
     return int(min(np.searchsorted(edges, progress, side="right"), 2)) + 1
 
 
@@ -118,6 +118,30 @@ def achievement_bonus(rel_pos, cfg: RewardConfig) -> np.ndarray:
     return np.asarray((0.0,) + tuple(cfg.frame_bonuses))[count]
 
 
+# The columns of reward_terms: everything a step reward is made of, so that a stored
+# transition can be given the reward of another stage (relabelling, uavtrack.train).
+TERMS = ("r_p", "r_v", "r_a", "w_v", "w_a", "bonus")
+
+
+def reward_terms(rel_pos, rel_vel, rel_acc, agent: AgentType, cfg: RewardConfig) -> np.ndarray:
+    """The components of `agent`'s step reward, (N, 6) in the order of TERMS:
+    Eq. (2)-(4) normalised terms, the velocity and acceleration weights (Eq. (5)-(6)
+    for E agents, constants otherwise) and the Eq. (7) bonus (0 for non-A agents)."""
+    r_p, r_v, r_a = normalised_terms(rel_pos, rel_vel, rel_acc, cfg)
+    w_v, w_a = weights(rel_vel, rel_acc, agent.exponential, cfg)
+    bonus = achievement_bonus(rel_pos, cfg) if agent.achievement else np.zeros_like(r_p)
+    return np.stack([r_p, r_v, r_a, w_v, w_a, bonus], axis=1)
+
+
+def stage_reward(terms: np.ndarray, agent: AgentType, stage: int, cfg: RewardConfig) -> np.ndarray:
+    """Eq. (1) (+ Eq. (7)) from the components of `reward_terms`, for an Algorithm 2 stage. (N,)
+
+    ML agents use only the terms of their stage; C agents always all three."""
+    use_p, use_v, use_a = stage_mask(stage, cfg) if agent.multistage else (True, True, True)
+    r_p, r_v, r_a, w_v, w_a, bonus = terms.T
+    return bonus - (cfg.w_p * r_p * use_p + w_v * r_v * use_v + w_a * r_a * use_a)
+
+
 def reward(rel_pos, rel_vel, rel_acc, agent: AgentType, stage: int, cfg: RewardConfig) -> np.ndarray:
     """Step reward of `agent` (unscaled), shape (N,).
 
@@ -125,13 +149,7 @@ def reward(rel_pos, rel_vel, rel_acc, agent: AgentType, stage: int, cfg: RewardC
     acceleration by Eq. (5)-(6); A agents add the Eq. (7) bonus; ML agents use
     only the terms of their Algorithm 2 stage, C agents always all three.
     """
-    r_p, r_v, r_a = normalised_terms(rel_pos, rel_vel, rel_acc, cfg)
-    w_v, w_a = weights(rel_vel, rel_acc, agent.exponential, cfg)
-    use_p, use_v, use_a = stage_mask(stage, cfg) if agent.multistage else (True, True, True)
-    r = -(cfg.w_p * r_p * use_p + w_v * r_v * use_v + w_a * r_a * use_a)
-    if agent.achievement:
-        r = r + achievement_bonus(rel_pos, cfg)
-    return r
+    return stage_reward(reward_terms(rel_pos, rel_vel, rel_acc, agent, cfg), agent, stage, cfg)
 
 
 def reward_bounds(agent: AgentType, cfg: RewardConfig) -> tuple:

@@ -38,7 +38,12 @@ TEST_SEEDS = {"fixed": 1, "square": 2, "blinking": 3}   # test episodes: the sam
 BASELINES = ("PD", "PD-tuned")
 RESULT_FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
 # 2: networks in nets.py (flat parameter vectors; format 1 was torch.nn state dicts, before the performance work)
-CHECKPOINT_FORMAT = 2
+# 3: a run's settings are its whole configuration (train, reward, env, precision) and its results version
+CHECKPOINT_FORMAT = 3
+# Bumped whenever training or testing changes what a run produces, so runs of different versions are
+# never mixed.  3: stage clock on the TD3 phase, relabelled buffer, FM selects a moving-phase actor,
+# an exit counts both axes at the area bound.
+RESULTS_VERSION = 3
 QUICK = ut.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
 
 
@@ -98,8 +103,12 @@ def train_and_test(job: dict) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in run_dir.glob(".*.tmp*"):       # left by a run that was killed: it restarts from zero
         stale.unlink()
-    tc = ut.TrainConfig(**job["train_cfg"])
-    td3_cfg = TD3Config(bf16_hidden=job["bf16"])
+    settings = job["settings"]
+    tc = ut.TrainConfig(**settings["train_cfg"])
+    reward_cfg = rw.RewardConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in settings["reward_cfg"].items()})
+    env_cfg = ut.EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in settings["env_cfg"].items()})
+    td3_cfg = TD3Config(bf16_hidden=settings["bf16"])
     name = run_name(job["agent"], job["training"], job["seed"])
     total, t_start = tc.total_steps, time.perf_counter()
 
@@ -118,18 +127,22 @@ def train_and_test(job: dict) -> dict:
     if ckpt_path.exists():
         # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
         ckpt = load_checkpoint(ckpt_path)
-        if not same_settings(ckpt, job):
-            raise UsageError(f"{run_dir} was trained with another budget: use another --out, or delete it")
+        if ckpt["settings"] != settings:
+            raise UsageError(f"{run_dir} was trained with other settings: use another --out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
-        result = ut.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, progress=progress,
-                          reward_cfg=replace(rw.RewardConfig(), reward_scale=job["reward_scale"]))
+        result = ut.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
+                          progress=progress)
         write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
                   ["step", "phase", "stage", "val_E_cm"])
+        meta = {"run": name, "agent": job["agent"], "training": job["training"], "seed": job["seed"],
+                "results_version": RESULTS_VERSION, "commit": git_commit(), "settings": settings,
+                "best_step": result.best_step, "best_val_E_cm": result.best_score,
+                "updates_per_stage": result.updates_per_stage, "train_wall_s": round(result.wall_s, 1)}
+        atomic_write(run_dir / "meta.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
         atomic_write(ckpt_path, lambda tmp: torch.save(
             {"format": CHECKPOINT_FORMAT, "actor": result.actor_state, "agent": job["agent"], "training": job["training"],
-             "seed": job["seed"], "best_step": result.best_step, "train_cfg": job["train_cfg"],
-             "reward_scale": job["reward_scale"], "bf16": job["bf16"]}, tmp))
+             "seed": job["seed"], "best_step": result.best_step, "settings": settings}, tmp))
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
@@ -177,19 +190,48 @@ def load_checkpoint(path: Path) -> dict:
     return ckpt
 
 
-def same_settings(ckpt: dict, job: dict) -> bool:
-    """Was this checkpoint trained with the job's budget, reward scale and precision?"""
-    return all(ckpt.get(k) == job[k] for k in ("train_cfg", "reward_scale", "bf16"))
+def git_commit() -> str:
+    """The code's git commit (with '+' if the tree has changes), or 'unknown' outside a checkout."""
+    import subprocess
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
+def settings_diff(made: dict, wanted: dict, prefix: str = "") -> list:
+    """The settings (dotted names) in which a finished run differs from the job, as 'name: made -> wanted'."""
+    out = []
+    for k in sorted(set(made) | set(wanted)):
+        a, b = made.get(k), wanted.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += settings_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a} -> {b}")
+    return out
 
 
 def check_finished_run(run_dir: Path, job: dict) -> None:
-    """A finished run is reused only if it was made with the job's settings and number of test episodes."""
-    ckpt = load_checkpoint(run_dir / "actor.pt")
+    """A finished run is reused only if it was made by this results version, with the job's settings
+    and number of test episodes; otherwise a UsageError names what differs."""
+    meta_path = run_dir / "meta.json"
+    if not meta_path.exists():
+        raise UsageError(f"{run_dir} has no meta.json: it was made by an older version of uavtrack; "
+                         "use another --out, or delete it to redo it")
+    meta = json.loads(meta_path.read_text())
     n_done = sum(r["scenario"] == "fixed" for r in read_run_rows(run_dir / "episodes.csv"))
-    if not same_settings(ckpt, job) or n_done != job["n_test"]:
-        raise UsageError(f"{run_dir} was made with another budget, reward scale, precision or number of test "
-                         f"episodes ({ckpt['train_cfg']['total_steps']} steps, {n_done} episodes, reward scale "
-                         f"{ckpt['reward_scale']}, bf16 {ckpt['bf16']}): use another --out, or delete it to redo it")
+    diff = settings_diff(meta.get("settings", {}), job["settings"])
+    if meta.get("results_version") != RESULTS_VERSION:
+        diff.insert(0, f"results version: {meta.get('results_version')} -> {RESULTS_VERSION}")
+    if n_done != job["n_test"]:
+        diff.append(f"test episodes: {n_done} -> {job['n_test']}")
+    if diff:
+        raise UsageError(f"{run_dir} was made differently ({'; '.join(diff[:4])}): use another --out, "
+                         "or delete it to redo it")
 
 
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
@@ -223,10 +265,21 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
         run = next(r for r in runs if r.startswith(f"{agent}-{training}-"))
         ckpt = load_checkpoint(out / "agents" / run / "actor.pt")
         episodes = sc.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["bf16"]))), episodes, sc.TEST_STEPS[scenario],
+        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["settings"]["bf16"]))), episodes, sc.TEST_STEPS[scenario],
                           seed=TEST_SEEDS[scenario], record=True)
         figures.time_series(res, run, scenario, fig_dir, command)
     return md
+
+
+def run_settings(a: argparse.Namespace, tc: ut.TrainConfig) -> dict:
+    """Everything that decides what a run produces besides its agent, training and seed (JSON-normal)."""
+    base = rw.RewardConfig()
+    reward_cfg = replace(base, reward_scale=a.reward_scale, w_p=base.w_p * a.penalty_scale,
+                         w0_v=base.w0_v * a.penalty_scale, w0_a=base.w0_a * a.penalty_scale)
+    env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon)
+    tc = replace(tc, relabel_buffer=not a.stale_buffer)
+    return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg),
+                                  "env_cfg": asdict(env_cfg), "bf16": a.bf16}))
 
 
 # --------------------------------------------------------------------------- command line
@@ -242,6 +295,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, help=f"env steps per training run (default: {ut.TrainConfig().total_steps})")
     p.add_argument("--reward-scale", type=float, default=rw.RewardConfig().reward_scale,
                    help="uniform reward scale for every agent (default: %(default)s; see README)")
+    p.add_argument("--penalty-scale", type=float, default=1.0,
+                   help="multiply the penalty weights w_p, w_v, w_a (sensitivity study; default: %(default)s)")
+    p.add_argument("--stale-buffer", action="store_true",
+                   help="do not relabel multistage rewards in the replay buffer (sensitivity study)")
+    p.add_argument("--exit-horizon", type=int,
+                   help="leaving the area pays the worst step reward for this many steps (default: for ever)")
     p.add_argument("--test-episodes", type=int, default=32, help="test episodes per scenario (default: 32)")
     p.add_argument("--bf16", action="store_true",
                    help="hidden-layer matmuls in bfloat16 (opt-in, faster on CPUs with AMX; see README, performance)")
@@ -263,7 +322,11 @@ def check_args(a: argparse.Namespace) -> None:
     bad = [x for x in a.training if x not in TRAININGS]
     if bad:
         raise UsageError(f"unknown training {bad[0]!r}: use F and/or FM")
-    for flag in ("seeds", "steps", "test_episodes", "jobs", "reward_scale"):
+    for flag, values in (("agent", a.agent), ("training", a.training), ("seed", a.seed or [])):
+        repeated = [v for i, v in enumerate(values) if v in values[:i]]
+        if repeated:     # a run named twice would put its test episodes twice into every statistic
+            raise UsageError(f"--{flag} {repeated[0]} is given twice: name each value once")
+    for flag in ("seeds", "steps", "test_episodes", "jobs", "reward_scale", "penalty_scale", "exit_horizon"):
         v = getattr(a, flag)
         if v is not None and v <= 0:
             raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")
@@ -309,6 +372,7 @@ def run(a: argparse.Namespace, argv) -> int:
     n_test = 4 if a.quick else a.test_episodes
     seeds = a.seed if a.seed is not None else list(range(a.seeds))
     t0 = time.perf_counter()
+    settings = run_settings(a, tc)
 
     jobs = []
     for agent in a.agent:
@@ -316,7 +380,7 @@ def run(a: argparse.Namespace, argv) -> int:
             for seed in seeds:
                 run_dir = out / "agents" / run_name(agent, training, seed)
                 job = {"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
-                       "train_cfg": asdict(tc), "n_test": n_test, "reward_scale": a.reward_scale, "bf16": a.bf16}
+                       "settings": settings, "n_test": n_test}
                 if (run_dir / "episodes.csv").exists():
                     check_finished_run(run_dir, job)
                     print(f"[{run_name(agent, training, seed)}] finished earlier: skipped")

@@ -1,19 +1,24 @@
 """The paper's tag trajectories and episode sets (Sec. IV): fixed, square and
 blinking targets, the RP training starts, and the seeded test scenarios.
 
-Everything is vectorised over N episodes.  `cfg` is a uavtrack.EnvConfig (the
-tag plane x_tag_m, the nominal tag height tag_center_z_m and the control step
-dt_s are all these functions read from it).
+Everything is vectorised over N episodes.  `cfg` is anything with the fields of
+`World` (uavtrack.EnvConfig has them): the tag plane x_tag_m, the nominal tag
+height tag_center_z_m and the control step dt_s.  This module imports nothing of
+uavtrack's, so the import graph stays a DAG.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from uavtrack import EnvConfig
+
+class World(Protocol):
+    """What the episode builders read of the world's configuration (uavtrack.EnvConfig)."""
+    x_tag_m: float
+    tag_center_z_m: float
+    dt_s: float
 
 FIXED, SQUARE, BLINKING = 0, 1, 2
 
@@ -62,7 +67,7 @@ class EpisodeSet:
         return self.drone_start.shape[0]
 
 
-def nominal_center(cfg: EnvConfig, n: int) -> np.ndarray:
+def nominal_center(cfg: World, n: int) -> np.ndarray:
     return np.tile([cfg.x_tag_m, 0.0, cfg.tag_center_z_m], (n, 1))
 
 
@@ -78,11 +83,11 @@ def make_targets(kind: int, center: np.ndarray, side_m=0.0, speed_mps=0.0, jumps
                    np.broadcast_to(speed_mps, n).astype(float), jumps)
 
 
-def fixed_episodes(drone_start: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+def fixed_episodes(drone_start: np.ndarray, cfg: World) -> EpisodeSet:
     return EpisodeSet(drone_start, make_targets(FIXED, nominal_center(cfg, len(drone_start))), moving=False)
 
 
-def square_episodes(side_m: np.ndarray, speed_mps: float, start_offset: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+def square_episodes(side_m: np.ndarray, speed_mps: float, start_offset: np.ndarray, cfg: World) -> EpisodeSet:
     """Tag on squares of the given sides; each UAV starts facing the tag's first corner plus an offset."""
     n = len(side_m)
     targets = make_targets(SQUARE, nominal_center(cfg, n), side_m, speed_mps)
@@ -91,7 +96,7 @@ def square_episodes(side_m: np.ndarray, speed_mps: float, start_offset: np.ndarr
     return EpisodeSet(start, targets, moving=True)
 
 
-def blinking_episodes(jumps: np.ndarray, start_offset: np.ndarray, cfg: EnvConfig) -> EpisodeSet:
+def blinking_episodes(jumps: np.ndarray, start_offset: np.ndarray, cfg: World) -> EpisodeSet:
     n = jumps.shape[0]
     targets = make_targets(BLINKING, nominal_center(cfg, n), jumps=jumps)
     start = targets.position(0.0) + start_offset
@@ -116,7 +121,7 @@ TRAIN_SQUARE_SIDES_M = (0.5, 1.0, 1.5)                         # paper: FM squar
 TRAIN_SQUARE_SPEED_MPS = 0.2                                   # decision: same speed as the test square
 
 
-def scenario_episodes(scenario: str, n: int, seed: int, cfg: EnvConfig) -> EpisodeSet:
+def scenario_episodes(scenario: str, n: int, seed: int, cfg: World) -> EpisodeSet:
     """The seeded episodes of a test (or validation) scenario: the same for every agent."""
     rng = np.random.default_rng(seed)
     if scenario == "fixed":
@@ -134,11 +139,12 @@ def scenario_episodes(scenario: str, n: int, seed: int, cfg: EnvConfig) -> Episo
     raise ValueError(f"unknown scenario {scenario!r}; expected fixed, square or blinking")
 
 
-def training_episodes(moving: bool, rng: np.random.Generator, cfg: EnvConfig, jitter_m: float = 0.05) -> EpisodeSet:
-    """One training episode: an RP start (F), or a square of random side (M), with jitter."""
+def training_episodes(moving: bool, rng: np.random.Generator, cfg: World, jitter_m: float = 0.05,
+                      n: int = 1) -> EpisodeSet:
+    """n training episodes: RP starts (F), or squares of random side (M), with jitter."""
     if not moving:
-        start = rp_starts()[rng.integers(9)][None] + np.c_[0.0, rng.uniform(-jitter_m, jitter_m, (1, 2))]
+        start = rp_starts()[rng.integers(9, size=n)] + np.c_[np.zeros(n), rng.uniform(-jitter_m, jitter_m, (n, 2))]
         return fixed_episodes(start, cfg)
-    side = np.array([rng.choice(TRAIN_SQUARE_SIDES_M)])
-    offset = np.c_[0.0, rng.uniform(-0.1, 0.1, (1, 2))]
+    side = rng.choice(TRAIN_SQUARE_SIDES_M, size=n)
+    offset = np.c_[np.zeros(n), rng.uniform(-0.1, 0.1, (n, 2))]
     return square_episodes(side, TRAIN_SQUARE_SPEED_MPS, offset, cfg)

@@ -98,6 +98,18 @@ class ReplayBuffer:
         self.ptr = (self.ptr + n) % self.size
         self.count = min(self.count + n, self.size)
 
+    def rewards(self) -> np.ndarray:
+        """The stored rewards, in insertion order while the buffer has not wrapped, (count,)."""
+        return self.rows[:self.count, self.state_dim + self.action_dim].numpy().copy()
+
+    def set_rewards(self, reward: np.ndarray) -> None:
+        """Relabel: replace the rewards of the stored transitions (rows 0..count-1), e.g. when
+        a curriculum changes the reward function; states, actions and endings stay."""
+        reward = np.asarray(reward, np.float32).reshape(-1)
+        if reward.shape[0] != self.count:
+            raise ValueError(f"{reward.shape[0]} rewards for {self.count} stored transitions")
+        self.rows[:self.count, self.state_dim + self.action_dim] = torch.from_numpy(reward)
+
     def sample(self, batch_size: int, generator: torch.Generator):
         """(state, action, next_state, reward, not_done, state_action) of a uniform minibatch."""
         batch = self.rows[torch.randint(0, self.count, (batch_size,), generator=generator)]

@@ -510,7 +510,7 @@ def test_table4_labels():
 @pytest.mark.parametrize("progress,stage", [(0.0, 1), (0.2, 1), (0.33, 1), (1 / 3, 2), (0.34, 2), (0.5, 2),
                                             (0.66, 2), (2 / 3, 3), (0.67, 3), (0.9, 3), (1.0, 3)])
 def test_stage_at_boundaries(progress, stage):
-    assert rw.stage_at(progress, rw.RewardConfig()) == stage
+    assert rw.stage_at(progress, rw.RewardConfig().stage_fractions) == stage
 
 
 def test_stage_mask_cumulative_and_alternative():
@@ -1032,7 +1032,7 @@ def test_cli_quick_writes_the_output_contract(quick_run):
             "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
         ckpt = torch.load(out / "agents" / run / "actor.pt", weights_only=True)
-        assert ckpt["agent"] == "MLAE" and ckpt["format"] == 2 and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
+        assert ckpt["agent"] == "MLAE" and ckpt["format"] == rx.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
     with open(out / "curves.csv", newline="") as f:
         assert {r["run"] for r in csv.DictReader(f)} == {"MLAE-F-s0", "MLAE-FM-s0"}
     assert not list(out.rglob("*.tmp*")), "no temporary file may be left behind"

@@ -36,6 +36,8 @@ class EnvConfig:
     vel_filter_beta: float = 0.3          # decision: alpha-beta tracker velocity gain
     acc_filter_alpha: float = 0.3         # decision: EMA weight of the finite-difference acceleration
     discount: float = 0.99                # must equal TD3Config.discount: prices the terminal endings
+    exit_horizon_steps: int | None = None  # decision: leaving the area pays the worst step reward for this
+                                           # many steps; None = for ever, r_worst / (1 - gamma) (README)
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,41 @@ def pd_action(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -
     return np.clip(pd_accel(O, gains, cfg, kp, kd)[:, 1:] / cfg.max_accel_mps2, -1.0, 1.0)
 
 
+# --------------------------------------------------------------------------- the training schedule
+
+@dataclass(frozen=True)
+class Curriculum:
+    """Algorithms 1-2's schedule on one clock, the env steps of a training run: which
+    targets an episode gets (F: fixed; FM: fixed, then moving squares) and which
+    Algorithm 2 stage rewards it.  Both change only at an episode start.
+
+    The stage clock runs over the TD3 phase only (env steps after PDExplrStps, one
+    TD3 update each), so each stage gets its `stage_fractions` share of the TD3
+    updates at any budget; the PD exploration steps are in stage 1."""
+    training: str = "F"                  # F or FM
+    total_steps: int = 20_000            # TrainConfig.total_steps
+    pd_explr_stps: int = 5_000           # TrainConfig.pd_explr_stps
+    fm_fixed_fraction: float = 0.5       # TrainConfig.fm_fixed_fraction
+    stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # RewardConfig.stage_fractions
+
+    def __post_init__(self):
+        if self.training not in ("F", "FM"):
+            raise ValueError(f"training must be F or FM, got {self.training!r}")
+
+    @property
+    def moving_from(self) -> int:
+        """The env step from which FM's episodes have moving targets (never, for F)."""
+        return int(self.total_steps * self.fm_fixed_fraction) if self.training == "FM" else self.total_steps
+
+    def moving(self, step: int) -> bool:
+        return step >= self.moving_from
+
+    def stage(self, step: int) -> int:
+        """Algorithm 2 stage of an episode starting at env step `step`."""
+        td3_steps = max(self.total_steps - self.pd_explr_stps, 1)
+        return rw.stage_at(max(step - self.pd_explr_stps, 0) / td3_steps, self.stage_fractions)
+
+
 # --------------------------------------------------------------------------- environment
 
 class TrackingEnv:
@@ -74,27 +111,34 @@ class TrackingEnv:
     action      = (c_y, c_z) in [-1, 1]^2 (Sec. III.D), (N, 2); the PD flies x and yaw.
     info["O"]   = the 9-value observation O_t; also "detected", "true_rel", "success", "area_exceeded".
 
-    Episodes come from `sampler(rng, n) -> EpisodeSet`.  Endings (Algorithm 3),
-    decided on the simulator's ground truth:
+    Episodes come from `sampler(rng, n) -> EpisodeSet`, or, with a `curriculum`,
+    from the training distribution the curriculum gives at the env's own step
+    counter `env_steps` (which also sets the Algorithm 2 `stage` at each reset).
+    Endings (Algorithm 3), decided on the simulator's ground truth:
       * success (fixed targets only): terminated, and pays the value of hovering
         on the target for ever, r + gamma * r_best / (1 - gamma), so ending early
         is never worse than staying;
       * leaving the area: terminated, and pays r_worst / (1 - gamma), the worst
         discounted return, so a free exit never beats staying;
       * MaxEpsdStps: truncated (bootstrap from the next state).
+    info["reward_terms"] holds the components of each step reward (rewards.TERMS),
+    so a stored transition can be priced again for another stage (`price`).
     There is no auto-reset: call reset() again.
     """
 
     def __init__(self, n: int, sampler, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
-                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None):
+                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None,
+                 curriculum: Curriculum | None = None, start_jitter_m: float = 0.05):
         self.n, self.sampler = n, sampler
+        self.curriculum, self.start_jitter_m = curriculum, start_jitter_m
+        self.env_steps = 0                              # steps since construction: the curriculum's clock
         self.agent = agent or rw.AGENTS["C"]
         self.cfg, self.reward_cfg, self.quad_cfg, self.camera_cfg = env_cfg, reward_cfg, quad_cfg, camera_cfg
         self.pd_gains = pd_gains
         self.max_steps = max_steps or env_cfg.max_epsd_stps
-        self.stage = 3                                  # Algorithm 2 stage, set by the trainer
+        self.stage = 3                                  # Algorithm 2 stage; the curriculum sets it at reset
         self.observation_space_high = np.array([*reward_cfg.max_rel_pos_m, np.inf, np.inf], np.float32)
         self.action_space_low, self.action_space_high = -np.ones(2, np.float32), np.ones(2, np.float32)
         self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
@@ -105,7 +149,11 @@ class TrackingEnv:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.episodes = (options or {}).get("episodes")
-        if self.episodes is None:
+        if self.episodes is None and self.curriculum is not None:
+            self.stage = self.curriculum.stage(self.env_steps)                 # Algorithm 2
+            self.episodes = training_episodes(self.curriculum.moving(self.env_steps), self.rng, self.cfg,
+                                              self.start_jitter_m, self.n)
+        elif self.episodes is None:
             self.episodes = self.sampler(self.rng, self.n)
         assert len(self.episodes) == self.n, "sampler must return n episodes"
         self.quad = qd.QuadState.hover(self.episodes.drone_start)
@@ -129,12 +177,13 @@ class TrackingEnv:
         self.quad = qd.step(self.quad, accel, yaw_rate_cmd, cfg.dt_s, self.quad_cfg)
         self.t_s += cfg.dt_s
         self.steps += 1
+        self.env_steps += self.n
         tag = self.episodes.targets.position(self.t_s)
         meas, detected = self.camera.measure(self.quad.pos, self.quad.roll, self.quad.pitch, self.quad.yaw, tag)
         self._estimate(meas, detected)
 
         yz, v_yz, a_yz = self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.rel_acc[:, 1:]
-        r = rw.reward(yz, v_yz, a_yz, self.agent, self.stage, self.reward_cfg)
+        terms = rw.reward_terms(yz, v_yz, a_yz, self.agent, self.reward_cfg)
         # Algorithm 3 on the true relative state.
         true_rel = tag - self.quad.pos
         err_y, err_z = np.abs(true_rel[:, 1]), np.abs(true_rel[:, 2])
@@ -146,13 +195,21 @@ class TrackingEnv:
             success = (err_y < pos_thr) & (err_z < pos_thr) & (v[:, 1] < vel_thr) & (v[:, 2] < vel_thr)
         max_y, max_z = self.reward_cfg.max_rel_pos_m
         area_exceeded = (err_y > max_y) | (err_z > max_z)
-        g = cfg.discount
-        r = np.where(success, r + g * self._r_best / (1 - g), r)
-        r = np.where(area_exceeded, self._r_worst / (1 - g), r)
         terminated = success | area_exceeded
         truncated = ~terminated & (self.steps >= self.max_steps)
         info = self._info(detected, true_rel, success=success, area_exceeded=area_exceeded)
-        return self._state(), (self.reward_cfg.reward_scale * r).astype(np.float32), terminated, truncated, info
+        info["reward_terms"] = terms
+        return self._state(), self.price(terms, success, area_exceeded, self.stage), terminated, truncated, info
+
+    def price(self, terms: np.ndarray, success: np.ndarray, area_exceeded: np.ndarray, stage: int) -> np.ndarray:
+        """The (scaled, float32) reward of steps with these reward terms and endings, in an Algorithm 2 stage:
+        the step reward, or the price of its ending (see the class docstring)."""
+        g, r = self.cfg.discount, rw.stage_reward(terms, self.agent, stage, self.reward_cfg)
+        k = self.cfg.exit_horizon_steps
+        exit_return = self._r_worst / (1 - g) if k is None else self._r_worst * (1 - g ** k) / (1 - g)
+        r = np.where(success, r + g * self._r_best / (1 - g), r)
+        r = np.where(area_exceeded, exit_return, r)
+        return (self.reward_cfg.reward_scale * r).astype(np.float32)
 
     # internals ------------------------------------------------------------------
     def _estimate(self, meas: np.ndarray, detected: np.ndarray) -> None:
@@ -205,9 +262,11 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
 
     Test metric (Sec. IV): E_y, E_z = RMS of the true y and z tracking error
     over the episode, in cm (also the measured error).  Tests run the full
-    horizon (no success ending); a UAV that leaves the area stops there and its
-    exit error counts for the remaining steps, so losing the target never
-    scores better than staying.
+    horizon (no success ending).  A UAV that leaves the area has lost the
+    target: from its exit step on, both axes count at the area bound
+    (MaxRelPos, 100 cm in y and 80 cm in z), the largest error any UAV still
+    in the area can have, so losing the target never scores better than
+    tracking it, on either axis.
     """
     env = TrackingEnv(len(episodes), None, max_steps=steps, **env_kwargs)
     s, info = env.reset(seed=seed, options={"episodes": episodes})
@@ -215,18 +274,17 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     alive = np.ones(n, bool)
     err_true = np.zeros((steps, n, 2))
     err_meas = np.zeros((steps, n, 2))
+    bound = np.asarray(env.reward_cfg.max_rel_pos_m, float)          # (2,): y, z
     series = {"t_s": [], "true_rel": [], "meas_rel": [], "detected": [], "tag": [], "drone": []}
-    last_true, last_meas = info["true_rel"][:, 1:], info["O"][:, 1:3]
     for k in range(steps):
         s, _, terminated, _, info = env.step(policy(s, info["O"]))
         alive &= ~info["area_exceeded"]
-        last_true = np.where(alive[:, None], info["true_rel"][:, 1:], last_true)
-        last_meas = np.where(alive[:, None], info["O"][:, 1:3], last_meas)
-        err_true[k], err_meas[k] = last_true, last_meas
+        err_true[k] = np.where(alive[:, None], info["true_rel"][:, 1:], bound)
+        err_meas[k] = np.where(alive[:, None], info["O"][:, 1:3], bound)
         if record:
             series["t_s"].append(env.t_s)
-            series["true_rel"].append(last_true.copy())
-            series["meas_rel"].append(last_meas.copy())
+            series["true_rel"].append(err_true[k].copy())
+            series["meas_rel"].append(err_meas[k].copy())
             series["detected"].append(info["detected"].copy())
             series["tag"].append(env.episodes.targets.position(env.t_s)[:, 1:])
             series["drone"].append(env.quad.pos[:, 1:].copy())
@@ -274,6 +332,12 @@ class TrainConfig:
     n_validation: int = 16                # decision: validation episodes per target type
     validation_seed: int = 10_000         # seeded validation set, disjoint from the test seeds
     start_jitter_m: float = 0.05          # decision: uniform jitter on the RP starts
+    relabel_buffer: bool = True           # decision: ML transitions get the current stage's reward when
+                                          # sampled (False: the stale reward of the stage that stored them)
+
+    def curriculum(self, training: str, reward_cfg: rw.RewardConfig) -> Curriculum:
+        return Curriculum(training, self.total_steps, self.pd_explr_stps, self.fm_fixed_fraction,
+                          reward_cfg.stage_fractions)
 
 
 @dataclass
@@ -284,6 +348,32 @@ class TrainResult:
     best_score: float = np.inf
     wall_s: float = 0.0
     update_s: float = 0.0                 # wall time inside TD3 updates
+    updates_per_stage: list = field(default_factory=lambda: [0, 0, 0])   # TD3 updates in Algorithm 2 stages 1-3
+
+
+class RewardLabels:
+    """What each stored transition's reward is made of (reward terms and ending), kept in
+    step with the replay buffer's rows so the rewards can be relabelled for a new
+    Algorithm 2 stage (multistage agents; td3.py knows nothing of rewards)."""
+
+    def __init__(self, capacity: int):
+        self.terms = np.zeros((capacity, len(rw.TERMS)))
+        self.success = np.zeros(capacity, bool)
+        self.exited = np.zeros(capacity, bool)
+        self.count = 0
+
+    def add(self, info: dict) -> None:
+        i = self.count
+        self.terms[i], self.success[i], self.exited[i] = info["reward_terms"][0], info["success"][0], \
+            info["area_exceeded"][0]
+        self.count += 1
+
+    def relabel(self, env: TrackingEnv, buffer, stage: int) -> None:
+        """Every stored transition priced again as stage `stage` would price it (the same `env.price`)."""
+        n = self.count
+        if buffer.count != n:
+            raise RuntimeError("reward labels out of step with the replay buffer")
+        buffer.set_rewards(env.price(self.terms[:n], self.success[:n], self.exited[:n], stage))
 
 
 def validation_set(training: str, cfg: EnvConfig, tc: TrainConfig) -> tuple:
@@ -319,37 +409,49 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     The first PDExplrStps steps are flown by the PD (with noise) and only fill
     the replay buffer; then TD3 flies y and z with Gaussian exploration noise,
     one TD3 update per environment step.  Every `validate_every` steps the
-    current actor is scored on the validation set and the best one is kept.
+    current actor is scored on the validation set and the best one is kept; FM
+    keeps the best actor of its moving phase only (validated on fixed and square
+    episodes), so an FM agent is always one that has met moving targets.
+
+    The env owns the schedule (`Curriculum`: target type and Algorithm 2 stage
+    of each episode).  When the stage changes, a multistage agent's replay
+    buffer is relabelled with the new stage's rewards (`RewardLabels`), so
+    every minibatch carries the current stage's reward, unless
+    `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
     """
-    if training not in ("F", "FM"):
-        raise ValueError(f"training must be F or FM, got {training!r}")
     if env_cfg.discount != td3_cfg.discount:
         raise ValueError("EnvConfig.discount prices the terminal endings and must equal TD3Config.discount")
     agent_type = rw.AGENTS[agent_label]
+    curriculum = tc.curriculum(training, reward_cfg)       # raises on a training other than F or FM
     run = f"{agent_label}-{training}-s{seed}"
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
     agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
-    moving_from = int(tc.total_steps * tc.fm_fixed_fraction) if training == "FM" else tc.total_steps
-    env = TrackingEnv(1, None, agent_type, env_cfg, reward_cfg, seed=seed)
+    env = TrackingEnv(1, None, agent_type, env_cfg, reward_cfg, seed=seed, curriculum=curriculum,
+                      start_jitter_m=tc.start_jitter_m)
+    labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
+    buffer_stage = None                                # the stage the stored rewards were priced for
     val_eps = validation_set(training, env_cfg, tc)
     result = TrainResult(actor_state=copy.deepcopy(agent.actor.state_dict()))
     t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
 
-    def validate():
+    def validate(selectable: bool):
         res = evaluate(actor_policy(agent), val_eps, env_cfg.max_epsd_stps, tc.validation_seed, env_cfg=env_cfg)
         score = float(res["E"].mean())
         result.curve.append((step, "M" if env.episodes.moving else "F", env.stage, score))
-        if score < result.best_score:
+        if selectable and score < result.best_score:
             result.best_score, result.best_step = score, step
             result.actor_state = copy.deepcopy(agent.actor.state_dict())
         return score
 
     while step < tc.total_steps:
-        moving = step >= moving_from
-        env.sampler = lambda r, n, m=moving: training_episodes(m, r, env_cfg, tc.start_jitter_m)
-        env.stage = rw.stage_at(step / tc.total_steps, reward_cfg)   # Algorithm 2: stage of this episode
-        s, info = env.reset()
+        s, info = env.reset()                          # the curriculum picks targets and stage at env.env_steps
         episode += 1
+        if labels is not None and env.stage != buffer_stage:
+            if buffer_stage is not None:
+                labels.relabel(env, agent.buffer, env.stage)      # Algorithm 2: the new stage's rewards
+            buffer_stage = env.stage
+        # FM's agent is selected among the actors that have flown moving targets only.
+        selectable = training == "F" or env.episodes.moving
         done = False
         while not done and step < tc.total_steps:
             if step < tc.pd_explr_stps:      # Algorithm 1: PD exploration boost
@@ -360,21 +462,24 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
             s2, r, terminated, truncated, info = env.step(a)
             check_finite(run, step + 1, observation=s2, reward=r)    # never train on a NaN
             agent.buffer.add(s, a, s2, r, terminated)                 # Algorithm 1: AddExperienceToBuffer
+            if labels is not None:
+                labels.add(info)
             s, step = s2, step + 1
             done = bool(terminated[0] or truncated[0])
             if step > tc.pd_explr_stps:
                 t_update = time.perf_counter()
                 losses = agent.train()                                # Algorithm 1: TD3 update
                 result.update_s += time.perf_counter() - t_update
+                result.updates_per_stage[env.stage - 1] += 1
                 check_finite(run, step, **losses)
             if step >= next_val:
                 next_val += tc.validate_every
-                score = validate()
+                score = validate(selectable)
                 if progress is not None:
-                    progress(step=step, episode=episode, stage=env.stage, phase="M" if moving else "F",
+                    progress(step=step, episode=episode, stage=env.stage, phase="M" if env.episodes.moving else "F",
                              score=score, best=result.best_score, elapsed=time.perf_counter() - t0)
-    if not result.curve or result.curve[-1][0] != step:
-        validate()
+    if not result.curve or result.curve[-1][0] != step or result.best_score == np.inf:
+        validate(selectable=True)        # the last actor, if no selectable one was validated yet
     result.wall_s = time.perf_counter() - t0
     return result
 
