@@ -9,14 +9,20 @@ Statistics (beyond the paper, which reports single runs):
     comparisons), while seeds are resampled per agent (independent runs);
   * a claim "A has less error than B" holds when the bootstrap probability
     P(cell_A < cell_B) is at least 0.95, does not hold when it is at most 0.05,
-    and is inconclusive in between; "A is best among S" uses P(A is the
-    minimum of S) the same way.  Claims that name no axis use E = (E_y + E_z) / 2
-    per episode.  With one seed the probability covers test-episode noise only,
-    and the verdict says so.
+    is equivalent when the 95 % interval of the relative difference lies inside
+    +-MARGIN, and is inconclusive otherwise; "A is best among S" compares A with
+    the least of the others the same way.  Claims that name no axis use
+    E = (E_y + E_z) / 2 per episode.  Spread claims compare each seed's
+    interquartile range over its test episodes (the paper's boxes are one agent
+    each), per axis.  With one seed the probability covers test-episode noise
+    only, and the verdict says so;
+  * multiplicity: Holm-Bonferroni over the claims table; stability: every
+    verdict again from each half of the seeds.
 """
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,8 +31,9 @@ import rewards as rw
 SCENARIOS = ("fixed", "square", "blinking")
 TABLE_NUMBER = {"fixed": 5, "square": 6, "blinking": 7}
 BASELINE_LABELS = ("PD", "PD-tuned")
-N_BOOT = 1000
+N_BOOT = 4000                  # replicates: P resolves 1/4000, below Holm's smallest threshold (0.05 / ~45)
 HOLDS, FAILS = 0.95, 0.05
+MARGIN = 0.10                  # equivalence margin, relative to the better cell (justified in tables.md)
 
 
 class Cells:
@@ -73,6 +80,19 @@ class Cells:
             self._boot[key] = np.median(np.median(self.resampled(key), axis=2), axis=1)
         return self._boot[key]
 
+    def spread(self, key) -> float:
+        """Median over seeds of each seed's interquartile range over its test episodes (a paper box per seed)."""
+        return float(np.median(np.subtract(*np.percentile(self.data[key], [75, 25], axis=1))))
+
+    def boot_spread(self, key) -> np.ndarray:
+        """Bootstrap replicates of `spread`, (N_BOOT,)."""
+        iqr = np.subtract(*np.percentile(self.resampled(key), [75, 25], axis=2))      # (N_BOOT, seeds)
+        return np.median(iqr, axis=1)
+
+    def between_seed_spread(self, key) -> float:
+        """Interquartile range across seeds of the per-seed medians: training instability, its own quantity."""
+        return float(np.subtract(*np.percentile(np.median(self.data[key], axis=1), [75, 25])))
+
     def interval(self, key) -> tuple:
         """95 % interval across seeds, or None for a single seed (no spread across seeds to show)."""
         if self.data[key].shape[0] < 2:
@@ -111,29 +131,21 @@ def scenario_table(cells: Cells, scenario: str, agents: list, trainings: list) -
 
 # --------------------------------------------------------------------------- claims
 
-def p_less(cells: Cells, a, b) -> float:
-    return float(np.mean(cells.boot(a) < cells.boot(b)))
-
-
-def p_best(cells: Cells, x, group: list, worst: bool = False) -> float:
-    reps = np.stack([cells.boot(k) for k in group])            # (len(group), N_BOOT)
-    pick = reps.argmax(axis=0) if worst else reps.argmin(axis=0)
-    return float(np.mean(pick == group.index(x)))
-
-
-def p_wider(cells: Cells, wide: list, narrow: list) -> float:
-    """P(mean interquartile range of the `wide` cells > that of the `narrow` cells)."""
-    iqr = lambda k: np.subtract(*np.percentile(cells.resampled(k).reshape(N_BOOT, -1), [75, 25], axis=1))
-    return float(np.mean(np.mean([iqr(k) for k in wide], 0) > np.mean([iqr(k) for k in narrow], 0)))
-
-
-def verdict(p: float) -> str:
-    return "holds" if p >= HOLDS else "does not hold" if p <= FAILS else "inconclusive"
+@dataclass(frozen=True)
+class Claim:
+    """One comparative claim.  kind and args say how it is computed (see `claim_statistics`);
+    `source` quotes or cites the sentence or table cell it comes from; `ours` marks a claim that
+    extends the paper (the paper does not make it), kept so the reader sees the symmetric cases."""
+    text: str
+    source: str
+    kind: str
+    args: tuple
+    ours: bool = False
 
 
 def paper_claims() -> list:
-    """(claim, paper's evidence, kind, arguments) for every comparative claim of Sec. IV and V.
-    Claims about "the best/worst of the agents" need all eight agents, else they are skipped."""
+    """Every comparative claim of Sec. IV and V, each once, as the paper states it; then our
+    extensions.  Claims about "the best/worst of the agents" need all eight agents, else skipped."""
     agents = list(rw.AGENTS)
     achievement = ["CA", "CAE", "MLA", "MLAE"]
     plain = ["C", "CE", "ML", "MLE"]
@@ -141,116 +153,247 @@ def paper_claims() -> list:
     claims = []
     for sc, table, nums in (("fixed", 5, ("39.5", "51.4")), ("square", 6, ("43.3", "54.4"))):
         for ax, num in zip(("y", "z"), nums):
-            claims.append((f"MLAE-F has the least {ax.upper()} error of the F agents on the {sc} target",
-                           f"Table {table}: {num}", "best", ("MLAE", "F", sc, ax, agents)))
+            claims.append(Claim(f"MLAE-F has the least {ax.upper()} error of the F agents on the {sc} target",
+                                f"Table {table}, MLAE F Error {ax.upper()}: {num} (least of the column); "
+                                "Sec. IV.A.1 / IV.B.1, Sec. V", "best", ("MLAE", "F", sc, ax, agents)))
     claims += [
-        ("CE-F has the most error of the F agents on the fixed target", "Sec. IV.A.1, Figs. 3-4",
-         "worst", ("CE", "F", "fixed", "mean", agents)),
-        ("achievement agents (CA, CAE, MLA, MLAE) spread narrower than the others on the fixed target, F",
-         "Sec. IV.A.1: narrower boxes", "wider", ([cell(a, "F", "fixed") for a in plain],
-                                                  [cell(a, "F", "fixed") for a in achievement])),
-        ("MLA has the least error of the FM agents on the fixed target", "Table 5: 64.9 / 114.0",
-         "best", ("MLA", "FM", "fixed", "mean", agents)),
-        ("MLAE-F beats MLAE-FM on the fixed target (FM training hurt MLAE)", "Table 5: 39.5/51.4 vs 125/123",
-         "less", (cell("MLAE", "F", "fixed"), cell("MLAE", "FM", "fixed"))),
-        ("PD has the most error on the square target (vs every F agent)", "Table 6: 300 / 319",
-         "worst", ("PD", "F", "square", "mean", agents + ["PD"])),
-        ("FM agents do worse than F agents on the square target (mean over the eight)", "Sec. IV.B.1: decline",
-         "group_less", ([cell(a, "F", "square") for a in agents], [cell(a, "FM", "square") for a in agents])),
-        ("MLA has the least error of the FM agents on the square target", "Sec. IV.B.1, Table 6: 80.0 / 118.1",
-         "best", ("MLA", "FM", "square", "mean", agents)),
-        ("CE has the most error of the FM agents on the square target", "Sec. IV.B.1",
-         "worst", ("CE", "FM", "square", "mean", agents)),
-        ("CAE-F has the least error of the F agents on the blinking target",
-         "Abstract, Sec. V (Table 7's mean favours MLE-F: 54.6 vs 59.4)", "best", ("CAE", "F", "blinking", "mean", agents)),
-        ("CAE-F has the least Y error of the F agents on the blinking target", "Table 7: 51.6",
-         "best", ("CAE", "F", "blinking", "y", agents)),
-        ("MLE-F has the least Z error of the F agents on the blinking target", "Table 7: 52.8",
-         "best", ("MLE", "F", "blinking", "z", agents)),
-        ("CAE-FM has the least Y error of the FM agents on the blinking target", "Table 7: 60.6",
-         "best", ("CAE", "FM", "blinking", "y", agents)),
-        ("CE-FM has the least Z error of the FM agents on the blinking target", "Table 7: 56.1",
-         "best", ("CE", "FM", "blinking", "z", agents)),
-        ("MLAE-F is not the best F agent on the blinking target", "Sec. IV.D",
-         "not_best", ("MLAE", "F", "blinking", "mean", agents)),
-        ("MLA-F is not the best F agent on the blinking target", "Sec. IV.D",
-         "not_best", ("MLA", "F", "blinking", "mean", agents)),
-        ("FM agents spread wider than F agents on the blinking target", "Sec. IV.C.1, Figs. 13-16",
-         "wider", ([cell(a, "FM", "blinking") for a in agents], [cell(a, "F", "blinking") for a in agents])),
+        Claim("CE-F has the most error of the F agents on the fixed target",
+              "Sec. IV.A.1: \"The worst performance was observed for Combined-Exponential (CE)\"",
+              "worst", ("CE", "F", "fixed", "mean", agents)),
     ]
+    for ax in ("y", "z"):     # the paper's boxes are one trained agent over its test episodes, per axis
+        claims.append(Claim(f"achievement agents (CA, CAE, MLA, MLAE) spread narrower than the others on the "
+                            f"fixed target, F, {ax.upper()} axis (per-seed IQR over test episodes)",
+                            "Sec. IV.A.1: \"the width of the boxplot is reduced for the achievement-based agents\" "
+                            f"(Fig. {3 if ax == 'y' else 4})", "narrower",
+                            ([cell(a, "F", "fixed", ax) for a in achievement], [cell(a, "F", "fixed", ax) for a in plain])))
+    claims += [
+        Claim("MLA has the least error of the FM agents on the fixed target",
+              "Sec. IV.A.1: \"the best agent in the FM training was MLA\"; Table 5: 64.9 / 114.0",
+              "best", ("MLA", "FM", "fixed", "mean", agents)),
+        Claim("MLAE-F beats MLAE-FM on the fixed target (FM training hurt MLAE)",
+              "Sec. IV.A.1, Table 5: 39.5 / 51.4 (F) vs 125.4 / 122.8 (FM)",
+              "less", (cell("MLAE", "F", "fixed"), cell("MLAE", "FM", "fixed"))),
+        Claim("PD has the most error on the square target (vs every F agent)",
+              "Sec. IV.B.1: \"the maximum error has occurred by the PD\"; Table 6: ~300 / 319",
+              "worst", ("PD", "F", "square", "mean", agents + ["PD"])),
+        Claim("FM agents do worse than F agents on the square target (mean over the eight)",
+              "Sec. IV.B.1: \"a decline in the performance for the FM agents\"",
+              "group_less", ([cell(a, "F", "square") for a in agents], [cell(a, "FM", "square") for a in agents])),
+        Claim("MLA has the least error of the FM agents on the square target",
+              "Sec. IV.B.1: \"the well-accomplished performance of MLA\"; Table 6: 80.0 / 118.1",
+              "best", ("MLA", "FM", "square", "mean", agents)),
+        Claim("CE has the most error of the FM agents on the square target",
+              "Sec. IV.B.1: \"the least performance of CE\"", "worst", ("CE", "FM", "square", "mean", agents)),
+        Claim("CAE-F has the least error of the F agents on the blinking target",
+              "Abstract, Sec. V: best \"for a combined agent with both exponential and achievement ... blinking\" "
+              "(Table 7's mean favours MLE-F: 54.6 vs 59.4)", "best", ("CAE", "F", "blinking", "mean", agents)),
+        Claim("CAE-F has the least Y error of the F agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 51.6", "best", ("CAE", "F", "blinking", "y", agents)),
+        Claim("MLE-F has the least Z error of the F agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 52.8", "best", ("MLE", "F", "blinking", "z", agents)),
+        Claim("CAE-FM has the least Y error of the FM agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 60.6", "best", ("CAE", "FM", "blinking", "y", agents)),
+        Claim("CE-FM has the least Z error of the FM agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 56.1", "best", ("CE", "FM", "blinking", "z", agents)),
+        Claim("MLAE-F is not the best F agent on the blinking target",
+              "Sec. IV.D: \"the superiority of MLAE and MLA was not found for the blinking scenario\"",
+              "not_best", ("MLAE", "F", "blinking", "mean", agents)),
+        Claim("MLA-F is not the best F agent on the blinking target", "Sec. IV.D (as above)",
+              "not_best", ("MLA", "F", "blinking", "mean", agents)),
+    ]
+    for ax in ("y", "z"):
+        claims.append(Claim(f"FM agents spread wider than F agents on the blinking target, {ax.upper()} axis "
+                            "(per-seed IQR over test episodes)",
+                            "Sec. IV.C.1: \"the FM trained agents has resulted in a longer box\" "
+                            f"(Figs. {13 if ax == 'y' else 14} vs {15 if ax == 'y' else 16})", "narrower",
+                            ([cell(a, "F", "blinking", ax) for a in agents], [cell(a, "FM", "blinking", ax) for a in agents])))
     for a in ("CA", "CAE", "MLA"):   # "MLA, CAE and CA have much better performances than both PD and C"
         for b in ("C", "PD"):
-            claims.append((f"{a}-F beats {b} on the fixed target", "Sec. IV.A.1", "less",
-                           (cell(a, "F", "fixed"), cell(b, "F", "fixed"))))
-    for with_e, without in (("CAE", "CA"), ("MLAE", "MLA")):   # "achievement + exponential beats achievement alone"
-        claims.append((f"{with_e}-F beats {without}-F on the fixed target", "Sec. IV.A.1", "less",
-                       (cell(with_e, "F", "fixed"), cell(without, "F", "fixed"))))
-    for ml, c in (("ML", "C"), ("MLE", "CE"), ("MLA", "CA"), ("MLAE", "CAE")):   # Sec. IV.E: multistage > combined
+            claims.append(Claim(f"{a}-F beats {b} on the fixed target",
+                                "Sec. IV.A.1: \"MLA, CAE and CA have provided much better performances than both "
+                                "PD and C\"" + ("; Sec. IV.E (CA vs the continuous reward)" if (a, b) == ("CA", "C") else ""),
+                                "less", (cell(a, "F", "fixed"), cell(b, "F", "fixed"))))
+    claims.append(Claim("CAE-F beats CA-F on the fixed target",
+                        "Sec. IV.A.1: \"combining both the achievement rewarding formula and the exponential weighting "
+                        "terms provides better performance than using the achievement rewarding alone\"",
+                        "less", (cell("CAE", "F", "fixed"), cell("CA", "F", "fixed"))))
+    claims.append(Claim("MLAE-F beats MLA-F on the fixed target", "Sec. IV.A.1 (as above, multistage pair)",
+                        "less", (cell("MLAE", "F", "fixed"), cell("MLA", "F", "fixed"))))
+    for sc in SCENARIOS:      # Sec. IV.E names MLA against the combined reward, "from the three sets of scenarios"
+        claims.append(Claim(f"multistage MLA-F beats combined CA-F on the {sc} target",
+                            "Sec. IV.E: \"the multi-level rewarding based training (MLA) ... is more beneficial ... "
+                            "than combining the three variables in one rewarding function\"",
+                            "less", (cell("MLA", "F", sc), cell("CA", "F", sc))))
+    for sc in ("square", "blinking"):   # Sec. IV.E: achievement (CA) > continuous (C); fixed is counted above
+        claims.append(Claim(f"achievement CA-F beats classical C-F on the {sc} target",
+                            "Sec. IV.E: \"achievement rewaeding (CA) is useful for increasing learning effectiveness "
+                            "... than the simple continuous rewarding function\"",
+                            "less", (cell("CA", "F", sc), cell("C", "F", sc))))
+    # Our extensions: the other multistage pairs (the paper names MLA only), and the tuned classical baseline.
+    for ml, c in (("ML", "C"), ("MLE", "CE"), ("MLAE", "CAE")):
         for sc in ("fixed", "square"):
-            claims.append((f"multistage {ml}-F beats combined {c}-F on the {sc} target", "Sec. IV.E",
-                           "less", (cell(ml, "F", sc), cell(c, "F", sc))))
-    for sc in ("fixed", "square"):                                # Sec. IV.E: achievement (CA) > continuous (C)
-        claims.append((f"achievement CA-F beats classical C-F on the {sc} target", "Sec. IV.E", "less",
-                       (cell("CA", "F", sc), cell("C", "F", sc))))
-    for sc in SCENARIOS:                                          # beyond the paper: the tuned classical baseline
-        claims.append((f"MLAE-F beats the tuned PD on the {sc} target (not a paper claim)", "—", "less",
-                       (cell("MLAE", "F", sc), cell("PD-tuned", "F", sc))))
+            claims.append(Claim(f"multistage {ml}-F beats combined {c}-F on the {sc} target",
+                                "— (Sec. IV.E's reading extended to the other pairs)", "less",
+                                (cell(ml, "F", sc), cell(c, "F", sc)), ours=True))
+    for sc in SCENARIOS:
+        claims.append(Claim(f"MLAE-F beats the tuned PD on the {sc} target", "— (beyond the paper)", "less",
+                            (cell("MLAE", "F", sc), cell("PD-tuned", "F", sc)), ours=True))
     return claims
 
 
-def evaluate_claim(cells: Cells, kind: str, args):
-    """(probability that the claim is true, the numbers behind it), or None when runs are missing."""
+def claim_statistics(cells: Cells, claim: Claim):
+    """(A, B, numbers) for a claim read as "A < B": bootstrap replicates of the two sides, so that
+    P = P(A < B) is the probability the claim is true and (A - B) / min(A, B) its relative
+    difference; None when runs are missing.  For "x is best", A = x and B = the least of the
+    others; "x is worst": A = the most of the others, B = x; spreads compare per-seed IQRs."""
+    kind, args = claim.kind, claim.args
     if kind in ("best", "worst", "not_best"):
         x, t, scenario, axis, group = args
         keys = [(g, t, scenario, axis) for g in group]
         if any(k not in cells for k in keys):
             return None
-        p = p_best(cells, (x, t, scenario, axis), keys, worst=kind == "worst")
+        me = cells.boot(keys[group.index(x)])
+        others = np.stack([cells.boot(k) for k in keys if k[0] != x])
         ranked = sorted(keys, key=cells.point)
         pick = ranked[-1] if kind == "worst" else ranked[0]
         numbers = f"{x}: {cells.point((x, t, scenario, axis)):.2f}; {'worst' if kind == 'worst' else 'best'} " \
                   f"here: {pick[0]} {cells.point(pick):.2f}"
-        return (1.0 - p if kind == "not_best" else p), numbers
+        if kind == "worst":
+            return others.max(axis=0), me, numbers
+        if kind == "not_best":           # "x is not the best": the best of the others beats x
+            return others.min(axis=0), me, numbers
+        return me, others.min(axis=0), numbers
+    a, b = args
     if kind == "less":
-        a, b = args
         if a not in cells or b not in cells:
             return None
-        return p_less(cells, a, b), f"{cells.point(a):.2f} vs {cells.point(b):.2f}"
+        return cells.boot(a), cells.boot(b), f"{cells.point(a):.2f} vs {cells.point(b):.2f}"
+    if any(k not in cells for k in a + b):
+        return None
     if kind == "group_less":
-        a, b = args
-        if any(k not in cells for k in a + b):
-            return None
         mean = lambda ks: np.mean([cells.boot(k) for k in ks], axis=0)
-        return float(np.mean(mean(a) < mean(b))), \
-            f"mean {np.mean([cells.point(k) for k in a]):.2f} vs {np.mean([cells.point(k) for k in b]):.2f}"
-    if kind == "wider":
-        wide, narrow = args
-        if any(k not in cells for k in wide + narrow):
-            return None
-        iqr = lambda ks: np.mean([np.subtract(*np.percentile(cells.data[k], [75, 25])) for k in ks])
-        return p_wider(cells, wide, narrow), f"mean IQR {iqr(wide):.2f} vs {iqr(narrow):.2f}"
+        return mean(a), mean(b), f"mean {np.mean([cells.point(k) for k in a]):.2f} vs " \
+                                 f"{np.mean([cells.point(k) for k in b]):.2f}"
+    if kind == "narrower":
+        spread = lambda ks: np.mean([cells.boot_spread(k) for k in ks], axis=0)
+        point = lambda ks: np.mean([cells.spread(k) for k in ks])
+        between = lambda ks: np.mean([cells.between_seed_spread(k) for k in ks])
+        return spread(a), spread(b), (f"per-seed IQR {point(a):.2f} vs {point(b):.2f}; between-seed IQR of "
+                                      f"seed medians {between(a):.2f} vs {between(b):.2f} (not the claim)")
     raise ValueError(kind)
 
 
-def claims_table(cells: Cells, n_seeds: int) -> str:
+def verdict(p: float, rel_interval: tuple | None = None, margin: float = 0.10) -> str:
+    """holds (P >= 0.95), does not hold (P <= 0.05), equivalent (the 95 % interval of the relative
+    difference inside +-margin), else inconclusive."""
+    if p >= HOLDS:
+        return "holds"
+    if p <= FAILS:
+        return "does not hold"
+    if rel_interval is not None and -margin < rel_interval[0] and rel_interval[1] < margin:
+        return "equivalent"
+    return "inconclusive"
+
+
+def judge(cells: Cells, claim: Claim, margin: float = MARGIN):
+    """(P, relative-difference interval, verdict, numbers) of a claim, or None when runs are missing."""
+    got = claim_statistics(cells, claim)
+    if got is None:
+        return None
+    a, b, numbers = got
+    p = float(np.mean(a < b))
+    rel = (a - b) / np.maximum(np.minimum(a, b), 1e-9)
+    lo, hi = np.percentile(rel, [2.5, 97.5])
+    return p, (float(lo), float(hi)), verdict(p, (lo, hi), margin), numbers
+
+
+def holm(pvalues: list, alpha: float = 0.05) -> list:
+    """Holm-Bonferroni step-down: which of the p-values (None = no test) are rejected at family level alpha."""
+    tested = sorted((p, i) for i, p in enumerate(pvalues) if p is not None)
+    m, keep, out = len(tested), True, [None] * len(pvalues)
+    for k, (p, i) in enumerate(tested):
+        keep = keep and p <= alpha / (m - k)
+        out[i] = keep
+    return out
+
+
+def split_halves(rows: list) -> tuple | None:
+    """The RL rows split by training seed into the lower and the upper half (baselines in both), or None
+    with fewer than 4 seeds."""
+    seeds = sorted({int(r["seed"]) for r in rows if r["training"] != "-"})
+    if len(seeds) < 4:
+        return None
+    low = set(seeds[:len(seeds) // 2])
+    pick = lambda lower: [r for r in rows if r["training"] == "-" or (int(r["seed"]) in low) == lower]
+    return pick(True), pick(False)
+
+
+def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin: float = MARGIN) -> str:
+    """The claims with P, verdict, the Holm-Bonferroni column and, given `halves` (two Cells), each
+    half's verdict; followed by the counts."""
+    judged = [(c, judge(cells, c, margin)) for c in paper_claims()]
+    skipped = sum(j is None for _, j in judged)
+    judged = [(c, j) for c, j in judged if j is not None]
+    decided_p = [min(j[0], 1 - j[0]) if j[2] in ("holds", "does not hold") else None for _, j in judged]
+    survives = holm([min(j[0], 1 - j[0]) for _, j in judged])     # every claim is a test in the family
     lines = ["### The paper's claims", "",
-             f"Verdict rule: *holds* if the bootstrap probability is ≥ {HOLDS}, *does not hold* if ≤ {FAILS}, "
-             "else *inconclusive* (see the top of `report.py`). Numbers: cell medians in cm. \"(1 seed)\": "
-             "the probability covers test-episode noise only, not training noise.", "",
-             "| claim | paper | here | P | verdict |", "|---|---|---|---|---|"]
-    skipped = 0
-    for text, evidence, kind, args in paper_claims():
-        got = evaluate_claim(cells, kind, args)
-        if got is None:
-            skipped += 1
-            continue
-        p, numbers = got
-        v = verdict(p) + (" (1 seed)" if n_seeds < 2 else "")
-        lines.append(f"| {text} | {evidence} | {numbers} | {p:.2f} | {v} |")
+             "| claim | paper | here | P | rel. diff. [95 %] | verdict | Holm | halves |", "|---|---|---|---|---|---|---|---|"]
+    counts, agree, flips = {}, 0, []
+    for (c, (p, rel, v, numbers)), dp, ok in zip(judged, decided_p, survives):
+        counts[v] = counts.get(v, 0) + 1
+        halves_col = ""
+        if halves is not None:
+            hv = [judge(h, c, margin) for h in halves]
+            hv = [x[2] if x else "–" for x in hv]
+            same = hv[0] == hv[1]
+            agree += same
+            if not same:
+                flips.append(c.text)
+            halves_col = f"{hv[0]} / {hv[1]}" + ("" if same else " **(flips)**")
+        holm_col = ("yes" if ok else "no") if dp is not None else ""
+        text = c.text + (" *(ours)*" if c.ours else "")
+        v_txt = v + (" (1 seed)" if n_seeds < 2 else "")
+        lines.append(f"| {text} | {c.source} | {numbers} | {p:.3f} | {100 * rel[0]:+.0f} %, {100 * rel[1]:+.0f} % "
+                     f"| {v_txt} | {holm_col} | {halves_col} |")
+    n = len(judged)
+    summary = ", ".join(f"{counts.get(v, 0)} {v}" for v in ("holds", "does not hold", "equivalent", "inconclusive"))
+    n_decided = sum(dp is not None for dp in decided_p)
+    n_holm = sum(bool(ok) for ok, dp in zip(survives, decided_p) if dp is not None)
+    lines += ["", f"{n} claims: {summary} ({sum(not c.ours for c, _ in judged)} of them the paper's, the rest marked "
+              f"*(ours)*). Of the {n_decided} decided (holds / does not hold), {n_holm} survive Holm-Bonferroni at "
+              f"family level 0.05 across all {n} claims."]
+    if halves is not None:
+        lines += ["", f"Split-half stability: {agree} of {n} verdicts ({100 * agree / max(n, 1):.0f} %) are the same in "
+                  "the lower and the upper half of the seeds" + (f"; flips: {'; '.join(flips)}." if flips else ".")]
     if skipped:
         lines += ["", f"{skipped} more claims need agents that this command did not run "
                   "(`--agent all` runs them all)."]
     return "\n".join(lines)
+
+
+VERDICT_RULE = (
+    "Verdict rule (`report.py`): a claim \"A < B\" (for \"x is best\": x against the least of the others) "
+    "*holds* if the bootstrap probability P(A < B) ≥ {holds}, *does not hold* if P ≤ {fails}, is *equivalent* "
+    "if the 95 % bootstrap interval of the relative difference (A − B) / min(A, B) lies inside ±{margin:.0f} %, "
+    "else *inconclusive*. The margin: ±{margin:.0f} % of the better cell is about twice the test-episode noise of "
+    "one agent's cell (the 95 % half-width of the paper's PD over the 32 test episodes: {noise}), so "
+    "\"equivalent\" means a difference below what the tests can tell apart at one seed. *Holm*: whether a "
+    "decided verdict survives a Holm–Bonferroni correction over all claims of the table, at family level 0.05, "
+    "taking min(P, 1 − P) as the one-sided bootstrap p-value. *halves*: the verdict from the lower and the "
+    "upper half of the seeds alone. Numbers: cell medians in cm. \"(1 seed)\": the probability covers "
+    "test-episode noise only, not training noise.")
+
+
+def episode_noise(cells: Cells, agent: str = "PD") -> str:
+    """The relative 95 % half-width of one deterministic agent's cells from test-episode resampling alone."""
+    out = []
+    for s in SCENARIOS:
+        key = (agent, "F", s, "mean")
+        if key in cells:
+            lo, hi = np.percentile(cells.boot(key), [2.5, 97.5])
+            out.append(f"{s} ±{100 * (hi - lo) / 2 / cells.point(key):.0f} %")
+    return ", ".join(out) or "n/a"
 
 
 def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_test: int,
@@ -263,8 +406,11 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
             "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`report.py`)." if n_seeds > 1 else ".") + "\n")
-    parts = [head] + [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
-    parts.append(claims_table(cells, n_seeds) + "\n")
+    parts = [head, VERDICT_RULE.format(holds=HOLDS, fails=FAILS, margin=100 * MARGIN,
+                                       noise=episode_noise(cells)) + "\n"]
+    parts += [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
+    halves = split_halves(rows)
+    parts.append(claims_table(cells, n_seeds, halves and tuple(Cells(h) for h in halves)) + "\n")
     return "\n".join(parts), cells
 
 
@@ -277,6 +423,10 @@ def labels_present(runs: list) -> tuple:
 
 
 # --------------------------------------------------------------------------- two versions of the code
+
+def p_less(cells: Cells, a, b) -> float:
+    return float(np.mean(cells.boot(a) < cells.boot(b)))
+
 
 def versions_table(before: list, after: list, labels=("before", "after")) -> str:
     """Markdown: every agent x training x scenario cell (E = (E_y + E_z) / 2) of two results.csv row

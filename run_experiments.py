@@ -1,5 +1,5 @@
 """Command line: train the paper's agents, test them and the PD baselines, write
-results.csv, tables.md, figures/ and agents/ under --out.
+results.csv, tables.md, figures/ and runs/ under --out.
 
     python run_experiments.py --agent MLAE            # the main job (F and FM)
     python run_experiments.py --agent all --seeds 5   # the whole grid
@@ -7,7 +7,7 @@ results.csv, tables.md, figures/ and agents/ under --out.
     python run_experiments.py --bench                 # performance benchmark
 
 Each run (agent x training x seed) writes only its own folder under
-agents/; a run whose folder holds its test results is finished and skipped
+runs/; a run whose folder holds its test results is finished and skipped
 on rerun, so an interrupted command resumes at run granularity (an
 unfinished run restarts from zero).  Every file is written to a temporary
 name and renamed, so no half-written file is ever read as complete.
@@ -19,6 +19,7 @@ import csv
 import json
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -27,16 +28,17 @@ from pathlib import Path
 
 import numpy as np
 
+import paper_tests
 import rewards as rw
 import scenarios as sc
 import uavtrack as ut
 from td3 import TD3Config
 
-SCENARIOS = ("fixed", "square", "blinking")
+SCENARIOS = paper_tests.SCENARIOS
 TRAININGS = ("F", "FM")
-TEST_SEEDS = {"fixed": 1, "square": 2, "blinking": 3}   # test episodes: the same for every agent
+TEST_SEEDS = sc.TEST_SEEDS                               # test episodes: the same for every agent
 BASELINES = ("PD", "PD-tuned")
-RESULT_FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
+RESULT_FIELDS = paper_tests.FIELDS                      # the columns of results.csv
 # 2: networks in nets.py (flat parameter vectors; format 1 was torch.nn state dicts, before the performance work)
 # 3: a run's settings are its whole configuration (train, reward, env, precision) and its results version
 CHECKPOINT_FORMAT = 3
@@ -81,21 +83,13 @@ def run_name(agent: str, training: str, seed: int) -> str:
 
 
 def test_rows(policy, agent: str, training: str, seed: int, n_test: int) -> list:
-    """Evaluate `policy` on every scenario's seeded test episodes: rows of results.csv."""
-    rows = []
-    for scenario in SCENARIOS:
-        episodes = sc.scenario_episodes(scenario, n_test, TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(policy, episodes, sc.TEST_STEPS[scenario], seed=TEST_SEEDS[scenario])
-        for i in range(n_test):
-            rows.append({"agent": agent, "training": training, "seed": seed, "scenario": scenario,
-                         "episode": i, "E_y": f"{res['E'][i, 0]:.4f}", "E_z": f"{res['E'][i, 1]:.4f}",
-                         "E_y_meas": f"{res['E_meas'][i, 0]:.4f}", "E_z_meas": f"{res['E_meas'][i, 1]:.4f}",
-                         "exited": int(res["exited"][i])})
-    return rows
+    """Evaluate `policy` on every scenario's seeded test episodes: rows of results.csv (paper_tests.score,
+    the same public function any other agent is scored with)."""
+    return paper_tests.score(policy, n_test, agent, training, seed)
 
 
 def train_and_test(job: dict) -> dict:
-    """Worker: Algorithm 1 for one run, then the tests; writes agents/<run>/."""
+    """Worker: Algorithm 1 for one run, then the tests; writes runs/<run>/."""
     import torch
     torch.set_num_threads(1)                  # one thread per process; processes go across cores
     torch.use_deterministic_algorithms(True)
@@ -172,6 +166,17 @@ def read_run_rows(path: Path) -> list:
     return rows
 
 
+def check_unique_episodes(rows: list, where) -> None:
+    """Refuse rows in which a test episode appears twice: it would weigh double in every statistic."""
+    seen = set()
+    for r in rows:
+        key = tuple(str(r[k]) for k in ("agent", "training", "seed", "scenario", "episode"))
+        if key in seen:
+            raise UsageError(f"{where}: test episode {'/'.join(key)} (agent/training/seed/scenario/episode) "
+                             "appears twice: each run must be merged once")
+        seen.add(key)
+
+
 def load_checkpoint(path: Path) -> dict:
     """A selected agent written by train_and_test, or a UsageError saying what to do."""
     import torch
@@ -235,13 +240,14 @@ def check_finished_run(run_dir: Path, job: dict) -> None:
 
 
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
-    """results.csv, tables.md and figures/ from the finished runs under out/agents/."""
+    """results.csv, tables.md and figures/ from the finished runs under out/runs/."""
     import torch
     import figures
     import report
-    rows = read_run_rows(out / "agents" / "baselines" / "episodes.csv")
+    rows = read_run_rows(out / "runs" / "baselines" / "episodes.csv")
     for r in runs:
-        rows += read_run_rows(out / "agents" / r / "episodes.csv")
+        rows += read_run_rows(out / "runs" / r / "episodes.csv")
+    check_unique_episodes(rows, out / "results.csv")
     write_csv(out / "results.csv", rows, RESULT_FIELDS)
     agents, trainings, n_seeds = report.labels_present(runs)
     md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused)
@@ -249,11 +255,11 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     figures.boxplots(cells, agents, trainings, fig_dir, command)
-    curve_rows = [{"run": r, **c} for r in runs for c in read_csv(out / "agents" / r / "curve.csv")]
+    curve_rows = [{"run": r, **c} for r in runs for c in read_csv(out / "runs" / r / "curve.csv")]
     write_csv(out / "curves.csv", curve_rows, ["run", "step", "phase", "stage", "val_E_cm"])
     curves = figures.curves_by_run(curve_rows)
     val = ut.validation_set("F", ut.EnvConfig(), ut.TrainConfig())
-    tuned = ut.PDGains(**json.loads((out / "agents" / "baselines" / "tuned_pd.json").read_text()))
+    tuned = ut.PDGains(**json.loads((out / "runs" / "baselines" / "tuned_pd.json").read_text()))
     references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
                                           ut.TrainConfig().validation_seed)["E"].mean())
                   for name, g in (("PD", ut.PDGains()), ("PD-tuned", tuned))}
@@ -263,7 +269,10 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
         agent, training = min(((ag, t) for ag in agents for t in trainings),
                               key=lambda at: cells.point((*at, scenario, "mean")))
         run = next(r for r in runs if r.startswith(f"{agent}-{training}-"))
-        ckpt = load_checkpoint(out / "agents" / run / "actor.pt")
+        if not (out / "runs" / run / "actor.pt").exists():     # checkpoints are not committed with the results
+            print(f"timeseries_{scenario}.png not redrawn: {run}'s checkpoint is not here (retrain it to redraw)")
+            continue
+        ckpt = load_checkpoint(out / "runs" / run / "actor.pt")
         episodes = sc.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
         res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["settings"]["bf16"]))), episodes, sc.TEST_STEPS[scenario],
                           seed=TEST_SEEDS[scenario], record=True)
@@ -339,7 +348,7 @@ def check_args(a: argparse.Namespace) -> None:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is a file: give a folder")
     try:
-        (out / "agents").mkdir(parents=True, exist_ok=True)
+        (out / "runs").mkdir(parents=True, exist_ok=True)
         probe = out / f".write_test{os.getpid()}"
         probe.write_text("")
         probe.unlink()
@@ -358,6 +367,46 @@ def main(argv=None) -> int:
     except FloatingPointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except Interrupted as e:
+        print(e, file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:       # outside the training pool (baselines, tables, figures): nothing half-written
+        print("interrupted: rerun the same command to resume (finished runs are kept)", file=sys.stderr)
+        return 130
+
+
+class Interrupted(Exception):
+    """Ctrl-C: the workers are stopped and the finished runs kept."""
+
+
+def ignore_sigint() -> None:
+    """Worker initializer: Ctrl-C goes to the whole process group, but only the main process handles it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def run_pool(jobs: list, workers: int) -> None:
+    """Train and test `jobs` in `workers` processes.  On Ctrl-C: stop the workers at once, remove
+    their temporary files (their runs restart from zero next time) and raise Interrupted."""
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=ignore_sigint)
+    futures = [pool.submit(train_and_test, j) for j in jobs]
+    try:
+        for fut in as_completed(futures):
+            fut.result()
+    except BaseException as e:
+        for f in futures:
+            f.cancel()
+        for proc in list((pool._processes or {}).values()):    # no public way to stop a busy worker
+            proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
+        for j in jobs:
+            for tmp in Path(j["run_dir"]).glob(".*.tmp*"):
+                tmp.unlink()
+        if isinstance(e, KeyboardInterrupt):
+            done = sum((Path(j["run_dir"]) / "episodes.csv").exists() for j in jobs)
+            raise Interrupted(f"interrupted: {done} of the {len(jobs)} run(s) of this command finished and kept; "
+                              "rerun the same command to resume") from None
+        raise
+    pool.shutdown()
 
 
 def run(a: argparse.Namespace, argv) -> int:
@@ -378,7 +427,7 @@ def run(a: argparse.Namespace, argv) -> int:
     for agent in a.agent:
         for training in a.training:
             for seed in seeds:
-                run_dir = out / "agents" / run_name(agent, training, seed)
+                run_dir = out / "runs" / run_name(agent, training, seed)
                 job = {"agent": agent, "training": training, "seed": seed, "run_dir": str(run_dir),
                        "settings": settings, "n_test": n_test}
                 if (run_dir / "episodes.csv").exists():
@@ -389,7 +438,7 @@ def run(a: argparse.Namespace, argv) -> int:
     print(f"{len(jobs)} training run(s) of {tc.total_steps} env steps, {min(a.jobs, max(len(jobs), 1))} "
           f"at a time; testing on {n_test} episodes per scenario", flush=True)
 
-    base_dir = out / "agents" / "baselines"
+    base_dir = out / "runs" / "baselines"
     if (base_dir / "episodes.csv").exists():
         rows = read_run_rows(base_dir / "episodes.csv")
         if sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows) != n_test:
@@ -401,16 +450,7 @@ def run(a: argparse.Namespace, argv) -> int:
         write_csv(base_dir / "episodes.csv", b["rows"], RESULT_FIELDS)
 
     if jobs:
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(a.jobs, len(jobs)), mp_context=ctx) as pool:
-            futures = [pool.submit(train_and_test, j) for j in jobs]
-            try:
-                for fut in as_completed(futures):
-                    fut.result()
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+        run_pool(jobs, min(a.jobs, len(jobs)))
 
     runs = [run_name(ag, tr, s) for ag in a.agent for tr in a.training for s in seeds]
     if a.no_report:

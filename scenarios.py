@@ -116,6 +116,7 @@ def concat_episodes(sets: list) -> EpisodeSet:
 
 # Test scenarios (Sec. IV.A-C).  Test starts are drawn from their own seeds, not the RP.
 TEST_STEPS = {"fixed": 200, "square": 200, "blinking": 300}   # decision: 20 s, one 1 m lap at 0.2 m/s, 30 s
+TEST_SEEDS = {"fixed": 1, "square": 2, "blinking": 3}         # the test episodes (and camera noise) of every agent
 SQUARE_TEST = dict(side_m=1.0, speed_mps=0.2)                 # SPEC: side 1 m, ~0.2 m/s
 TRAIN_SQUARE_SIDES_M = (0.5, 1.0, 1.5)                         # paper: FM squares of 0.5, 1 and 1.5 m
 TRAIN_SQUARE_SPEED_MPS = 0.2                                   # decision: same speed as the test square
@@ -137,6 +138,13 @@ def scenario_episodes(scenario: str, n: int, seed: int, cfg: World) -> EpisodeSe
         jumps[:, 0] = 0.0
         return blinking_episodes(jumps, offset, cfg)
     raise ValueError(f"unknown scenario {scenario!r}; expected fixed, square or blinking")
+
+
+def paper_test_episodes(scenario: str, n: int, cfg: World) -> EpisodeSet:
+    """A scenario's n test episodes (Sec. IV.A-C), seeded by TEST_SEEDS: with n = 32 (--test-episodes)
+    the ones every agent in results/ is scored on.  The set depends on n as a whole (the blinking
+    jumps are drawn after all n starts), so 4 episodes are not the first 4 of 32."""
+    return scenario_episodes(scenario, n, TEST_SEEDS[scenario], cfg)
 
 
 def training_episodes(moving: bool, rng: np.random.Generator, cfg: World, jitter_m: float = 0.05,

@@ -25,6 +25,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,7 @@ import report
 import rewards as rw
 import scenarios as sc
 import uavtrack as ut
+import td3 as td3_module
 from td3 import TD3, TD3Config
 
 HERE = Path(__file__).resolve().parent
@@ -994,6 +996,117 @@ def test_pd_closes_the_loop_on_a_fixed_target():
     assert not res["exited"].any()
 
 
+# --------------------------------------------------------------------------- the fair experiment (issue 9)
+
+def test_curriculum_stage_clock_runs_over_the_td3_phase():
+    c = ut.Curriculum("F", total_steps=20_000, pd_explr_stps=5_000)
+    # the PD exploration steps are all stage 1; the 15 000 TD3 steps split 5 000 / 5 000 / 5 000
+    assert [c.stage(s) for s in (0, 4_999, 5_000, 9_999, 10_000, 14_999, 15_000, 19_999)] == [1, 1, 1, 1, 2, 2, 3, 3]
+    for total, pd in ((3_000, 600), (60_000, 5_000)):             # at any budget
+        c = ut.Curriculum("F", total, pd)
+        stages = np.array([c.stage(s) for s in range(pd, total)])
+        np.testing.assert_allclose(np.bincount(stages)[1:] / (total - pd), [1 / 3] * 3, atol=1e-3)
+    fm = ut.Curriculum("FM", 20_000, 5_000)
+    assert fm.moving_from == 10_000 and not fm.moving(9_999) and fm.moving(10_000)
+    assert not any(ut.Curriculum("F", 20_000, 5_000).moving(s) for s in (0, 10_000, 19_999))
+    with pytest.raises(ValueError, match="F or FM"):
+        ut.Curriculum("M")
+
+
+SMALL_RUN = ut.TrainConfig(total_steps=900, pd_explr_stps=300, validate_every=300, n_validation=4)
+
+
+def spy_training(monkeypatch):
+    """Record, for every step of the training env, the estimate the reward is computed from, the
+    ending and the stage; and keep a handle on the training run's replay buffer."""
+    seen = {"steps": [], "buffer": None}
+    real_step, real_add = ut.TrackingEnv.step, td3_module.ReplayBuffer.add
+
+    def step(env, action):
+        out = real_step(env, action)
+        if env.curriculum is not None:                    # the training env (validation envs have none)
+            info = out[4]
+            seen["steps"].append((env.rel_pos[0, 1:].copy(), env.rel_vel[0, 1:].copy(), env.rel_acc[0, 1:].copy(),
+                                  bool(info["success"][0]), bool(info["area_exceeded"][0]), env.stage))
+        return out
+
+    def add(buffer, *args):
+        seen["buffer"] = buffer
+        return real_add(buffer, *args)
+    monkeypatch.setattr(ut.TrackingEnv, "step", step)
+    monkeypatch.setattr(td3_module.ReplayBuffer, "add", add)
+    return seen
+
+
+def priced_by_hand(steps, agent, stage=None, cfg=rw.RewardConfig(), g=0.99):
+    """Rewards recomputed from Eq. (1)-(7) and the README's ending prices, in `stage` (or each step's own)."""
+    out = []
+    worst, best = -(cfg.w_p + cfg.w0_v + cfg.w0_a), (100.0 if agent.achievement else 0.0)
+    for p, v, a, success, exited, own_stage in steps:
+        r = rw.reward(p[None], v[None], a[None], agent, stage or own_stage, cfg)[0]
+        r = worst / (1 - g) if exited else r + g * best / (1 - g) if success else r
+        out.append(cfg.reward_scale * r)
+    return np.array(out, np.float32)
+
+
+@pytest.mark.parametrize("relabel", [True, False])
+def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatch, relabel):
+    seen = spy_training(monkeypatch)
+    res = ut.train("ML", "F", 0, dataclasses.replace(SMALL_RUN, relabel_buffer=relabel))
+    agent, stored = rw.AGENTS["ML"], seen["buffer"].rewards()
+    assert len(stored) == len(seen["steps"]) == SMALL_RUN.total_steps
+    final_stage = seen["steps"][-1][-1]
+    assert final_stage == 3 and {s[-1] for s in seen["steps"]} == {1, 2, 3}
+    fresh_final, fresh_own = priced_by_hand(seen["steps"], agent, 3), priced_by_hand(seen["steps"], agent)
+    # relabelled: every stored transition carries the reward stage 3 gives it; stale: the reward of its own stage
+    np.testing.assert_allclose(stored, fresh_final if relabel else fresh_own, rtol=1e-5, atol=1e-9)
+    assert np.abs(fresh_final - fresh_own).max() > 1e-5          # the two readings do differ on this run
+    # each stage gets about a third of the TD3 updates (stages change at episode starts: <= 200 steps off)
+    n_td3 = SMALL_RUN.total_steps - SMALL_RUN.pd_explr_stps
+    assert sum(res.updates_per_stage) == n_td3
+    assert all(abs(n - n_td3 / 3) <= 200 for n in res.updates_per_stage), res.updates_per_stage
+
+
+def test_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
+    # A validation stand-in under which the fixed-phase actors look best: FM must still keep a moving-phase one.
+    real = ut.evaluate
+
+    def fake_validation(policy, episodes, steps, seed, **kw):
+        res = real(policy, episodes, 2, seed, **kw)               # 2 steps: only the shape matters here
+        calls.append(1)
+        res["E"][:] = 1.0 if len(calls) == 1 else 50.0             # the first validation (step 300) is best
+        return res
+    for training in ("F", "FM"):
+        calls = []
+        monkeypatch.setattr(ut, "evaluate", fake_validation)
+        res = ut.train("C", training, 0, SMALL_RUN)
+        monkeypatch.setattr(ut, "evaluate", real)
+        phase = {step: ph for step, ph, _, _ in res.curve}
+        if training == "F":
+            assert res.best_step == res.curve[0][0] and res.best_score == 1.0
+        else:
+            assert phase[res.best_step] == "M" and res.best_score == 50.0
+            assert res.best_step > SMALL_RUN.total_steps * SMALL_RUN.fm_fixed_fraction
+
+
+def test_an_exit_counts_both_axes_at_the_area_bound():
+    # One UAV tracks a fixed tag with the PD; another starts near the y bound and flies away from the tag.
+    cfg = ut.EnvConfig()
+    eps = sc.fixed_episodes(np.array([[0, 0.3, 1.0], [0, 0.95, 1.0]]), cfg)
+    pd = ut.pd_policy(ut.PDGains())
+    policy = lambda s, O: np.r_[pd(s, O)[:1], [[1.0, 0.0]]]          # the second UAV flies +y, away
+    res = ut.evaluate(policy, eps, 100, seed=0, record=True)
+    assert list(res["exited"]) == [False, True]
+    counted = res["series"]["true_rel"][:, 1]                        # (steps, 2): what E_y, E_z count
+    k = int(np.argmax(np.all(counted == [1.0, 0.8], axis=1)))         # the exit step
+    assert 0 < k < 20 and np.all(counted[k:] == [1.0, 0.8])
+    # the z axis never left (the tag is level with the UAV), yet it counts at its bound from the exit on
+    assert np.all(np.abs(counted[:k, 1]) < 0.1)
+    np.testing.assert_allclose(res["E"][1], 100 * np.sqrt(np.mean(counted ** 2, axis=0)))
+    # losing the target never scores better than tracking it, on either axis
+    assert np.all(res["E"][1] > res["E"][0])
+
+
 # --------------------------------------------------------------------------- the command line, end to end
 
 def run_cli(*args, cwd=None):
@@ -1031,7 +1144,7 @@ def test_cli_quick_writes_the_output_contract(quick_run):
     assert {"learning_curves.png", "timeseries_fixed.png", "timeseries_square.png",
             "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
-        ckpt = torch.load(out / "agents" / run / "actor.pt", weights_only=True)
+        ckpt = torch.load(out / "runs" / run / "actor.pt", weights_only=True)
         assert ckpt["agent"] == "MLAE" and ckpt["format"] == rx.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
     with open(out / "curves.csv", newline="") as f:
         assert {r["run"] for r in csv.DictReader(f)} == {"MLAE-F-s0", "MLAE-FM-s0"}
@@ -1041,11 +1154,11 @@ def test_cli_quick_writes_the_output_contract(quick_run):
 
 def test_cli_rerun_skips_finished_runs(quick_run):
     out, _ = quick_run
-    before = (out / "agents" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns
+    before = (out / "runs" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns
     p = run_cli("--quick", "--out", str(out))
     assert p.returncode == 0, p.stderr
     assert "finished earlier: skipped" in p.stdout
-    assert (out / "agents" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns == before
+    assert (out / "runs" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns == before
 
 
 import run_experiments as rx
@@ -1079,6 +1192,11 @@ def cli_in_process(args, capsys):
     (["--jobs", "0"], "--jobs"),
     (["--test-episodes", "0"], "--test-episodes"),
     (["--quick", "--steps", "100"], "conflict"),
+    (["--seed", "3", "3"], "given twice"),
+    (["--training", "F", "FM", "F"], "given twice"),
+    (["--agent", "C", "MLAE", "C"], "given twice"),
+    (["--penalty-scale", "0"], "--penalty-scale"),
+    (["--exit-horizon", "0"], "--exit-horizon"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, word):
     code, err = cli_in_process([*args, "--out", str(tmp_path / "o")], capsys)
@@ -1119,24 +1237,24 @@ def copy_of(quick_run, tmp_path) -> Path:
 def test_cli_corrupt_or_foreign_checkpoint_is_refused(quick_run, tmp_path, capsys):
     out = copy_of(quick_run, tmp_path)
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # truncate both: the report loads the best one
-        p = out / "agents" / run / "actor.pt"
+        p = out / "runs" / run / "actor.pt"
         p.write_bytes(p.read_bytes()[:100])
     code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
     assert code == 2 and "cannot be read" in err and "delete" in err
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # a torch file that is not ours
-        torch.save({"something": torch.zeros(1)}, out / "agents" / run / "actor.pt")
+        torch.save({"something": torch.zeros(1)}, out / "runs" / run / "actor.pt")
     code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
     assert code == 2 and "not a uavtrack checkpoint" in err
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # ours, from before the nets.py networks (format 1)
         torch.save({"actor": {"l1.weight": torch.zeros(256, 4)}, "agent": "MLAE", "training": "F", "seed": 0},
-                   out / "agents" / run / "actor.pt")
+                   out / "runs" / run / "actor.pt")
     code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
     assert code == 2 and "incompatible version" in err and "format 1" in err
 
 
 def test_cli_results_of_an_incompatible_version_are_refused(quick_run, tmp_path, capsys):
     out = copy_of(quick_run, tmp_path)
-    p = out / "agents" / "MLAE-F-s0" / "episodes.csv"
+    p = out / "runs" / "MLAE-F-s0" / "episodes.csv"
     lines = p.read_text().splitlines()
     p.write_text("\n".join([lines[0].replace("E_y,", "Ey_old,")] + lines[1:]) + "\n")
     code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
@@ -1192,14 +1310,57 @@ def test_cli_killed_run_resumes_to_identical_results(quick_run, tmp_path):
     p.wait()
     done = run_cli("--quick", "--out", str(out))
     assert done.returncode == 0, (delay, done.stderr)
-    for f in ("agents/MLAE-F-s0/episodes.csv", "agents/MLAE-FM-s0/episodes.csv", "agents/baselines/episodes.csv",
+    for f in ("runs/MLAE-F-s0/episodes.csv", "runs/MLAE-FM-s0/episodes.csv", "runs/baselines/episodes.csv",
               "results.csv"):
         assert (out / f).read_bytes() == (ref / f).read_bytes(), (delay, f)
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
-        a = torch.load(out / "agents" / run / "actor.pt", weights_only=True)["actor"]
-        b = torch.load(ref / "agents" / run / "actor.pt", weights_only=True)["actor"]
+        a = torch.load(out / "runs" / run / "actor.pt", weights_only=True)["actor"]
+        b = torch.load(ref / "runs" / run / "actor.pt", weights_only=True)["actor"]
         assert a["sizes"] == b["sizes"] and torch.equal(a["flat"], b["flat"])
     assert not list(out.rglob(".*.tmp*"))
+
+
+def live_processes_in_group(pgid: int) -> list:
+    """Pids of the processes of a process group that are still alive (not zombies), from /proc (Linux)."""
+    live = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()    # after "pid (comm)": state, ppid, pgrp, ...
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            live.append(int(stat.parent.name))
+    return live
+
+
+def test_cli_ctrl_c_is_one_line_exit_130_and_resumes(quick_run, tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) mid-training: one line, exit 130,
+    workers stopped, no temporary files; the same command then resumes to the uninterrupted results."""
+    ref, _ = quick_run
+    out = tmp_path / "interrupted"
+    p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not list(out.glob("runs/MLAE-*/")) and time.monotonic() < deadline:     # wait until training runs
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(p.pid, signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "rerun the same command to resume" in lines[0] and "Traceback" not in stderr, stderr
+    assert live_processes_in_group(p.pid) == []                # no worker of that command is left running
+    assert not list(out.rglob(".*.tmp*"))
+    done = run_cli("--quick", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert (out / "results.csv").read_bytes() == (ref / "results.csv").read_bytes()
+
+
+def test_merge_refuses_a_test_episode_twice():
+    row = {"agent": "C", "training": "F", "seed": "0", "scenario": "fixed", "episode": "3"}
+    rx.check_unique_episodes([row, {**row, "episode": "4"}], "x")
+    with pytest.raises(rx.UsageError, match="C/F/0/fixed/3 .* appears twice"):
+        rx.check_unique_episodes([row, {**row, "E_y": "1"}, row], "results.csv")
 
 
 @settings(max_examples=15, deadline=None)
@@ -1280,17 +1441,63 @@ def test_report_claim_verdicts_follow_the_data():
     errors = {a: 20.0 for a in rw.AGENTS}
     errors.update(MLAE=5.0, CE=40.0, PD=60.0, **{"PD-tuned": 20.0})
     _, cells = report.tables_markdown(synthetic_rows(errors), list(rw.AGENTS), ["F", "FM"], 3, 20, "c", 1.0)
-    verdicts = {}
-    for text, _, kind, args in report.paper_claims():
-        p, _ = report.evaluate_claim(cells, kind, args)
-        verdicts[text] = report.verdict(p)
+    verdicts = {c.text: report.judge(cells, c)[2] for c in report.paper_claims()}
     assert verdicts["MLAE-F has the least Y error of the F agents on the fixed target"] == "holds"
     assert verdicts["CE-F has the most error of the F agents on the fixed target"] == "holds"
     assert verdicts["PD has the most error on the square target (vs every F agent)"] == "holds"
     assert verdicts["MLA has the least error of the FM agents on the fixed target"] == "does not hold"
     assert verdicts["MLAE-F is not the best F agent on the blinking target"] == "does not hold"
-    assert verdicts["CA-F beats C on the fixed target"] == "inconclusive"       # equal by construction
-    assert verdicts["MLAE-F beats the tuned PD on the fixed target (not a paper claim)"] == "holds"
+    assert verdicts["CA-F beats C on the fixed target"] == "equivalent"         # equal by construction
+    assert verdicts["MLAE-F beats the tuned PD on the fixed target"] == "holds"
+
+
+def test_report_claims_counted_once_and_cited():
+    claims = report.paper_claims()
+    texts = [c.text for c in claims]
+    assert len(texts) == len(set(texts))
+    assert sum("CA-F beats C" in t or "CA-F beats classical C-F on the fixed" in t for t in texts) == 1
+    assert all(c.source.startswith("—") == c.ours for c in claims)      # every paper claim cites its source
+    multistage = [c for c in claims if c.text.startswith("multistage")]
+    assert {c.text.split()[1] for c in multistage if not c.ours} == {"MLA-F"}     # Sec. IV.E names MLA only
+
+
+def test_report_equivalent_only_inside_the_margin_and_inconclusive_otherwise():
+    cells = report.Cells(synthetic_rows({"CA": 10.0, "C": 10.2, "CE": 10.0}, n_episodes=32, seeds=range(6)))
+    less = lambda a, b: report.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
+    p, rel, v, _ = report.judge(cells, less("C", "CE"))         # 2 % apart, well resolved: a real difference
+    assert v == "does not hold" and rel[0] > 0
+    assert report.judge(cells, less("CA", "CE"))[2] == "equivalent"          # identical cells
+    assert report.judge(cells, less("CA", "CE"), margin=0.001)[2] == "inconclusive"
+    assert report.verdict(0.5, (-0.05, 0.08)) == "equivalent" and report.verdict(0.5, (-0.05, 0.12)) == "inconclusive"
+    assert report.verdict(0.97, (0.01, 0.02)) == "holds"
+
+
+def test_report_holm_rejects_in_step_down_order():
+    # m = 4: thresholds 0.0125, 0.0167, 0.025, 0.05 for the sorted p-values
+    assert report.holm([0.01, 0.04, 0.015, None, 0.2]) == [True, False, True, None, False]
+    assert report.holm([0.02, 0.001]) == [True, True]          # 0.001 <= 0.025, then 0.02 <= 0.05
+    assert report.holm([0.03, 0.03]) == [False, False]         # 0.03 > 0.025 stops the procedure
+
+
+def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
+    # Agent W: each seed's episodes tight (spread 0.2) but the seeds far apart; agent N: every seed spread 2.
+    rows = []
+    for agent, seed_offsets, width in (("W", (0, 10, 20, 30), 0.2), ("N", (0, 0, 0, 0), 2.0)):
+        for s, off in enumerate(seed_offsets):
+            for i in range(20):
+                v = 5 + off + width * (i / 19 - 0.5) * 2
+                rows.append({"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+                             "E_y": v, "E_z": v})
+    cells = report.Cells(rows)
+    w, n = ("W", "F", "fixed", "y"), ("N", "F", "fixed", "y")
+    assert cells.spread(w) < 0.25 < 1.5 < cells.spread(n)               # per seed: W is the narrow one
+    assert cells.between_seed_spread(w) > 10 > cells.between_seed_spread(n) == 0
+    pooled_iqr = lambda k: np.subtract(*np.percentile(cells.data[k], [75, 25]))
+    assert pooled_iqr(w) > pooled_iqr(n)                               # pooling would say the opposite
+    claim = report.Claim("W narrower", "s", "narrower", ([w], [n]))
+    assert report.judge(cells, claim)[2] == "holds"
+    low, high = report.split_halves(rows)
+    assert {r["seed"] for r in low} == {0, 1} and {r["seed"] for r in high} == {2, 3}
 
 
 def test_report_versions_table_flags_a_real_change_only():
@@ -1312,10 +1519,216 @@ def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
 
 def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
     out = copy_of(quick_run, tmp_path)
-    results = out / "agents" / "MLAE-F-s0" / "episodes.csv"
+    results = out / "runs" / "MLAE-F-s0" / "episodes.csv"
     before = results.read_bytes()
     results.unlink()
     p = run_cli("--quick", "--out", str(out), "--training", "F", "--no-report")
     assert p.returncode == 0, p.stderr
     assert "tested the checkpoint" in p.stdout and "steps/s" not in p.stdout      # no training happened
     assert results.read_bytes() == before
+
+
+# --------------------------------------------------------------------------- Gymnasium environment (issue 11)
+
+import warnings
+
+import gymnasium
+from gymnasium.utils.env_checker import check_env
+
+import paper_tests
+import run_experiments
+import uavtrack_gym as ug
+from td3 import ReplayBuffer
+
+
+def rollout(reset, step, actions):
+    """Fly a fixed action sequence, resetting after each ending; every value each call returned."""
+    out = [reset()]
+    for a in actions:
+        out.append(step(a))
+        if np.any(out[-1][2]) or np.any(out[-1][3]):
+            out.append(reset())
+    return out
+
+
+def test_gym_env_passes_gymnasiums_checker_without_a_warning():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                        # check_env warns on e.g. infinite bounds
+        for training in ("F", "FM"):
+            env = gymnasium.make("UAVTrack-v0", agent="MLAE", training=training)
+            assert isinstance(env.unwrapped, ug.UAVTrackEnv)
+            check_env(env.unwrapped)
+            s, info = env.reset(seed=0)
+            s, r, terminated, truncated, info = env.step(env.action_space.sample())
+            assert s.shape == (4,) and type(r) is float and type(terminated) is bool and type(truncated) is bool
+            assert info["O"].shape == (9,)
+
+
+def test_gym_rollout_is_bit_identical_to_tracking_env_through_the_curriculum():
+    # FM, 600 steps: the switch to moving squares at env step 300, Algorithm 2's stage 2 from 300
+    # (150 PD steps, then thirds of the 450 TD3 steps), stage 3 from 450; episodes end by exits too.
+    seed, agent = 5, "MLAE"
+    actions = 0.5 * np.random.default_rng(0).uniform(-1, 1, (600, 2))
+    env = ug.UAVTrackEnv(agent, "FM", total_steps=600, pd_explr_stps=150)
+    tc_ = dataclasses.replace(ut.TrainConfig(), total_steps=600, pd_explr_stps=150)
+    assert env.curriculum == tc_.curriculum("FM", rw.RewardConfig())        # train's own schedule
+    native = ut.TrackingEnv(1, None, rw.AGENTS[agent], seed=seed, curriculum=tc_.curriculum("FM", rw.RewardConfig()),
+                            start_jitter_m=tc_.start_jitter_m)
+    seeded = iter([seed])
+
+    def native_reset():
+        s, info = native.reset()
+        return s, {**info, "stage": native.stage, "moving": native.episodes.moving}
+
+    gym_calls = rollout(lambda: env.reset(seed=next(seeded, None)), env.step, actions)
+    nat_calls = rollout(native_reset, native.step, actions)
+    assert len(gym_calls) == len(nat_calls) > 610                               # over ten episodes
+    stages, moving = set(), set()
+    for g, n in zip(gym_calls, nat_calls):
+        assert g[0].tobytes() == n[0][0].tobytes()                              # observation, bit for bit
+        assert g[-1]["O"].tobytes() == n[-1]["O"][0].tobytes()
+        if len(g) == 5:
+            assert np.float32(g[1]) == n[1][0] and (g[2], g[3]) == (n[2][0], n[3][0])
+            assert g[4]["reward_terms"].tobytes() == n[4]["reward_terms"][0].tobytes()
+        else:                                                                   # a reset: the curriculum's choice
+            assert (g[1]["stage"], g[1]["moving"]) == (n[1]["stage"], n[1]["moving"])
+            stages.add(g[1]["stage"]), moving.add(g[1]["moving"])
+    assert stages == {1, 2, 3} and moving == {False, True}
+
+
+def test_gym_pd_boosted_exploration_stores_the_same_transitions_as_train(monkeypatch):
+    agents = []
+
+    class Recording(TD3):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            agents.append(self)
+
+    monkeypatch.setattr(ut, "TD3", Recording)
+    seed, steps = 3, 400                           # PD exploration only; FM switches to squares at step 200
+    ut.train("MLAE", "FM", seed, ut.TrainConfig(total_steps=steps, pd_explr_stps=steps, validate_every=10 ** 9,
+                                                n_validation=1))
+    env = ug.UAVTrackEnv("MLAE", "FM", total_steps=steps, pd_explr_stps=steps)
+    rng, buffer = np.random.default_rng([seed, 1]), ReplayBuffer(4, 2, steps)     # train's noise stream
+    s, info = env.reset(seed=seed)
+    moving = set()
+    while buffer.count < steps:
+        assert env.exploring
+        a = env.pd_explore(info["O"], rng)                       # Algorithm 1: the PD plus noise
+        s2, r, terminated, truncated, info = env.step(a)
+        buffer.add(s, a, s2, r, terminated)
+        moving.add(info["moving"])
+        s = s2
+        if terminated or truncated:
+            s, info = env.reset()
+    assert not env.exploring and moving == {False, True}
+    assert agents[0].buffer.count == steps
+    assert torch.equal(buffer.rows[:steps], agents[0].buffer.rows[:steps])
+
+
+def test_gym_observation_bounds_hold_random_and_pd_episodes_including_exits():
+    """200 UAVs with held random actions (most exit, fast) and 400 with the PD plus noise (the
+    exploration's 0.3, and 1.0, which exits), half on RP starts, half on squares; a clipped
+    observation warns, and the warning is an error here, so the unclipped estimates are checked."""
+    rng = np.random.default_rng(0)
+    peak, exits = np.zeros(4), 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for policy in ("random", "pd 0.3", "pd 1.0"):
+            batch = ug.UAVTrackBatch(100, "C", "FM", total_steps=2, pd_explr_stps=0)    # squares from step 1
+            for _ in range(2):                                   # the first batch fixed targets, then squares
+                s, info = batch.reset(seed=int(rng.integers(1000)))
+                held = rng.choice([-1.0, 1.0], (100, 2))
+                while not batch.done:
+                    if policy == "random":
+                        change = rng.random(100) < 0.1
+                        held[change] = rng.uniform(-1, 1, (change.sum(), 2))
+                        a = held
+                    else:
+                        a = np.clip(batch.pd_action(info["O"]) + rng.normal(0, float(policy[3:]), (100, 2)), -1, 1)
+                    s, r, terminated, truncated, info = batch.step(a)
+                    assert s in batch.observation_space
+                    peak = np.maximum(peak, np.abs(s[info["active"]]).max(axis=0))
+                    exits += int(info["area_exceeded"][info["active"]].sum())
+    assert exits > 250 and peak[0] > 1.0                  # the exit steps, past the area, were among them
+    assert np.all(peak < ug.observation_high())
+
+
+def test_gym_batch_samples_n_training_episodes_and_matches_tracking_env():
+    tc_ = ut.TrainConfig()
+    batch = ug.UAVTrackBatch(6, "MLA", "F")
+    native = ut.TrackingEnv(6, None, rw.AGENTS["MLA"], seed=4, curriculum=tc_.curriculum("F", rw.RewardConfig()))
+    actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))
+    (sg, ig), (sn, inn) = batch.reset(seed=4), native.reset()
+    assert len({tuple(p) for p in native.episodes.drone_start}) == 6                 # n episodes, not one
+    assert sg.tobytes() == sn.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
+    k, stored = 0, 0
+    while not batch.done:
+        g, n = batch.step(actions[k]), native.step(actions[k])
+        act = g[4]["active"]
+        assert g[0][act].tobytes() == n[0][act].tobytes()         # ended UAVs fly on, clipped to the bounds
+        assert np.array_equal(g[0], np.clip(n[0], -ug.observation_high(), ug.observation_high()))
+        assert np.array_equal(g[1][act], n[1][act]) and np.all(g[1][~act] == 0)
+        assert np.array_equal(g[2], n[2] & act) and np.array_equal(g[3], n[3] & act)
+        stored, k = stored + int(act.sum()), k + 1
+    assert 0 < stored < 6 * k <= 6 * 200 and batch.env_steps == stored           # the clock counts transitions
+    with pytest.raises(RuntimeError, match="call reset"):
+        batch.step(actions[0])
+
+
+def test_gym_vector_env_gives_the_new_episodes_O_after_an_auto_reset():
+    envs = gymnasium.make_vec("UAVTrack-v0", num_envs=2, vectorization_mode="sync", agent="C")
+    s, info = envs.reset(seed=0)
+    resets, ended = 0, np.zeros(2, bool)
+    for a in np.random.default_rng(2).choice([-1.0, 1.0], (80, 2, 2)):     # full thrust: exits within ~2 s
+        s, r, terminated, truncated, info = envs.step(a)       # an ended sub-env is reset by this step
+        # the observation is O's (y, z, v_y, v_z) on every step, auto-reset steps included (a missing
+        # info["O"] would read as zeros there)
+        np.testing.assert_array_equal(s, info["O"][:, [1, 2, 4, 5]].astype(np.float32))
+        resets, ended = resets + int(ended.sum()), terminated | truncated
+    assert resets >= 4
+
+
+def test_gym_discount_and_reward_scale_price_the_endings_and_a_wrong_discount_is_refused():
+    rc = rw.RewardConfig()
+    worst = -(rc.w_p + rc.w0_v + rc.w0_a)
+    for discount, scale in ((0.99, 0.01), (0.9, 1.0)):
+        env = ug.UAVTrackEnv("C", "F", discount=discount, reward_scale=scale)
+        env.reset(seed=0)
+        for _ in range(100):
+            s, r, terminated, truncated, info = env.step(np.array([1.0, 1.0]))     # straight out of the area
+            if terminated:
+                break
+        assert info["area_exceeded"] and env.discount == discount and env.reward_scale == scale
+        np.testing.assert_allclose(r, scale * worst / (1 - discount), rtol=1e-6)    # Algorithm 3, README 13
+    env.check_discount(0.9)
+    with pytest.raises(ValueError, match=r"discount 0\.9 .* with 0\.99: make the environment with discount=0\.99"):
+        env.check_discount(0.99)
+
+
+def test_paper_tests_give_the_rows_of_results_csv():
+    pd = ut.pd_policy(ut.PDGains())
+    rows = paper_tests.score(pd, 4, "PD", "-", 0)
+    assert rows == run_experiments.test_rows(pd, "PD", "-", 0, 4)
+    assert list(rows[0]) == run_experiments.RESULT_FIELDS == paper_tests.FIELDS
+    # the call sequence run_experiments used before the tests were public, seeds written out
+    for scenario, seed in (("fixed", 1), ("square", 2), ("blinking", 3)):
+        eps = sc.scenario_episodes(scenario, 4, seed, ut.EnvConfig())
+        res = ut.evaluate(pd, eps, sc.TEST_STEPS[scenario], seed=seed)
+        mine = [r for r in rows if r["scenario"] == scenario]
+        assert [r["E_y"] for r in mine] == [f"{e:.4f}" for e in res["E"][:, 0]]
+        assert [r["E_z_meas"] for r in mine] == [f"{e:.4f}" for e in res["E_meas"][:, 1]]
+    # and the values it gave (PD, 4 episodes) before the change
+    assert [(r["E_y"], r["E_z"]) for r in rows[::4]] == [("0.2936", "9.7904"), ("8.2927", "7.0572"),
+                                                         ("13.7461", "12.0484")]
+    assert paper_tests.episodes("blinking", 4).drone_start.tobytes() == eps.drone_start.tobytes()
+
+
+def test_gymnasium_is_imported_only_by_the_gym_module():
+    import ast
+    for module in ("td3", "nets", "uavtrack", "scenarios", "rewards", "quad_dynamics", "tag_camera", "paper_tests",
+                   "run_experiments", "report", "figures", "benchmark"):
+        tree = ast.parse((HERE / f"{module}.py").read_text())
+        names = {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
+        names |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+        assert not {n for n in names if n and n.split(".")[0] in ("gymnasium", "uavtrack_gym")}, module

@@ -1,0 +1,247 @@
+"""UAVTrack-v0: the paper's task as a Gymnasium environment, with the paper's curriculum inside,
+so that any RL library can train on exactly this task and be scored on exactly the paper's tests.
+
+    import gymnasium, uavtrack_gym                    # importing uavtrack_gym registers UAVTrack-v0
+    env = gymnasium.make("UAVTrack-v0", agent="MLAE", training="F")
+
+`UAVTrackEnv` is one UAV (Gymnasium's single-env API, passes gymnasium.utils.env_checker.check_env);
+`UAVTrackBatch` is n UAVs in one vectorised simulation, episodes in lockstep (see its docstring);
+`gymnasium.make_vec("UAVTrack-v0", num_envs=n)` gives Gymnasium's SyncVectorEnv of n independent
+`UAVTrackEnv`s (auto-reset; each sub-env's curriculum counts its own steps).  Both are thin layers
+over `uavtrack.TrackingEnv`: a rollout through them is bit-identical to one through it.
+
+What the environment owns, so that a learner needs nothing of `uavtrack.train`:
+  * the schedule: a `uavtrack.Curriculum` built by `TrainConfig.curriculum`, as `train` builds it,
+    on the env's own step counter: FM's switch to moving targets and Algorithm 2's stage, both at
+    episode starts; the stage clock runs over the TD3 phase (the steps after pd_explr_stps);
+  * the reward: Eq. (1)-(7) for the agent type (Table 4), scaled by `reward_scale`, with
+    Algorithm 3's endings priced with the declared `discount`; `check_discount(gamma)` raises if
+    a learner discounts otherwise (a success or exit would be mispriced);
+  * PD-boosted exploration (Algorithm 1): for the first `pd_explr_stps` steps (`exploring`) the
+    paper's learner flies `pd_explore(info["O"], rng)`, the PD with Gaussian noise, and only
+    fills its replay buffer; `info["O"]` (the 9-value observation O_t) is in every reset and step.
+The paper's tests: `paper_tests.score(policy)` (this module imports it as `score_on_paper_tests`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector.utils import batch_space
+
+import paper_tests
+import rewards as rw
+import uavtrack as ut
+
+score_on_paper_tests = paper_tests.score
+
+# Observation bounds.  The observation is the *estimate* of (y, z, v_y, v_z); Algorithm 3 ends an
+# episode on the first step where the *true* |y| > 1.0 m or |z| > 0.8 m, so the last observation
+# lies past the area by up to one step of travel plus the estimator's error.  From the physics: the
+# y-z command is at most 2 m/s^2 (no overshoot: first-order attitude and thrust lags, drag only
+# slows), so a UAV starting at rest reaches at most sqrt(2 * 2 m/s^2 * 2 m) = 2.8 m/s across the
+# 2 m wide area in y (2.5 m/s across 1.6 m in z), plus the tag's 0.2 m/s and the 0.28 m/s of its
+# 90 degree turn at a square's corner: 3.3 m/s.  Declared: |v| <= 4.0 m/s; position = area bound + 0.5 m (one 0.1 s
+# step at 4 m/s, plus 0.1 m of estimate error).  Measured on the raw TrackingEnv estimates, each UAV
+# up to its ending: 18 000 UAVs = 5 policies (uniform random actions, held random actions, full
+# thrust, the PD + noise 0.3 and 1.0) x 4 episode kinds (RP starts, training squares, the fixed and
+# square tests) x 300 UAVs x 3 seeds; every random-action UAV but one exited.  Largest values:
+# |y| 1.33 m, |z| 1.04 m, |v_y| 2.41 m/s, |v_z| 2.38 m/s.  (Blinking test episodes, which this env
+# never emits, reach 1.89 m and 5.6 m/s: after a jump the tracker's velocity spikes, and when the
+# next frames are missed it coasts on that spike.)  An estimate past the bounds is clipped to them,
+# with a warning; the test of the bounds checks the unclipped values.
+AREA_MARGIN_M = 0.5
+SPEED_BOUND_MPS = 4.0
+
+
+def observation_high(reward_cfg: rw.RewardConfig = rw.RewardConfig()) -> np.ndarray:
+    """Upper bounds of (y, z, v_y, v_z) (the lower ones are their negatives), float32."""
+    y_m, z_m = reward_cfg.max_rel_pos_m
+    return np.array([y_m + AREA_MARGIN_M, z_m + AREA_MARGIN_M, SPEED_BOUND_MPS, SPEED_BOUND_MPS], np.float32)
+
+
+class _Task:
+    """What both forms share: the TrackingEnv of the paper's task and the helpers a learner needs."""
+
+    def _build(self, n: int, agent: str, training: str, total_steps: int | None, pd_explr_stps: int | None,
+               discount: float | None, reward_scale: float | None, train_cfg: ut.TrainConfig,
+               env_cfg: ut.EnvConfig, reward_cfg: rw.RewardConfig) -> None:
+        if agent not in rw.AGENTS:
+            raise ValueError(f"unknown agent {agent!r}: use one of {' '.join(rw.AGENTS)} (Table 4)")
+        if total_steps is not None:     # as run_experiments --steps: PDExplrStps at most a quarter of it
+            train_cfg = dataclasses.replace(train_cfg, total_steps=total_steps,
+                                            pd_explr_stps=min(train_cfg.pd_explr_stps, total_steps // 4))
+        if pd_explr_stps is not None:
+            train_cfg = dataclasses.replace(train_cfg, pd_explr_stps=pd_explr_stps)
+        if discount is not None:
+            env_cfg = dataclasses.replace(env_cfg, discount=discount)
+        if reward_scale is not None:
+            reward_cfg = dataclasses.replace(reward_cfg, reward_scale=reward_scale)
+        self.agent, self.training, self.train_cfg = rw.AGENTS[agent], training, train_cfg
+        self.curriculum = train_cfg.curriculum(training, reward_cfg)    # raises on a training other than F/FM
+        self.tracking_env = ut.TrackingEnv(n, None, self.agent, env_cfg, reward_cfg, curriculum=self.curriculum,
+                                           start_jitter_m=train_cfg.start_jitter_m)
+        self.discount, self.reward_scale = env_cfg.discount, reward_cfg.reward_scale
+        self.pd_explr_stps, self.pd_explr_noise = train_cfg.pd_explr_stps, train_cfg.pd_explr_noise
+        self._high = observation_high(reward_cfg)
+        self._warned = False
+
+    @property
+    def env_steps(self) -> int:
+        """The curriculum's clock: transitions since construction."""
+        return self.tracking_env.env_steps
+
+    @property
+    def stage(self) -> int:
+        """Algorithm 2 stage of the current episodes (set by the curriculum at each reset)."""
+        return self.tracking_env.stage
+
+    @property
+    def exploring(self) -> bool:
+        """Algorithm 1: the paper's learner flies the PD (pd_explore) for the first pd_explr_stps steps."""
+        return self.env_steps < self.pd_explr_stps
+
+    def check_discount(self, discount: float) -> None:
+        """Raise ValueError unless a learner's discount is the one the endings are priced with."""
+        if discount != self.discount:
+            raise ValueError(f"UAVTrack-v0 prices Algorithm 3's endings with discount {self.discount} (an exit pays "
+                             f"r_worst / (1 - gamma), a success r + gamma r_best / (1 - gamma)) but the learner "
+                             f"discounts with {discount}: make the environment with discount={discount}")
+
+    def pd_action(self, O: np.ndarray) -> np.ndarray:
+        """The PD's y-z command as an action in [-1, 1]^2 from the observation O_t (info["O"]),
+        (9,) -> (2,) or (N, 9) -> (N, 2): uavtrack.pd_action with the env's gains."""
+        O = np.asarray(O, float)
+        a = ut.pd_action(O.reshape(-1, 9), self.tracking_env.pd_gains, self.tracking_env.cfg)
+        return a.reshape(O.shape[:-1] + (2,))
+
+    def pd_explore(self, O: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Algorithm 1's PD-boosted exploration action: the PD plus Gaussian noise (pd_explr_noise), clipped,
+        exactly as uavtrack.train draws it (with train's rng, np.random.default_rng([seed, 1]))."""
+        a = self.pd_action(O)
+        return np.clip(a + rng.normal(0, self.pd_explr_noise, a.shape), -1, 1)
+
+    def _observe(self, s: np.ndarray, counts: np.ndarray | bool = True) -> np.ndarray:
+        """s clipped to the declared bounds; warns (once) if an observation that `counts` (is part of a
+        transition) was past them."""
+        out = np.clip(s, -self._high, self._high)
+        past = np.any(out != s, axis=-1) & counts
+        if not self._warned and np.any(past):
+            self._warned = True
+            warnings.warn(f"an observation {s[past].reshape(-1, 4)[0].tolist()} left the declared bounds "
+                          f"{self._high.tolist()} and was clipped (uavtrack_gym: observation bounds); "
+                          "warned once per environment")
+        return out
+
+
+class UAVTrackEnv(_Task, gymnasium.Env):
+    """One UAV tracking the tag: the paper's task (Sec. III) as a Gymnasium environment.
+
+    observation  s_t = (y, z, v_y, v_z) relative to the tag, estimated (m, m/s), float32 Box
+    action       a_t = (c_y, c_z) in [-1, 1]^2, times 2 m/s^2; the PD flies x and yaw
+    reward       agent's Eq. (1)-(7) reward at the curriculum's stage, scaled; endings priced (Algorithm 3)
+    terminated   success on a fixed target, or leaving the area; truncated: MaxEpsdStps (200 steps)
+    info         "O" (9,), "detected", "true_rel" (3,), "success", "area_exceeded", "stage", "moving";
+                 after a step also "reward_terms" (6,), the parts of the reward (rewards.TERMS)
+    Episodes come from the curriculum (reset options are not used); `reset(seed=)` seeds np_random,
+    which draws the episodes and the camera's noise.  The defaults are the paper's run: 20 000 steps,
+    5 000 of PD exploration; `total_steps` alone also sets pd_explr_stps = min(5 000, total_steps / 4).
+    """
+    metadata = {"render_modes": [], "render_fps": 10}
+
+    def __init__(self, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
+                 pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
+                 train_cfg: ut.TrainConfig = ut.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
+                 reward_cfg: rw.RewardConfig = rw.RewardConfig()):
+        self._build(1, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg, env_cfg,
+                    reward_cfg)
+        self.observation_space = spaces.Box(-self._high, self._high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self._ended = True
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.tracking_env.rng = self.np_random          # one generator: Gymnasium's, seeded by reset(seed=)
+        s, info = self.tracking_env.reset()
+        self._ended = False
+        return self._observe(s[0]), self._info(info)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._ended:
+            raise RuntimeError("the episode has ended: call reset()")
+        s, r, terminated, truncated, info = self.tracking_env.step(action)
+        self._ended = bool(terminated[0] or truncated[0])
+        out = self._info(info)
+        out["reward_terms"] = info["reward_terms"][0]
+        return self._observe(s[0]), float(r[0]), bool(terminated[0]), bool(truncated[0]), out
+
+    def _info(self, info: dict) -> dict:
+        return {"O": info["O"][0], "detected": bool(info["detected"][0]), "true_rel": info["true_rel"][0],
+                "success": bool(info["success"][0]), "area_exceeded": bool(info["area_exceeded"][0]),
+                "stage": self.stage, "moving": bool(self.tracking_env.episodes.moving)}
+
+
+class UAVTrackBatch(_Task):
+    """n UAVs in one vectorised simulation (uavtrack.TrackingEnv(n)): the fast way to collect
+    experience, with Gymnasium's vector shapes (num_envs, single_observation_space, batched
+    observation_space and action_space; reward, terminated, truncated (n,); info of (n, ...) arrays).
+
+    Unlike a Gymnasium vector env, the n episodes run in lockstep: reset() starts n episodes drawn
+    from the curriculum together; a UAV whose episode has ended keeps being simulated, but its
+    steps are not transitions: info["active"] (n,) marks the UAVs whose episode was running
+    before this step, the only ones to store (the others report reward 0 and no ending, and do not
+    advance the curriculum's clock).  When every episode has ended (`done`, at MaxEpsdStps at the
+    latest) call reset().  For independent auto-reset, use gymnasium.make_vec (module docstring).
+    """
+    metadata = {"render_modes": []}
+
+    def __init__(self, num_envs: int, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
+                 pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
+                 train_cfg: ut.TrainConfig = ut.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
+                 reward_cfg: rw.RewardConfig = rw.RewardConfig()):
+        self.num_envs = num_envs
+        self._build(num_envs, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg,
+                    env_cfg, reward_cfg)
+        self.single_observation_space = spaces.Box(-self._high, self._high, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.np_random: np.random.Generator | None = None
+        self._active = np.zeros(num_envs, bool)
+
+    @property
+    def done(self) -> bool:
+        """Every episode of the batch has ended: reset() next."""
+        return not self._active.any()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        if seed is not None or self.np_random is None:
+            self.np_random = np.random.default_rng(seed)     # the same stream as Gymnasium's seeding
+        self.tracking_env.rng = self.np_random
+        s, info = self.tracking_env.reset()
+        self._active = np.ones(self.num_envs, bool)
+        return self._observe(s), self._info(info, self._active.copy())
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        if self.done:
+            raise RuntimeError("every episode of the batch has ended: call reset()")
+        active = self._active.copy()
+        s, r, terminated, truncated, info = self.tracking_env.step(actions)
+        self.tracking_env.env_steps -= int((~active).sum())     # the clock counts transitions only
+        r, terminated, truncated = np.where(active, r, 0).astype(np.float32), terminated & active, truncated & active
+        self._active = active & ~(terminated | truncated)
+        out = self._info(info, active)
+        out["reward_terms"] = info["reward_terms"]
+        return self._observe(s, counts=active), r, terminated, truncated, out
+
+    def _info(self, info: dict, active: np.ndarray) -> dict:
+        keys = ("O", "detected", "true_rel", "success", "area_exceeded")
+        return {**{k: info[k] for k in keys}, "active": active, "stage": self.stage,
+                "moving": bool(self.tracking_env.episodes.moving)}
+
+
+if "UAVTrack-v0" not in gymnasium.registry:
+    gymnasium.register("UAVTrack-v0", entry_point="uavtrack_gym:UAVTrackEnv")
