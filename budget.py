@@ -9,7 +9,7 @@ of the long run (same seed, same schedule), so its curve answers the question fo
 For a multistage agent the stage boundaries scale with the budget, so its long run tells only
 whether it has converged at the long budget itself.
 
-The rule: the grid budget is the smallest B (a multiple of 5 000 steps) from which training on to
+The rule: the grid budget is the smallest B (a multiple of 5 000 steps, at least 20 000) from which training on to
 the longest budget L improves the stage-less achievement agents' median-over-seeds best validation
 by less than CONVERGED (5 %), provided L itself has converged (its last quarter, 0.75 L -> L,
 improved by less than 5 %).  "Within 5 % of what L buys" is used rather than the last quarter of
@@ -59,7 +59,9 @@ def summary(curve_rows: list, command: str) -> tuple:
     runs = best_so_far(curve_rows)
     cells = sorted({run.rsplit("-", 1)[0] for run in runs}, key=lambda c: (c.split("-")[0].startswith("ML"), c))
     longest = max(int(s.max()) for s, _ in runs.values())
-    budgets = list(range(10_000, longest + 1, 5_000))
+    # From 20 000 on, a budget's PDExplrStps is the long run's 5 000 (--steps N gives min(5 000, N / 4)),
+    # so a stage-less run of that budget is exactly the long run's first steps.
+    budgets = list(range(20_000, longest + 1, 5_000))
     lines = [f"# Budget study\n\nProduced by `{command}`. Median over seeds of the best validation error (cm) "
              "up to each budget B (what agent selection keeps), its relative improvement over the last quarter "
              f"of B (0.75 B → B), and what training on to {longest} steps would still gain (B → {longest}). "

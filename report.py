@@ -297,15 +297,23 @@ def verdict(p: float, rel_interval: tuple | None = None, margin: float = 0.10) -
 
 
 def judge(cells: Cells, claim: Claim, margin: float = MARGIN):
-    """(P, relative-difference interval, verdict, numbers) of a claim, or None when runs are missing."""
+    """(P, relative-difference interval, verdict, numbers, p-value of the verdict) of a claim, or None
+    when runs are missing.  P counts ties as half (identical cells give P = 0.5).  The p-value is
+    two-sided for holds / does not hold, 2 min(P, 1 - P), since either can be decided; for
+    equivalence it is 2 max(P(rel <= -margin), P(rel >= margin)) (two one-sided tests), so each
+    verdict is a test at level 0.05; an inconclusive claim carries the smaller of the two."""
     got = claim_statistics(cells, claim)
     if got is None:
         return None
     a, b, numbers = got
-    p = float(np.mean(a < b))
+    p = float(np.mean(a < b) + 0.5 * np.mean(a == b))
     rel = (a - b) / np.maximum(np.minimum(a, b), 1e-9)
     lo, hi = np.percentile(rel, [2.5, 97.5])
-    return p, (float(lo), float(hi)), verdict(p, (lo, hi), margin), numbers
+    v = verdict(p, (lo, hi), margin)
+    p_order = 2 * min(p, 1 - p)
+    p_equiv = 2 * max(np.mean(rel <= -margin), np.mean(rel >= margin))
+    p_value = {"holds": p_order, "does not hold": p_order, "equivalent": p_equiv}.get(v, min(p_order, p_equiv))
+    return p, (float(lo), float(hi)), v, numbers, float(min(p_value, 1.0))
 
 
 def holm(pvalues: list, alpha: float = 0.05) -> list:
@@ -335,12 +343,12 @@ def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin
     judged = [(c, judge(cells, c, margin)) for c in paper_claims()]
     skipped = sum(j is None for _, j in judged)
     judged = [(c, j) for c, j in judged if j is not None]
-    decided_p = [min(j[0], 1 - j[0]) if j[2] in ("holds", "does not hold") else None for _, j in judged]
-    survives = holm([min(j[0], 1 - j[0]) for _, j in judged])     # every claim is a test in the family
+    decided = [j[2] != "inconclusive" for _, j in judged]
+    survives = holm([j[4] for _, j in judged])                     # every claim is a test in the family
     lines = ["### The paper's claims", "",
              "| claim | paper | here | P | rel. diff. [95 %] | verdict | Holm | halves |", "|---|---|---|---|---|---|---|---|"]
     counts, agree, flips = {}, 0, []
-    for (c, (p, rel, v, numbers)), dp, ok in zip(judged, decided_p, survives):
+    for (c, (p, rel, v, numbers, _)), dp, ok in zip(judged, decided, survives):
         counts[v] = counts.get(v, 0) + 1
         halves_col = ""
         if halves is not None:
@@ -351,17 +359,17 @@ def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin
             if not same:
                 flips.append(c.text)
             halves_col = f"{hv[0]} / {hv[1]}" + ("" if same else " **(flips)**")
-        holm_col = ("yes" if ok else "no") if dp is not None else ""
+        holm_col = ("yes" if ok else "no") if dp else ""
         text = c.text + (" *(ours)*" if c.ours else "")
         v_txt = v + (" (1 seed)" if n_seeds < 2 else "")
         lines.append(f"| {text} | {c.source} | {numbers} | {p:.3f} | {100 * rel[0]:+.0f} %, {100 * rel[1]:+.0f} % "
                      f"| {v_txt} | {holm_col} | {halves_col} |")
     n = len(judged)
     summary = ", ".join(f"{counts.get(v, 0)} {v}" for v in ("holds", "does not hold", "equivalent", "inconclusive"))
-    n_decided = sum(dp is not None for dp in decided_p)
-    n_holm = sum(bool(ok) for ok, dp in zip(survives, decided_p) if dp is not None)
+    n_decided = sum(decided)
+    n_holm = sum(bool(ok) for ok, dp in zip(survives, decided) if dp)
     lines += ["", f"{n} claims: {summary} ({sum(not c.ours for c, _ in judged)} of them the paper's, the rest marked "
-              f"*(ours)*). Of the {n_decided} decided (holds / does not hold), {n_holm} survive Holm-Bonferroni at "
+              f"*(ours)*). Of the {n_decided} decided (holds / does not hold / equivalent), {n_holm} survive Holm-Bonferroni at "
               f"family level 0.05 across all {n} claims."]
     if halves is not None:
         lines += ["", f"Split-half stability: {agree} of {n} verdicts ({100 * agree / max(n, 1):.0f} %) are the same in "
@@ -376,11 +384,13 @@ VERDICT_RULE = (
     "Verdict rule (`report.py`): a claim \"A < B\" (for \"x is best\": x against the least of the others) "
     "*holds* if the bootstrap probability P(A < B) ≥ {holds}, *does not hold* if P ≤ {fails}, is *equivalent* "
     "if the 95 % bootstrap interval of the relative difference (A − B) / min(A, B) lies inside ±{margin:.0f} %, "
-    "else *inconclusive*. The margin: ±{margin:.0f} % of the better cell is about twice the test-episode noise of "
-    "one agent's cell (the 95 % half-width of the paper's PD over the 32 test episodes: {noise}), so "
-    "\"equivalent\" means a difference below what the tests can tell apart at one seed. *Holm*: whether a "
-    "decided verdict survives a Holm–Bonferroni correction over all claims of the table, at family level 0.05, "
-    "taking min(P, 1 − P) as the one-sided bootstrap p-value. *halves*: the verdict from the lower and the "
+    "else *inconclusive*. The margin: ±{margin:.0f} % of the better cell is about the test-episode noise of one "
+    "agent's cell (the 95 % half-width of the paper's PD, a deterministic agent, from resampling its 32 test "
+    "episodes: {noise}), i.e. about the smallest difference 32 test episodes resolve for one agent even "
+    "without training noise; a smaller margin could rarely be met. *Holm*: whether a decided verdict survives a "
+    "Holm–Bonferroni correction over all claims of the table at family level 0.05, with the bootstrap p-value "
+    "of the verdict: 2·min(P, 1 − P) for holds / does not hold (two-sided, as either can be decided), "
+    "2·max(P(rel ≤ −margin), P(rel ≥ margin)) for equivalent. *halves*: the verdict from the lower and the "
     "upper half of the seeds alone. Numbers: cell medians in cm. \"(1 seed)\": the probability covers "
     "test-episode noise only, not training noise.")
 

@@ -58,8 +58,11 @@ class UsageError(Exception):
 def atomic_write(path: Path, write) -> None:
     """Write via `write(tmp_path)` to a temporary sibling, then rename into place."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:                      # interrupted or failed: no temporary file is left behind
+        tmp.unlink(missing_ok=True)
 
 
 def write_csv(path: Path, rows: list, fields: list) -> None:
@@ -121,8 +124,9 @@ def train_and_test(job: dict) -> dict:
     if ckpt_path.exists():
         # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["settings"] != settings:
-            raise UsageError(f"{run_dir} was trained with other settings: use another --out, or delete it")
+        if ckpt["settings"] != settings or ckpt.get("results_version") != RESULTS_VERSION:
+            raise UsageError(f"{run_dir} was trained by another version or with other settings: use another "
+                             "--out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
         result = ut.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
@@ -136,7 +140,8 @@ def train_and_test(job: dict) -> dict:
         atomic_write(run_dir / "meta.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
         atomic_write(ckpt_path, lambda tmp: torch.save(
             {"format": CHECKPOINT_FORMAT, "actor": result.actor_state, "agent": job["agent"], "training": job["training"],
-             "seed": job["seed"], "best_step": result.best_step, "settings": settings}, tmp))
+             "seed": job["seed"], "best_step": result.best_step, "settings": settings,
+             "results_version": RESULTS_VERSION}, tmp))
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
@@ -379,16 +384,17 @@ class Interrupted(Exception):
     """Ctrl-C: the workers are stopped and the finished runs kept."""
 
 
-def ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C goes to the whole process group, but only the main process handles it."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def run_pool(jobs: list, workers: int) -> None:
     """Train and test `jobs` in `workers` processes.  On Ctrl-C: stop the workers at once, remove
     their temporary files (their runs restart from zero next time) and raise Interrupted."""
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=ignore_sigint)
-    futures = [pool.submit(train_and_test, j) for j in jobs]
+    # Ctrl-C goes to the whole process group, but only this process handles it: the workers are
+    # started with SIGINT ignored (an ignored signal stays ignored across the spawn's exec).
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        futures = [pool.submit(train_and_test, j) for j in jobs]     # the first submit starts the workers
+    finally:
+        signal.signal(signal.SIGINT, handler)
     try:
         for fut in as_completed(futures):
             fut.result()
@@ -440,13 +446,19 @@ def run(a: argparse.Namespace, argv) -> int:
 
     base_dir = out / "runs" / "baselines"
     if (base_dir / "episodes.csv").exists():
+        meta = json.loads((base_dir / "meta.json").read_text()) if (base_dir / "meta.json").exists() else {}
         rows = read_run_rows(base_dir / "episodes.csv")
+        if meta.get("results_version") != RESULTS_VERSION:
+            raise UsageError(f"{base_dir} was made by another version of uavtrack (results version "
+                             f"{meta.get('results_version')}, expected {RESULTS_VERSION}): delete it or use another --out")
         if sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows) != n_test:
             raise UsageError(f"{base_dir} holds another number of test episodes: use another --out")
     else:
         base_dir.mkdir(parents=True, exist_ok=True)
         b = baseline_rows(n_test)
         atomic_write(base_dir / "tuned_pd.json", lambda tmp: Path(tmp).write_text(json.dumps(b["tuned"])))
+        meta = {"results_version": RESULTS_VERSION, "commit": git_commit(), "n_test": n_test, "tuned_pd": b["tuned"]}
+        atomic_write(base_dir / "meta.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1)))
         write_csv(base_dir / "episodes.csv", b["rows"], RESULT_FIELDS)
 
     if jobs:

@@ -1019,8 +1019,15 @@ SMALL_RUN = ut.TrainConfig(total_steps=900, pd_explr_stps=300, validate_every=30
 def spy_training(monkeypatch):
     """Record, for every step of the training env, the estimate the reward is computed from, the
     ending and the stage; and keep a handle on the training run's replay buffer."""
-    seen = {"steps": [], "buffer": None}
-    real_step, real_add = ut.TrackingEnv.step, td3_module.ReplayBuffer.add
+    seen = {"steps": [], "buffer": None, "episode_start": []}
+    real_step, real_add, real_reset = ut.TrackingEnv.step, td3_module.ReplayBuffer.add, ut.TrackingEnv.reset
+
+    def reset(env, *args, **kwargs):
+        start = env.env_steps
+        out = real_reset(env, *args, **kwargs)
+        if env.curriculum is not None:
+            seen["episode_start"].append(start)
+        return out
 
     def step(env, action):
         out = real_step(env, action)
@@ -1034,6 +1041,7 @@ def spy_training(monkeypatch):
         seen["buffer"] = buffer
         return real_add(buffer, *args)
     monkeypatch.setattr(ut.TrackingEnv, "step", step)
+    monkeypatch.setattr(ut.TrackingEnv, "reset", reset)
     monkeypatch.setattr(td3_module.ReplayBuffer, "add", add)
     return seen
 
@@ -1061,9 +1069,16 @@ def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatc
     # relabelled: every stored transition carries the reward stage 3 gives it; stale: the reward of its own stage
     np.testing.assert_allclose(stored, fresh_final if relabel else fresh_own, rtol=1e-5, atol=1e-9)
     assert np.abs(fresh_final - fresh_own).max() > 1e-5          # the two readings do differ on this run
-    # each stage gets about a third of the TD3 updates (stages change at episode starts: <= 200 steps off)
+    # The stage clock: every step is in the stage the TD3-phase clock gives its episode's start (a third
+    # of the TD3 steps each: stage 2 from env step 500, stage 3 from 700), and the updates are counted so.
+    clock = ut.Curriculum("F", SMALL_RUN.total_steps, SMALL_RUN.pd_explr_stps)
+    starts = seen["episode_start"]
+    episode_of = np.searchsorted(starts, np.arange(SMALL_RUN.total_steps), side="right") - 1
+    expected = np.array([clock.stage(starts[e]) for e in episode_of])
+    np.testing.assert_array_equal([st[-1] for st in seen["steps"]], expected)
+    td3_phase = expected[SMALL_RUN.pd_explr_stps:]
+    assert res.updates_per_stage == [int(np.sum(td3_phase == k)) for k in (1, 2, 3)]
     n_td3 = SMALL_RUN.total_steps - SMALL_RUN.pd_explr_stps
-    assert sum(res.updates_per_stage) == n_td3
     assert all(abs(n - n_td3 / 3) <= 200 for n in res.updates_per_stage), res.updates_per_stage
 
 
@@ -1097,7 +1112,7 @@ def test_an_exit_counts_both_axes_at_the_area_bound():
     policy = lambda s, O: np.r_[pd(s, O)[:1], [[1.0, 0.0]]]          # the second UAV flies +y, away
     res = ut.evaluate(policy, eps, 100, seed=0, record=True)
     assert list(res["exited"]) == [False, True]
-    counted = res["series"]["true_rel"][:, 1]                        # (steps, 2): what E_y, E_z count
+    counted = res["series"]["scored"][:, 1]                          # (steps, 2): what E_y, E_z count
     k = int(np.argmax(np.all(counted == [1.0, 0.8], axis=1)))         # the exit step
     assert 0 < k < 20 and np.all(counted[k:] == [1.0, 0.8])
     # the z axis never left (the tag is level with the UAV), yet it counts at its bound from the exit on
@@ -1464,9 +1479,18 @@ def test_report_claims_counted_once_and_cited():
 def test_report_equivalent_only_inside_the_margin_and_inconclusive_otherwise():
     cells = report.Cells(synthetic_rows({"CA": 10.0, "C": 10.2, "CE": 10.0}, n_episodes=32, seeds=range(6)))
     less = lambda a, b: report.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
-    p, rel, v, _ = report.judge(cells, less("C", "CE"))         # 2 % apart, well resolved: a real difference
+    p, rel, v, _, p_value = report.judge(cells, less("C", "CE"))   # 2 % apart, well resolved: a real difference
     assert v == "does not hold" and rel[0] > 0
-    assert report.judge(cells, less("CA", "CE"))[2] == "equivalent"          # identical cells
+    assert p_value == 2 * min(p, 1 - p) < 0.05
+    same = report.judge(cells, less("CA", "CE"))                          # same mean, other episode noise
+    assert same[2] == "equivalent" and same[4] < 0.05
+    rows = synthetic_rows({"CA": 10.0}, n_episodes=32, seeds=range(6))
+    twin = report.Cells(rows + [{**r, "agent": "CE"} for r in rows])      # identical cells: ties count half
+    p, rel, v = report.judge(twin, less("CA", "CE"))[:3]
+    assert abs(p - 0.5) < 0.05 and v == "equivalent" and rel[0] < 0 < rel[1]
+    one_seed = synthetic_rows({"CA": 10.0}, n_episodes=32, seeds=(0,))                 # no seed resampling:
+    twin = report.Cells(one_seed + [{**r, "agent": "CE"} for r in one_seed])           # every replicate ties
+    assert report.judge(twin, less("CA", "CE"))[:3] == (0.5, (0.0, 0.0), "equivalent")
     assert report.judge(cells, less("CA", "CE"), margin=0.001)[2] == "inconclusive"
     assert report.verdict(0.5, (-0.05, 0.08)) == "equivalent" and report.verdict(0.5, (-0.05, 0.12)) == "inconclusive"
     assert report.verdict(0.97, (0.01, 0.02)) == "holds"
@@ -1515,6 +1539,34 @@ def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
     assert {int(r["seed"]) for r in pooled if r["agent"] == "MLAE"} == {0, 1, 2, 3, 4, 5}
     assert sum(r["agent"] == "PD" for r in pooled) == sum(r["agent"] == "PD" for r in a)
     assert abs(report.Cells(pooled).point(("MLAE", "F", "fixed", "y")) - 4.5) < 0.6     # between the two grids
+
+
+def test_sensitivity_arm_replaces_only_the_cells_it_trained():
+    import sensitivity
+    base = synthetic_rows({"C": 10.0, "CA": 4.0, "PD": 6.0}, n_episodes=4)
+    arm = [r for r in synthetic_rows({"CA": 9.0}, n_episodes=4) if r["training"] == "F"]
+    mixed = sensitivity.with_cells_of(base, arm)
+    cells = report.Cells(mixed)
+    assert abs(cells.point(("CA", "F", "fixed", "y")) - 9.0) < 0.3          # the arm's CA-F
+    assert abs(cells.point(("CA", "FM", "fixed", "y")) - 4.0) < 0.3         # the baseline's CA-FM
+    assert abs(cells.point(("C", "F", "fixed", "y")) - 10.0) < 0.3 and len(mixed) == len(base)
+    claims = {c.text: c for c in report.paper_claims()}
+    assert sensitivity.claim_cells(claims["CA-F beats PD on the fixed target"]) == {("CA", "F"), ("PD", "F")}
+    assert len(sensitivity.claim_cells(claims["MLA has the least error of the FM agents on the fixed target"])) == 8
+    gains = sensitivity.pd_gains(2.0, 0.5)                                  # Kp = omega^2, Kd = 2 zeta omega
+    assert gains.kp[1:] == (4.0, 4.0) and gains.kd[1:] == (2.0, 2.0) and sensitivity.pd_gains(*sensitivity.GUESS) == ut.PDGains()
+
+
+def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
+    import budget
+    best = {20_000: 10.0, 25_000: 6.0, 30_000: 5.1, 40_000: 5.0, 50_000: 4.95, 60_000: 4.9}
+    rows = [{"run": f"CA-F-s{s}", "step": step, "val_E_cm": e + 0.01 * s} for s in range(3)
+            for step, e in best.items()]
+    rows += [{"run": "CA-F-s0", "step": 27_500, "val_E_cm": 50.0}]           # a bad evaluation: selection ignores it
+    md, chosen = budget.summary(rows, "cmd")
+    assert chosen == 30_000, md                                             # 5.1 -> 4.9 is 4 %; 6.0 -> 4.9 is 18 %
+    still_learning = [{**r, "val_E_cm": r["val_E_cm"] * (0.5 if r["step"] == 60_000 else 1)} for r in rows]
+    assert budget.summary(still_learning, "cmd")[1] is None                 # the longest budget has not converged
 
 
 def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):

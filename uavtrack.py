@@ -275,7 +275,7 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     err_true = np.zeros((steps, n, 2))
     err_meas = np.zeros((steps, n, 2))
     bound = np.asarray(env.reward_cfg.max_rel_pos_m, float)          # (2,): y, z
-    series = {"t_s": [], "true_rel": [], "meas_rel": [], "detected": [], "tag": [], "drone": []}
+    series = {"t_s": [], "true_rel": [], "meas_rel": [], "scored": [], "detected": [], "tag": [], "drone": []}
     for k in range(steps):
         s, _, terminated, _, info = env.step(policy(s, info["O"]))
         alive &= ~info["area_exceeded"]
@@ -283,8 +283,9 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
         err_meas[k] = np.where(alive[:, None], info["O"][:, 1:3], bound)
         if record:
             series["t_s"].append(env.t_s)
-            series["true_rel"].append(err_true[k].copy())
-            series["meas_rel"].append(err_meas[k].copy())
+            series["true_rel"].append(info["true_rel"][:, 1:].copy())     # what happened
+            series["meas_rel"].append(info["O"][:, 1:3].copy())
+            series["scored"].append(err_true[k].copy())                 # what E_y, E_z count
             series["detected"].append(info["detected"].copy())
             series["tag"].append(env.episodes.targets.position(env.t_s)[:, 1:])
             series["drone"].append(env.quad.pos[:, 1:].copy())
@@ -478,8 +479,11 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
                 if progress is not None:
                     progress(step=step, episode=episode, stage=env.stage, phase="M" if env.episodes.moving else "F",
                              score=score, best=result.best_score, elapsed=time.perf_counter() - t0)
-    if not result.curve or result.curve[-1][0] != step or result.best_score == np.inf:
-        validate(selectable=True)        # the last actor, if no selectable one was validated yet
+    if not result.curve or result.curve[-1][0] != step:
+        validate(selectable)
+    if result.best_score == np.inf:      # tiny budgets only: no selectable validation yet, keep the last actor
+        result.best_score, result.best_step = result.curve[-1][3], step
+        result.actor_state = copy.deepcopy(agent.actor.state_dict())
     result.wall_s = time.perf_counter() - t0
     return result
 
