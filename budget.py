@@ -55,7 +55,29 @@ def quarter_gain(runs: dict, cell: str, budget: int) -> float:
     return gain(runs, cell, int(0.75 * budget), budget)
 
 
-def summary(curve_rows: list, command: str) -> tuple:
+def compare_short_runs(long_rows: list, short_rows: list) -> list:
+    """For the multistage cells: the median best validation of runs of a shorter budget (their own
+    stage schedule) against the long runs of the same seeds: lines of markdown."""
+    long_runs, short_runs = best_so_far(long_rows), best_so_far(short_rows)
+    lines = []
+    for cell in sorted({r.rsplit("-", 1)[0] for r in long_runs}):
+        if cell.split("-")[0] in STAGELESS:
+            continue
+        seeds = [r for r in long_runs if r.rsplit("-", 1)[0] == cell and r in short_runs]
+        if not seeds:
+            continue
+        short = float(np.median([short_runs[r][1][-1] for r in seeds]))
+        long = float(np.median([long_runs[r][1][-1] for r in seeds]))
+        budget_short = int(max(short_runs[r][0].max() for r in seeds))
+        budget_long = int(max(long_runs[r][0].max() for r in seeds))
+        lines.append(f"- {cell}, seeds {', '.join(r.rsplit('-', 1)[1] for r in seeds)}: runs of {budget_short} steps "
+                     f"reach a median best validation of {short:.2f} cm, runs of {budget_long} steps {long:.2f} cm: "
+                     f"the longer budget gains {100 * (short - long) / short:.1f} %"
+                     f" ({'within' if (short - long) / short < CONVERGED else 'more than'} {100 * CONVERGED:.0f} %).")
+    return lines
+
+
+def summary(curve_rows: list, command: str, short_rows: list | None = None) -> tuple:
     runs = best_so_far(curve_rows)
     cells = sorted({run.rsplit("-", 1)[0] for run in runs}, key=lambda c: (c.split("-")[0].startswith("ML"), c))
     longest = max(int(s.max()) for s, _ in runs.values())
@@ -92,6 +114,9 @@ def summary(curve_rows: list, command: str) -> tuple:
             lines.append(f"- {c} (multistage: stages scale with the budget, so only its own budget {longest} is "
                          f"measured): last-quarter gain {100 * g:.1f} %, "
                          f"{'converged' if g < CONVERGED else 'not converged'} by the rule.")
+    if short_rows:
+        lines += ["", "Multistage agents at a shorter budget (their own runs, e.g. the sensitivity baseline's, same seeds):"]
+        lines += compare_short_runs(curve_rows, short_rows)
     return "\n".join(lines) + "\n", chosen
 
 
@@ -127,6 +152,7 @@ def figure(curve_rows: list, path: Path, command: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="The budget study's summary (see the module docstring).")
     p.add_argument("--dir", default="results/budget", help="the study's output folder (default: %(default)s)")
+    p.add_argument("--compare", help="curves.csv of shorter-budget runs of the same seeds, for the multistage agents")
     a = p.parse_args(argv)
     out = Path(a.dir)
     if not (out / "curves.csv").exists():
@@ -135,7 +161,8 @@ def main(argv=None) -> int:
         return 2
     rows = list(csv.DictReader(open(out / "curves.csv", newline="")))
     command = "python budget.py" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
-    md, _ = summary(rows, command)
+    short = list(csv.DictReader(open(a.compare, newline=""))) if a.compare else None
+    md, _ = summary(rows, command, short)
     (out / "figures").mkdir(exist_ok=True)
     figure(rows, out / "figures" / "budget_curves.png", command)
     (out / "summary.md").write_text(md)
