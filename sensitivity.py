@@ -186,7 +186,7 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
             elif t in affected and c.text not in affected[t]:
                 row.append("·")
             else:
-                differs = t != "baseline" and v[0] != base_v
+                differs = t != "baseline" and base_v != "–" and v[0] != base_v
                 changed[t] += differs and t in affected
                 row.append(f"**{v[0]}**" if differs else v[0])
         if c in pd_claims:
