@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 import rewards as rw
 import scenarios as sc
+import training as trn
 import uavtrack as ut
 from td3 import TD3, TD3Config
 
@@ -129,9 +130,9 @@ def update_gflop() -> float:
 
 def _train_job(steps: int, bf16_hidden: bool = False) -> dict:
     torch.set_num_threads(1)
-    tc = ut.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps)
+    tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps)
     t = time.perf_counter()
-    res = ut.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(bf16_hidden=bf16_hidden))
+    res = trn.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(bf16_hidden=bf16_hidden))
     wall = time.perf_counter() - t
     return {"steps_per_s": steps / wall, "update_share": res.update_s / wall}
 
@@ -161,7 +162,7 @@ QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=300)   # `--benc
 
 def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500) -> dict:
     torch.set_num_threads(1)
-    torch.set_flush_denormal(True)             # as in training (uavtrack.train)
+    torch.set_flush_denormal(True)             # as in training (training.train)
     torch.manual_seed(0)
     np.random.seed(0)
     sim1 = np.median([sim_steps_per_s(1, sim_steps[0]) for _ in range(repeats)])

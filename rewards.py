@@ -119,7 +119,7 @@ def achievement_bonus(rel_pos, cfg: RewardConfig) -> np.ndarray:
 
 
 # The columns of reward_terms: everything a step reward is made of, so that a stored
-# transition can be given the reward of another stage (relabelling, uavtrack.train).
+# transition can be given the reward of another stage (relabelling, training.train).
 TERMS = ("r_p", "r_v", "r_a", "w_v", "w_a", "bonus")
 
 

@@ -31,6 +31,7 @@ import numpy as np
 import paper_tests
 import rewards as rw
 import scenarios as sc
+import training as trn
 import uavtrack as ut
 from td3 import TD3Config
 
@@ -46,7 +47,7 @@ CHECKPOINT_FORMAT = 3
 # never mixed.  3: stage clock on the TD3 phase, relabelled buffer, FM selects a moving-phase actor,
 # an exit counts both axes at the area bound.
 RESULTS_VERSION = 3
-QUICK = ut.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
+QUICK = trn.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
 
 
 class UsageError(Exception):
@@ -101,7 +102,7 @@ def train_and_test(job: dict) -> dict:
     for stale in run_dir.glob(".*.tmp*"):       # left by a run that was killed: it restarts from zero
         stale.unlink()
     settings = job["settings"]
-    tc = ut.TrainConfig(**settings["train_cfg"])
+    tc = trn.TrainConfig(**settings["train_cfg"])
     reward_cfg = rw.RewardConfig(**{k: tuple(v) if isinstance(v, list) else v
                                     for k, v in settings["reward_cfg"].items()})
     env_cfg = ut.EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in settings["env_cfg"].items()})
@@ -129,7 +130,7 @@ def train_and_test(job: dict) -> dict:
                              "--out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
-        result = ut.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
+        result = trn.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
                           progress=progress)
         write_csv(run_dir / "curve.csv", [dict(zip(("step", "phase", "stage", "val_E_cm"), c)) for c in result.curve],
                   ["step", "phase", "stage", "val_E_cm"])
@@ -145,7 +146,7 @@ def train_and_test(job: dict) -> dict:
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
-    rows = test_rows(ut.actor_policy(ut.load_actor(actor_state, td3_cfg)), job["agent"], job["training"], job["seed"],
+    rows = test_rows(ut.actor_policy(trn.load_actor(actor_state, td3_cfg)), job["agent"], job["training"], job["seed"],
                      job["n_test"])
     write_csv(run_dir / "episodes.csv", rows, RESULT_FIELDS)    # last: its presence marks the run finished
     wall = time.perf_counter() - t_start
@@ -263,10 +264,10 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     curve_rows = [{"run": r, **c} for r in runs for c in read_csv(out / "runs" / r / "curve.csv")]
     write_csv(out / "curves.csv", curve_rows, ["run", "step", "phase", "stage", "val_E_cm"])
     curves = figures.curves_by_run(curve_rows)
-    val = ut.validation_set("F", ut.EnvConfig(), ut.TrainConfig())
+    val = trn.validation_set("F", ut.EnvConfig(), trn.TrainConfig())
     tuned = ut.PDGains(**json.loads((out / "runs" / "baselines" / "tuned_pd.json").read_text()))
     references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
-                                          ut.TrainConfig().validation_seed)["E"].mean())
+                                          trn.TrainConfig().validation_seed)["E"].mean())
                   for name, g in (("PD", ut.PDGains()), ("PD-tuned", tuned))}
     figures.learning_curves(curves, fig_dir, command, references)
     for scenario in SCENARIOS:
@@ -279,13 +280,13 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
             continue
         ckpt = load_checkpoint(out / "runs" / run / "actor.pt")
         episodes = sc.scenario_episodes(scenario, 1, TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(ut.actor_policy(ut.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["settings"]["bf16"]))), episodes, sc.TEST_STEPS[scenario],
+        res = ut.evaluate(ut.actor_policy(trn.load_actor(ckpt["actor"], TD3Config(bf16_hidden=ckpt["settings"]["bf16"]))), episodes, sc.TEST_STEPS[scenario],
                           seed=TEST_SEEDS[scenario], record=True)
         figures.time_series(res, run, scenario, fig_dir, command)
     return md
 
 
-def run_settings(a: argparse.Namespace, tc: ut.TrainConfig) -> dict:
+def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
     """Everything that decides what a run produces besides its agent, training and seed (JSON-normal)."""
     base = rw.RewardConfig()
     reward_cfg = replace(base, reward_scale=a.reward_scale, w_p=base.w_p * a.penalty_scale,
@@ -306,7 +307,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--training", nargs="+", default=list(TRAININGS), help="F and/or FM (default: both)")
     p.add_argument("--seeds", type=int, default=1, help="train seeds 0..N-1 (default: 1)")
     p.add_argument("--seed", type=int, nargs="+", help="explicit train seeds (instead of --seeds)")
-    p.add_argument("--steps", type=int, help=f"env steps per training run (default: {ut.TrainConfig().total_steps})")
+    p.add_argument("--steps", type=int, help=f"env steps per training run (default: {trn.TrainConfig().total_steps})")
     p.add_argument("--reward-scale", type=float, default=rw.RewardConfig().reward_scale,
                    help="uniform reward scale for every agent (default: %(default)s; see README)")
     p.add_argument("--penalty-scale", type=float, default=1.0,
@@ -421,7 +422,7 @@ def run(a: argparse.Namespace, argv) -> int:
         import benchmark
         benchmark.main(out, **(benchmark.QUICK if a.quick else {}))    # --quick: a smoke test of it
         return 0
-    tc = QUICK if a.quick else ut.TrainConfig()
+    tc = QUICK if a.quick else trn.TrainConfig()
     if a.steps:
         tc = replace(tc, total_steps=a.steps, pd_explr_stps=min(tc.pd_explr_stps, a.steps // 4))
     n_test = 4 if a.quick else a.test_episodes

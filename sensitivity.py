@@ -24,6 +24,7 @@ import numpy as np
 import report
 import rewards as rw
 import run_experiments as rx
+import training as trn
 import uavtrack as ut
 
 ARMS = {  # folder: (column title, what changed)
@@ -223,7 +224,7 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     head = ["baseline"] + [ARMS[a][0] for a in arm_dirs[1:]]
     lines += ["| agent | " + " | ".join(f"{h}: swing | {h}: fixed E" for h in head) + " |",
               "|---|" + "---|---|" * len(head)]
-    swings = {a: swing(rx.read_csv(root / a / "curves.csv"), ut.TrainConfig().pd_explr_stps) for a in arm_dirs}
+    swings = {a: swing(rx.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps) for a in arm_dirs}
     arm_cells = {a: report.Cells(rx.read_csv(root / a / "results.csv")) for a in arm_dirs}
     for agent in agents:
         row = []

@@ -38,6 +38,7 @@ import tag_camera as tc
 import report
 import rewards as rw
 import scenarios as sc
+import training as trn
 import uavtrack as ut
 import td3 as td3_module
 from td3 import TD3, TD3Config
@@ -1013,7 +1014,7 @@ def test_curriculum_stage_clock_runs_over_the_td3_phase():
         ut.Curriculum("M")
 
 
-SMALL_RUN = ut.TrainConfig(total_steps=900, pd_explr_stps=300, validate_every=300, n_validation=4)
+SMALL_RUN = trn.TrainConfig(total_steps=900, pd_explr_stps=300, validate_every=300, n_validation=4)
 
 
 def spy_training(monkeypatch):
@@ -1060,7 +1061,7 @@ def priced_by_hand(steps, agent, stage=None, cfg=rw.RewardConfig(), g=0.99):
 @pytest.mark.parametrize("relabel", [True, False])
 def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatch, relabel):
     seen = spy_training(monkeypatch)
-    res = ut.train("ML", "F", 0, dataclasses.replace(SMALL_RUN, relabel_buffer=relabel))
+    res = trn.train("ML", "F", 0, dataclasses.replace(SMALL_RUN, relabel_buffer=relabel))
     agent, stored = rw.AGENTS["ML"], seen["buffer"].rewards()
     assert len(stored) == len(seen["steps"]) == SMALL_RUN.total_steps
     final_stage = seen["steps"][-1][-1]
@@ -1084,7 +1085,7 @@ def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatc
 
 def test_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
     # A validation stand-in under which the fixed-phase actors look best: FM must still keep a moving-phase one.
-    real = ut.evaluate
+    real = trn.evaluate
 
     def fake_validation(policy, episodes, steps, seed, **kw):
         res = real(policy, episodes, 2, seed, **kw)               # 2 steps: only the shape matters here
@@ -1093,9 +1094,9 @@ def test_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
         return res
     for training in ("F", "FM"):
         calls = []
-        monkeypatch.setattr(ut, "evaluate", fake_validation)
-        res = ut.train("C", training, 0, SMALL_RUN)
-        monkeypatch.setattr(ut, "evaluate", real)
+        monkeypatch.setattr(trn, "evaluate", fake_validation)
+        res = trn.train("C", training, 0, SMALL_RUN)
+        monkeypatch.setattr(trn, "evaluate", real)
         phase = {step: ph for step, ph, _, _ in res.curve}
         if training == "F":
             assert res.best_step == res.curve[0][0] and res.best_score == 1.0
@@ -1278,11 +1279,11 @@ def test_cli_results_of_an_incompatible_version_are_refused(quick_run, tmp_path,
 
 # --------------------------------------------------------------------------- reliability
 
-TINY = ut.TrainConfig(total_steps=400, pd_explr_stps=150, validate_every=200, n_validation=4)
+TINY = trn.TrainConfig(total_steps=400, pd_explr_stps=150, validate_every=200, n_validation=4)
 
 
 def test_training_is_bit_identical_for_a_seed_and_differs_across_seeds():
-    a, b, c = (ut.train("MLAE", "F", seed, TINY) for seed in (0, 0, 1))
+    a, b, c = (trn.train("MLAE", "F", seed, TINY) for seed in (0, 0, 1))
     assert a.curve == b.curve
     assert torch.equal(a.actor_state["flat"], b.actor_state["flat"])
     assert not torch.equal(a.actor_state["flat"], c.actor_state["flat"])
@@ -1302,14 +1303,14 @@ def test_non_finite_observation_is_caught_at_its_step(monkeypatch):
 
     monkeypatch.setattr(ut.TrackingEnv, "step", poisoned)
     with pytest.raises(FloatingPointError, match=r"run MLAE-F-s0: non-finite observation at env step 37"):
-        ut.train("MLAE", "F", 0, TINY)
+        trn.train("MLAE", "F", 0, TINY)
 
 
 def test_non_finite_loss_is_caught(monkeypatch):
     real_train = TD3.train
     monkeypatch.setattr(TD3, "train", lambda self: {**real_train(self), "critic_loss": float("inf")})
     with pytest.raises(FloatingPointError, match=r"non-finite critic_loss at env step 151"):
-        ut.train("C", "F", 0, TINY)
+        trn.train("C", "F", 0, TINY)
 
 
 def test_cli_killed_run_resumes_to_identical_results(quick_run, tmp_path):
@@ -1622,7 +1623,7 @@ def test_gym_rollout_is_bit_identical_to_tracking_env_through_the_curriculum():
     seed, agent = 5, "MLAE"
     actions = 0.5 * np.random.default_rng(0).uniform(-1, 1, (600, 2))
     env = ug.UAVTrackEnv(agent, "FM", total_steps=600, pd_explr_stps=150)
-    tc_ = dataclasses.replace(ut.TrainConfig(), total_steps=600, pd_explr_stps=150)
+    tc_ = dataclasses.replace(trn.TrainConfig(), total_steps=600, pd_explr_stps=150)
     assert env.curriculum == tc_.curriculum("FM", rw.RewardConfig())        # train's own schedule
     native = ut.TrackingEnv(1, None, rw.AGENTS[agent], seed=seed, curriculum=tc_.curriculum("FM", rw.RewardConfig()),
                             start_jitter_m=tc_.start_jitter_m)
@@ -1656,9 +1657,9 @@ def test_gym_pd_boosted_exploration_stores_the_same_transitions_as_train(monkeyp
             super().__init__(*a, **k)
             agents.append(self)
 
-    monkeypatch.setattr(ut, "TD3", Recording)
+    monkeypatch.setattr(trn, "TD3", Recording)
     seed, steps = 3, 400                           # PD exploration only; FM switches to squares at step 200
-    ut.train("MLAE", "FM", seed, ut.TrainConfig(total_steps=steps, pd_explr_stps=steps, validate_every=10 ** 9,
+    trn.train("MLAE", "FM", seed, trn.TrainConfig(total_steps=steps, pd_explr_stps=steps, validate_every=10 ** 9,
                                                 n_validation=1))
     env = ug.UAVTrackEnv("MLAE", "FM", total_steps=steps, pd_explr_stps=steps)
     rng, buffer = np.random.default_rng([seed, 1]), ReplayBuffer(4, 2, steps)     # train's noise stream
@@ -1707,7 +1708,7 @@ def test_gym_observation_bounds_hold_random_and_pd_episodes_including_exits():
 
 
 def test_gym_batch_samples_n_training_episodes_and_matches_tracking_env():
-    tc_ = ut.TrainConfig()
+    tc_ = trn.TrainConfig()
     batch = ug.UAVTrackBatch(6, "MLA", "F")
     native = ut.TrackingEnv(6, None, rw.AGENTS["MLA"], seed=4, curriculum=tc_.curriculum("F", rw.RewardConfig()))
     actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))

@@ -10,7 +10,7 @@ so that any RL library can train on exactly this task and be scored on exactly t
 `UAVTrackEnv`s (auto-reset; each sub-env's curriculum counts its own steps).  Both are thin layers
 over `uavtrack.TrackingEnv`: a rollout through them is bit-identical to one through it.
 
-What the environment owns, so that a learner needs nothing of `uavtrack.train`:
+What the environment owns, so that a learner needs nothing of `training.train`:
   * the schedule: a `uavtrack.Curriculum` built by `TrainConfig.curriculum`, as `train` builds it,
     on the env's own step counter: FM's switch to moving targets and Algorithm 2's stage, both at
     episode starts; the stage clock runs over the TD3 phase (the steps after pd_explr_stps);
@@ -34,6 +34,7 @@ from gymnasium.vector.utils import batch_space
 
 import paper_tests
 import rewards as rw
+import training as trn
 import uavtrack as ut
 
 score_on_paper_tests = paper_tests.score
@@ -67,7 +68,7 @@ class _Task:
     """What both forms share: the TrackingEnv of the paper's task and the helpers a learner needs."""
 
     def _build(self, n: int, agent: str, training: str, total_steps: int | None, pd_explr_stps: int | None,
-               discount: float | None, reward_scale: float | None, train_cfg: ut.TrainConfig,
+               discount: float | None, reward_scale: float | None, train_cfg: trn.TrainConfig,
                env_cfg: ut.EnvConfig, reward_cfg: rw.RewardConfig) -> None:
         if agent not in rw.AGENTS:
             raise ValueError(f"unknown agent {agent!r}: use one of {' '.join(rw.AGENTS)} (Table 4)")
@@ -120,7 +121,7 @@ class _Task:
 
     def pd_explore(self, O: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Algorithm 1's PD-boosted exploration action: the PD plus Gaussian noise (pd_explr_noise), clipped,
-        exactly as uavtrack.train draws it (with train's rng, np.random.default_rng([seed, 1]))."""
+        exactly as training.train draws it (with train's rng, np.random.default_rng([seed, 1]))."""
         a = self.pd_action(O)
         return np.clip(a + rng.normal(0, self.pd_explr_noise, a.shape), -1, 1)
 
@@ -154,7 +155,7 @@ class UAVTrackEnv(_Task, gymnasium.Env):
 
     def __init__(self, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
                  pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
-                 train_cfg: ut.TrainConfig = ut.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
+                 train_cfg: trn.TrainConfig = trn.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
                  reward_cfg: rw.RewardConfig = rw.RewardConfig()):
         self._build(1, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg, env_cfg,
                     reward_cfg)
@@ -200,7 +201,7 @@ class UAVTrackBatch(_Task):
 
     def __init__(self, num_envs: int, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
                  pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
-                 train_cfg: ut.TrainConfig = ut.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
+                 train_cfg: trn.TrainConfig = trn.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
                  reward_cfg: rw.RewardConfig = rw.RewardConfig()):
         self.num_envs = num_envs
         self._build(num_envs, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg,
