@@ -17,7 +17,11 @@ Statistics (beyond the paper, which reports single runs):
     each), per axis.  With one seed the probability covers test-episode noise
     only, and the verdict says so;
   * multiplicity: Holm-Bonferroni over the claims table; stability: every
-    verdict again from each half of the seeds.
+    verdict again from each half of the seeds;
+  * what would decide an inconclusive claim: its interval's variance split into
+    training noise (shrinks with seeds) and test-episode noise (does not), and
+    the seeds (at today's and at 4x the test episodes) at which today's
+    difference would be decided.
 """
 from __future__ import annotations
 
@@ -39,7 +43,12 @@ MARGIN = 0.10                  # equivalence margin, relative to the better cell
 class Cells:
     """Per-episode errors of every table cell, and their bootstrap replicates."""
 
-    def __init__(self, rows: list, seed: int = 0):
+    def __init__(self, rows: list, seed: int = 0, resample: tuple = ("seeds", "episodes")):
+        """`resample` names what the bootstrap resamples; one of the two alone splits an
+        interval into its training-noise and test-episode-noise parts (`seeds_to_decide`)."""
+        if not resample or set(resample) - {"seeds", "episodes"}:
+            raise ValueError(f"resample must name 'seeds' and/or 'episodes', not {resample!r}")
+        self.resample = tuple(resample)
         data = {}
         for r in rows:
             e = {"y": float(r["E_y"]), "z": float(r["E_z"])}
@@ -70,8 +79,10 @@ class Cells:
         agent, training, scenario, _ = key
         d = self.data[key]
         k, n = d.shape
-        seeds = self._rng("seeds", agent, training, scenario).integers(k, size=(N_BOOT, k))
-        eps = self._rng("episodes", scenario).integers(n, size=(N_BOOT, n))
+        seeds = self._rng("seeds", agent, training, scenario).integers(k, size=(N_BOOT, k)) \
+            if "seeds" in self.resample else np.broadcast_to(np.arange(k), (N_BOOT, k))
+        eps = self._rng("episodes", scenario).integers(n, size=(N_BOOT, n)) \
+            if "episodes" in self.resample else np.broadcast_to(np.arange(n), (N_BOOT, n))
         return d[seeds[..., None], eps[:, None, :]]
 
     def boot(self, key) -> np.ndarray:
@@ -316,6 +327,80 @@ def judge(cells: Cells, claim: Claim, margin: float = MARGIN):
     return p, (float(lo), float(hi)), v, numbers, float(min(p_value, 1.0))
 
 
+def relative_difference(cells: Cells, claim: Claim) -> np.ndarray | None:
+    """Bootstrap replicates of a claim's relative difference (A - B) / min(A, B)."""
+    got = claim_statistics(cells, claim)
+    if got is None:
+        return None
+    a, b, _ = got
+    return (a - b) / np.maximum(np.minimum(a, b), 1e-9)
+
+
+# z of the two rules: holds / does not hold is a one-sided 95 % test, equivalence a two-sided 95 % interval
+Z_ORDER, Z_EQUIV = 1.645, 1.96
+
+
+def noise_views(rows: list, cells: Cells | None = None) -> dict:
+    """The rows bootstrapped three ways: both noises, seeds alone, test episodes alone."""
+    return {"both": cells or Cells(rows), "seeds": Cells(rows, resample=("seeds",)),
+            "episodes": Cells(rows, resample=("episodes",))}
+
+
+def seeds_to_decide(views: dict, claim: Claim, n_seeds: int, margin: float = MARGIN,
+                    episode_factor: float = 1.0) -> dict | None:
+    """How many seeds per cell would decide `claim`, if its relative difference d stayed where it
+    is (a projection, not a promise).  The variance of d is split by bootstrapping the seeds alone
+    (training noise, shrinks as 1 / seeds) and the test episodes alone (does not shrink with seeds):
+    var(n') = var_seeds * n / n' + var_episodes.  Holds / does not hold needs |d| >= Z_ORDER sd,
+    equivalence |d| + Z_EQUIV sd <= margin; the smaller n' that meets one of them, None if neither
+    can be met by seeds alone (the test-episode noise, or |d| at the margin, is in the way).
+    `episode_factor` k projects k times as many test episodes per scenario (var_episodes / k)."""
+    parts = [relative_difference(views[what], claim) for what in ("seeds", "episodes")]
+    full = relative_difference(views["both"], claim)
+    if full is None:
+        return None
+    d = float(np.median(full))
+    var_s, var_e = (float(np.var(p)) for p in parts)
+    var_e /= episode_factor
+    needs = []
+    for room in (abs(d) / Z_ORDER, (margin - abs(d)) / Z_EQUIV):
+        if room > 0 and room ** 2 > var_e:
+            needs.append(n_seeds * var_s / (room ** 2 - var_e) if var_s > 0 else n_seeds)
+    return {"d": d, "sd_seeds": var_s ** 0.5, "sd_episodes": var_e ** 0.5,
+            "seeds": int(np.ceil(max(min(needs), 1))) if needs else None}
+
+
+def projection_table(views: dict, n_seeds: int, n_test: int, undecided: list, margin: float = MARGIN,
+                     episode_factor: int = 4) -> str:
+    """`seeds_to_decide` for the inconclusive claims, with the test episodes of now and `episode_factor`
+    times as many, and the count still inconclusive at more seeds."""
+    lines = ["### Seeds that would decide the inconclusive claims", "",
+             f"Projection (`report.seeds_to_decide`): the relative difference d held at its bootstrap median, its "
+             f"variance split into a training-noise part (bootstrap over seeds alone, shrinks as 1/seeds) and a "
+             f"test-episode part (bootstrap over episodes alone, does not). Holds / does not hold needs "
+             f"|d| ≥ {Z_ORDER} sd, equivalent |d| + {Z_EQUIV} sd ≤ {100 * margin:.0f} %. \"never\": seeds alone "
+             "cannot decide it (|d| at the margin, or the test-episode noise too large).", "",
+             f"| claim | d | sd (seeds) | sd (episodes) | seeds to decide, {n_test} test episodes | "
+             f"… {episode_factor * n_test} test episodes |", "|---|---|---|---|---|---|"]
+    need = {1: [], episode_factor: []}
+    n_txt = lambda n: "never" if n is None else (f"{n}" if n <= 1000 else "> 1000")
+    for c in undecided:
+        pr = {k: seeds_to_decide(views, c, n_seeds, margin, k) for k in need}
+        if pr[1] is None:
+            continue
+        for k in need:
+            need[k].append(pr[k]["seeds"])
+        lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | {100 * pr[1]['d']:+.0f} % | "
+                     f"{100 * pr[1]['sd_seeds']:.0f} % | {100 * pr[1]['sd_episodes']:.0f} % | "
+                     f"{n_txt(pr[1]['seeds'])} | {n_txt(pr[episode_factor]['seeds'])} |")
+    left = lambda k, m: sum(n is None or n > m for n in need[k])
+    for k, n_ep in ((1, n_test), (episode_factor, episode_factor * n_test)):
+        lines += ["", f"Projected still inconclusive with {n_ep} test episodes: " + ", ".join(
+            f"{left(k, m)} at {m} seeds" for m in (2 * n_seeds, 4 * n_seeds, 10 * n_seeds)) + f" (of the "
+            f"{len(need[k])} inconclusive now; {sum(n is None for n in need[k])} never by seeds alone)."]
+    return "\n".join(lines)
+
+
 def holm(pvalues: list, alpha: float = 0.05) -> list:
     """Holm-Bonferroni step-down: which of the p-values (None = no test) are rejected at family level alpha."""
     tested = sorted((p, i) for i, p in enumerate(pvalues) if p is not None)
@@ -347,7 +432,7 @@ def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin
     survives = holm([j[4] for _, j in judged])                     # every claim is a test in the family
     lines = ["### The paper's claims", "",
              "| claim | paper | here | P | rel. diff. [95 %] | verdict | Holm | halves |", "|---|---|---|---|---|---|---|---|"]
-    counts, agree, flips = {}, 0, []
+    counts, agree, flips, contradictions = {}, 0, [], 0
     for (c, (p, rel, v, numbers, _)), dp, ok in zip(judged, decided, survives):
         counts[v] = counts.get(v, 0) + 1
         halves_col = ""
@@ -358,6 +443,7 @@ def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin
             agree += same
             if not same:
                 flips.append(c.text)
+                contradictions += {hv[0], hv[1]} == {"holds", "does not hold"}
             halves_col = f"{hv[0]} / {hv[1]}" + ("" if same else " **(flips)**")
         holm_col = ("yes" if ok else "no") if dp else ""
         text = c.text + (" *(ours)*" if c.ours else "")
@@ -373,7 +459,9 @@ def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin
               f"family level 0.05 across all {n} claims."]
     if halves is not None:
         lines += ["", f"Split-half stability: {agree} of {n} verdicts ({100 * agree / max(n, 1):.0f} %) are the same in "
-                  "the lower and the upper half of the seeds" + (f"; flips: {'; '.join(flips)}." if flips else ".")]
+                  f"the lower and the upper half of the seeds; {contradictions} of the {len(flips)} flips go from holds "
+                  "to does not hold, the others between a decided verdict and inconclusive (or equivalent)"
+                  + (f". Flips: {'; '.join(flips)}." if flips else ".")]
     if skipped:
         lines += ["", f"{skipped} more claims need agents that this command did not run "
                   "(`--agent all` runs them all)."]
@@ -407,7 +495,7 @@ def episode_noise(cells: Cells, agent: str = "PD") -> str:
 
 
 def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_test: int,
-                    command: str, wall_s: float, reused: int = 0) -> tuple:
+                    command: str, wall_s: float, reused: int = 0, compute: str = "") -> tuple:
     """The whole tables.md, and the Cells it was computed from."""
     cells = Cells(rows)
     took = ("" if wall_s is None else f"in {wall_s / 60:.1f} min"
@@ -415,12 +503,16 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
     head = (f"# uavtrack results\n\nProduced by `{command}`{' ' + took if took else ''}. {n_seeds} seed(s) per "
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
-            "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`report.py`)." if n_seeds > 1 else ".") + "\n")
+            "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`report.py`)." if n_seeds > 1 else ".")
+            + (f" {compute}" if compute else "") + "\n")
     parts = [head, VERDICT_RULE.format(holds=HOLDS, fails=FAILS, margin=100 * MARGIN,
                                        noise=episode_noise(cells)) + "\n"]
     parts += [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
     halves = split_halves(rows)
     parts.append(claims_table(cells, n_seeds, halves and tuple(Cells(h) for h in halves)) + "\n")
+    if n_seeds > 1:
+        undecided = [c for c in paper_claims() if (j := judge(cells, c)) is not None and j[2] == "inconclusive"]
+        parts.append(projection_table(noise_views(rows, cells), n_seeds, n_test, undecided) + "\n")
     return "\n".join(parts), cells
 
 

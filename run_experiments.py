@@ -245,6 +245,18 @@ def check_finished_run(run_dir: Path, job: dict) -> None:
                          "or delete it to redo it")
 
 
+def training_compute(out: Path, runs: list) -> str:
+    """The training time of the runs, summed from their meta.json (one process and thread each)."""
+    walls = [json.loads((out / "runs" / r / "meta.json").read_text()).get("train_wall_s") for r in runs
+             if (out / "runs" / r / "meta.json").exists()]
+    known = [w for w in walls if w is not None]
+    if not known:
+        return ""
+    return (f"Training compute: {sum(known) / 3600:.2f} h summed over {len(known)} runs (`train_wall_s` of each "
+            f"run's meta.json, one process on one core each; testing adds a few seconds per run), "
+            f"{sum(known) / len(known) / 60:.1f} min per run.")
+
+
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
     """results.csv, tables.md and figures/ from the finished runs under out/runs/."""
     import torch
@@ -256,7 +268,8 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     check_unique_episodes(rows, out / "results.csv")
     write_csv(out / "results.csv", rows, RESULT_FIELDS)
     agents, trainings, n_seeds = report.labels_present(runs)
-    md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused)
+    md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused,
+                                       compute=training_compute(out, runs))
     atomic_write(out / "tables.md", lambda tmp: Path(tmp).write_text(md))
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)

@@ -27,6 +27,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -1502,6 +1503,38 @@ def test_report_holm_rejects_in_step_down_order():
     assert report.holm([0.01, 0.04, 0.015, None, 0.2]) == [True, False, True, None, False]
     assert report.holm([0.02, 0.001]) == [True, True]          # 0.001 <= 0.025, then 0.02 <= 0.05
     assert report.holm([0.03, 0.03]) == [False, False]         # 0.03 > 0.025 stops the procedure
+
+
+def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_episodes=32):
+    """Agents A and B whose seeds and test episodes sit at normal quantiles: every grid size has the
+    same centre and spread, so a projection made on a few seeds can be checked on more."""
+    z = lambda n: np.array([NormalDist().inv_cdf((k + 0.5) / n) for k in range(n)])
+    rows = []
+    for agent, mean, order in zip("AB", means, (1, -1)):
+        for s, zs in enumerate(z(n_seeds)[::order]):
+            values = mean + seed_sd * zs + episode_sd * z(n_episodes)[::order]
+            rows += [{"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+                      "E_y": v, "E_z": v} for i, v in enumerate(values)]
+    return rows
+
+
+def test_report_projection_splits_the_noises_and_its_seed_count_decides():
+    claim = report.Claim("A beats B", "s", "less", (("A", "F", "fixed", "mean"), ("B", "F", "fixed", "mean")))
+    key = ("A", "F", "fixed", "y")
+    views = report.noise_views(quantile_grid(4))
+    assert np.ptp(views["seeds"].boot(key)) > 5 * np.ptp(views["episodes"].boot(key)) > 0
+    assert np.ptp(report.noise_views(quantile_grid(4, seed_sd=0))["seeds"].boot(key)) == 0
+    assert report.judge(views["both"], claim)[2] == "inconclusive"          # 20 % apart, 4 seeds of sd 2 cm
+    n = report.seeds_to_decide(views, claim, 4)["seeds"]
+    assert 6 <= n <= 20
+    assert report.judge(report.Cells(quantile_grid(n)), claim)[2] == "holds"
+    assert report.judge(report.Cells(quantile_grid(max(n // 3, 2))), claim)[2] == "inconclusive"
+    # Test-episode noise alone in the way: no number of seeds decides, more test episodes do.
+    noisy = report.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
+    assert report.seeds_to_decide(noisy, claim, 4)["seeds"] is None
+    assert report.seeds_to_decide(noisy, claim, 4, episode_factor=16)["seeds"] == 1
+    with pytest.raises(ValueError):
+        report.Cells([], resample=("runs",))
 
 
 def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
