@@ -19,6 +19,7 @@ import csv
 import json
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import sys
 import time
@@ -152,6 +153,25 @@ def train_and_test(job: dict) -> dict:
     wall = time.perf_counter() - t_start
     print(f"[{name}] done in {wall / 60:.1f} min ({note})", flush=True)
     return {"name": name, "wall_s": wall}
+
+
+def adopt_checkpoint(source: Path, run_dir: Path, settings: dict) -> None:
+    """Copy a trained run's checkpoint, curve and meta.json into run_dir, so that the worker tests
+    it instead of training; refused (nothing copied) if it was made with other settings; nothing
+    when source has no checkpoint (the run is trained)."""
+    if not (source / "actor.pt").exists() or (run_dir / "actor.pt").exists():
+        return
+    ckpt = load_checkpoint(source / "actor.pt")
+    diff = settings_diff(ckpt.get("settings", {}), settings)
+    if ckpt.get("results_version") != RESULTS_VERSION:
+        diff.insert(0, f"results version: {ckpt.get('results_version')} -> {RESULTS_VERSION}")
+    if diff:
+        raise UsageError(f"{source} was trained with other settings ({'; '.join(diff[:4])}): "
+                         "drop --checkpoints-from to train these runs")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("curve.csv", "meta.json", "actor.pt"):     # the checkpoint last: it marks the copy whole
+        if (source / name).exists():
+            atomic_write(run_dir / name, lambda tmp, src=source / name: shutil.copyfile(src, tmp))
 
 
 def baseline_rows(n_test: int) -> dict:
@@ -329,7 +349,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="do not relabel multistage rewards in the replay buffer (sensitivity study)")
     p.add_argument("--exit-horizon", type=int,
                    help="leaving the area pays the worst step reward for this many steps (default: for ever)")
-    p.add_argument("--test-episodes", type=int, default=32, help="test episodes per scenario (default: 32)")
+    p.add_argument("--test-episodes", type=int, help="test episodes per scenario (default: 32; 4 with --quick)")
+    p.add_argument("--checkpoints-from", metavar="DIR",
+                   help="test the checkpoints (runs/<run>/actor.pt) that DIR holds for this command's runs instead "
+                        "of retraining them, e.g. to test a finished grid on more --test-episodes; a checkpoint "
+                        "made with other settings is refused")
     p.add_argument("--bf16", action="store_true",
                    help="hidden-layer matmuls in bfloat16 (opt-in, faster on CPUs with AMX; see README, performance)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
@@ -360,6 +384,8 @@ def check_args(a: argparse.Namespace) -> None:
             raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")
     if a.seed is not None and min(a.seed) < 0:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
+    if a.checkpoints_from is not None and not (Path(a.checkpoints_from) / "runs").is_dir():
+        raise UsageError(f"--checkpoints-from {a.checkpoints_from} has no runs/ folder: give a results folder")
     if a.quick and a.steps is not None:
         raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
     a.out = a.out or ("results/quick" if a.quick else "results")
@@ -438,7 +464,7 @@ def run(a: argparse.Namespace, argv) -> int:
     tc = QUICK if a.quick else trn.TrainConfig()
     if a.steps:
         tc = replace(tc, total_steps=a.steps, pd_explr_stps=min(tc.pd_explr_stps, a.steps // 4))
-    n_test = 4 if a.quick else a.test_episodes
+    n_test = a.test_episodes or (4 if a.quick else 32)
     seeds = a.seed if a.seed is not None else list(range(a.seeds))
     t0 = time.perf_counter()
     settings = run_settings(a, tc)
@@ -454,6 +480,8 @@ def run(a: argparse.Namespace, argv) -> int:
                     check_finished_run(run_dir, job)
                     print(f"[{run_name(agent, training, seed)}] finished earlier: skipped")
                     continue
+                if a.checkpoints_from is not None:
+                    adopt_checkpoint(Path(a.checkpoints_from) / "runs" / run_dir.name, run_dir, settings)
                 jobs.append(job)
     print(f"{len(jobs)} training run(s) of {tc.total_steps} env steps, {min(a.jobs, max(len(jobs), 1))} "
           f"at a time; testing on {n_test} episodes per scenario", flush=True)

@@ -1614,6 +1614,26 @@ def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
     assert results.read_bytes() == before
 
 
+def test_cli_checkpoints_from_tests_another_folders_runs_on_more_episodes(quick_run, tmp_path, capsys):
+    src, _ = quick_run
+    out = tmp_path / "more_episodes"
+    p = run_cli("--quick", "--training", "F", "--checkpoints-from", str(src), "--test-episodes", "6",
+                "--no-report", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "tested the checkpoint" in p.stdout and "steps/s" not in p.stdout      # no training happened
+    run, old = out / "runs" / "MLAE-F-s0", src / "runs" / "MLAE-F-s0"
+    assert (run / "curve.csv").read_bytes() == (old / "curve.csv").read_bytes()
+    rows = rx.read_run_rows(run / "episodes.csv")
+    assert [sum(r["scenario"] == s for r in rows) for s in paper_tests.SCENARIOS] == [6, 6, 6]
+    # a checkpoint trained with other settings is refused, not tested under the new ones
+    code, err = cli_in_process(["--quick", "--training", "F", "--checkpoints-from", str(src), "--penalty-scale",
+                                "2", "--no-report", "--out", str(tmp_path / "other")], capsys)
+    assert code == 2 and "other settings" in err and "w_p: 1.0 -> 2.0" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "other" / "runs" / "MLAE-F-s0").exists()                 # nothing copied
+    code, err = cli_in_process(["--quick", "--checkpoints-from", str(tmp_path / "none"), "--out", str(out)], capsys)
+    assert code == 2 and "no runs/ folder" in err
+
+
 # --------------------------------------------------------------------------- Gymnasium environment (issue 11)
 
 import warnings
