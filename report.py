@@ -472,10 +472,11 @@ VERDICT_RULE = (
     "Verdict rule (`report.py`): a claim \"A < B\" (for \"x is best\": x against the least of the others) "
     "*holds* if the bootstrap probability P(A < B) ≥ {holds}, *does not hold* if P ≤ {fails}, is *equivalent* "
     "if the 95 % bootstrap interval of the relative difference (A − B) / min(A, B) lies inside ±{margin:.0f} %, "
-    "else *inconclusive*. The margin: ±{margin:.0f} % of the better cell is about the test-episode noise of one "
-    "agent's cell (the 95 % half-width of the paper's PD, a deterministic agent, from resampling its 32 test "
-    "episodes: {noise}), i.e. about the smallest difference 32 test episodes resolve for one agent even "
-    "without training noise; a smaller margin could rarely be met. *Holm*: whether a decided verdict survives a "
+    "else *inconclusive*. The margin, fixed before the grid: ±{margin:.0f} % of the better cell is about the "
+    "test-episode noise of one agent's cell at the default 32 test episodes per scenario, i.e. about the "
+    "smallest difference they resolve for one agent even without training noise, so a smaller margin could "
+    "rarely be met (the 95 % half-width of the paper's PD, a deterministic agent, from resampling its {n_test} "
+    "test episodes: {noise}). *Holm*: whether a decided verdict survives a "
     "Holm–Bonferroni correction over all claims of the table at family level 0.05, with the bootstrap p-value "
     "of the verdict: 2·min(P, 1 − P) for holds / does not hold (two-sided, as either can be decided), "
     "2·max(P(rel ≤ −margin), P(rel ≥ margin)) for equivalent. *halves*: the verdict from the lower and the "
@@ -505,7 +506,7 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
             "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`report.py`)." if n_seeds > 1 else ".")
             + (f" {compute}" if compute else "") + "\n")
-    parts = [head, VERDICT_RULE.format(holds=HOLDS, fails=FAILS, margin=100 * MARGIN,
+    parts = [head, VERDICT_RULE.format(holds=HOLDS, fails=FAILS, margin=100 * MARGIN, n_test=n_test,
                                        noise=episode_noise(cells)) + "\n"]
     parts += [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
     halves = split_halves(rows)
