@@ -499,8 +499,8 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
                     command: str, wall_s: float, reused: int = 0, compute: str = "") -> tuple:
     """The whole tables.md, and the Cells it was computed from."""
     cells = Cells(rows)
-    took = ("" if wall_s is None else f"in {wall_s / 60:.1f} min"
-            + (f" (reusing {reused} runs finished earlier)" if reused else ""))
+    took = ("" if wall_s is None else f"(this command: {wall_s / 60:.1f} min before writing its outputs"
+            + (f", reusing {reused} runs finished earlier)" if reused else ")"))
     head = (f"# uavtrack results\n\nProduced by `{command}`{' ' + took if took else ''}. {n_seeds} seed(s) per "
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
@@ -564,21 +564,35 @@ def pooled_rows(first: list, second: list) -> list:
     return first + [{**r, "seed": str(int(r["seed"]) + shift)} for r in second if r["training"] != "-"]
 
 
-if __name__ == "__main__":
+def main(argv=None) -> None:
+    import argparse
     import csv
-    import sys
-    args = sys.argv[1:]
-    pooled = args[:1] == ["--pooled"]
-    if len(args) != 2 + pooled:
-        sys.exit("usage: python report.py [--pooled] FIRST_results.csv SECOND_results.csv\n"
-                 "  compares two versions cell by cell, or (--pooled) reports them as one grid of more seeds")
+    p = argparse.ArgumentParser(description="Compare two results.csv cell by cell; or (--pooled) report them as "
+                                            "one grid of more seeds; or report one results.csv, optionally a "
+                                            "subset of its trainings and seeds (tables.md to stdout).")
+    p.add_argument("results", nargs="+", help="one or two results.csv files")
+    p.add_argument("--pooled", action="store_true", help="two grids reported as one of more seeds")
+    p.add_argument("--training", nargs="+", choices=("F", "FM"), help="one file: keep these trainings")
+    p.add_argument("--seed", nargs="+", type=int, help="one file: keep these training seeds")
+    a = p.parse_args(argv)
+    if len(a.results) not in (1, 2) or (len(a.results) == 1) == a.pooled:
+        p.error("give two files (or --pooled and two files), or one file to report")
     read = lambda f: list(csv.DictReader(open(f, newline="")))
-    first, second = read(args[-2]), read(args[-1])
-    if not pooled:
-        print(versions_table(first, second))
-    else:
-        rows = pooled_rows(first, second)
-        runs = sorted({f"{r['agent']}-{r['training']}-s{r['seed']}" for r in rows if r["training"] != "-"})
-        agents, trainings, n_seeds = labels_present(runs)
-        n_test = sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows)
-        print(tables_markdown(rows, agents, trainings, n_seeds, n_test, "python report.py " + " ".join(args), None)[0])
+    files = [read(f) for f in a.results]
+    if len(files) == 2 and not a.pooled:
+        print(versions_table(*files))
+        return
+    rows = pooled_rows(*files) if a.pooled else [
+        r for r in files[0] if r["training"] == "-" or ((a.training is None or r["training"] in a.training)
+                                                        and (a.seed is None or int(r["seed"]) in a.seed))]
+    runs = sorted({f"{r['agent']}-{r['training']}-s{r['seed']}" for r in rows if r["training"] != "-"})
+    if not runs:
+        p.error("no runs left after --training / --seed")
+    agents, trainings, n_seeds = labels_present(runs)
+    n_test = sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows)
+    command = "python report.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    print(tables_markdown(rows, agents, trainings, n_seeds, n_test, command, None)[0])
+
+
+if __name__ == "__main__":
+    main()

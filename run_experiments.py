@@ -126,7 +126,7 @@ def train_and_test(job: dict) -> dict:
     if ckpt_path.exists():
         # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["settings"] != settings or ckpt.get("results_version") != RESULTS_VERSION:
+        if ckpt["settings"] != settings or checkpoint_version(ckpt, run_dir) != RESULTS_VERSION:
             raise UsageError(f"{run_dir} was trained by another version or with other settings: use another "
                              "--out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
@@ -163,8 +163,8 @@ def adopt_checkpoint(source: Path, run_dir: Path, settings: dict) -> None:
         return
     ckpt = load_checkpoint(source / "actor.pt")
     diff = settings_diff(ckpt.get("settings", {}), settings)
-    if ckpt.get("results_version") != RESULTS_VERSION:
-        diff.insert(0, f"results version: {ckpt.get('results_version')} -> {RESULTS_VERSION}")
+    if checkpoint_version(ckpt, source) != RESULTS_VERSION:
+        diff.insert(0, f"results version: {checkpoint_version(ckpt, source)} -> {RESULTS_VERSION}")
     if diff:
         raise UsageError(f"{source} was trained with other settings ({'; '.join(diff[:4])}): "
                          "drop --checkpoints-from to train these runs")
@@ -219,6 +219,15 @@ def load_checkpoint(path: Path) -> dict:
                          f"{ckpt.get('format', 1)}, expected {CHECKPOINT_FORMAT}): delete {path.parent} "
                          "and rerun to retrain it")
     return ckpt
+
+
+def checkpoint_version(ckpt: dict, run_dir: Path):
+    """The results version that trained a checkpoint: its own field, or (checkpoints written before
+    the field existed, same format) the one its run's meta.json records."""
+    if "results_version" in ckpt:
+        return ckpt["results_version"]
+    meta = run_dir / "meta.json"
+    return json.loads(meta.read_text()).get("results_version") if meta.exists() else None
 
 
 def git_commit() -> str:

@@ -1558,6 +1558,23 @@ def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
     assert {r["seed"] for r in low} == {0, 1} and {r["seed"] for r in high} == {2, 3}
 
 
+def test_report_cli_reports_a_subset_of_trainings_and_seeds(tmp_path, capsys):
+    path = tmp_path / "results.csv"
+    rows = synthetic_rows({"MLAE": 4.0, "C": 10.0, "PD": 8.0, "PD-tuned": 3.0}, seeds=range(4))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    report.main([str(path), "--training", "F", "--seed", "0", "2"])
+    out = capsys.readouterr().out
+    assert "2 seed(s) per agent" in out and "| F E_y | F E_z |" in out and "FM E_y" not in out
+    assert "| MLAE-F beats the tuned PD on the fixed target *(ours)* |" in out
+    with pytest.raises(SystemExit):
+        report.main([str(path), "--seed", "7"])                    # nothing left to report
+    with pytest.raises(SystemExit):
+        report.main([str(path), "--pooled"])                       # --pooled needs two files
+
+
 def test_report_versions_table_flags_a_real_change_only():
     before = synthetic_rows({"MLAE": 4.0, "C": 10.0})
     same = report.versions_table(before, synthetic_rows({"MLAE": 4.0, "C": 10.0}))
