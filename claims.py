@@ -1,0 +1,120 @@
+"""The paper's comparative claims as data: each once, with the sentence or table cell it
+comes from (Secs. IV-V), and our marked extensions.  `report.py` judges them."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import rewards as rw
+
+SCENARIOS = ("fixed", "square", "blinking")
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One comparative claim.  kind and args say how it is computed (see `claim_statistics`);
+    `source` quotes or cites the sentence or table cell it comes from; `ours` marks a claim that
+    extends the paper (the paper does not make it), kept so the reader sees the symmetric cases."""
+    text: str
+    source: str
+    kind: str
+    args: tuple
+    ours: bool = False
+
+
+def paper_claims() -> list:
+    """Every comparative claim of Sec. IV and V, each once, as the paper states it; then our
+    extensions.  Claims about "the best/worst of the agents" need all eight agents, else skipped."""
+    agents = list(rw.AGENTS)
+    achievement = ["CA", "CAE", "MLA", "MLAE"]
+    plain = ["C", "CE", "ML", "MLE"]
+    cell = lambda a, t, sc, ax="mean": (a, t, sc, ax)
+    claims = []
+    for sc, table, nums in (("fixed", 5, ("39.5", "51.4")), ("square", 6, ("43.3", "54.4"))):
+        for ax, num in zip(("y", "z"), nums):
+            claims.append(Claim(f"MLAE-F has the least {ax.upper()} error of the F agents on the {sc} target",
+                                f"Table {table}, MLAE F Error {ax.upper()}: {num} (least of the column); "
+                                "Sec. IV.A.1 / IV.B.1, Sec. V", "best", ("MLAE", "F", sc, ax, agents)))
+    claims += [
+        Claim("CE-F has the most error of the F agents on the fixed target",
+              "Sec. IV.A.1: \"The worst performance was observed for Combined-Exponential (CE)\"",
+              "worst", ("CE", "F", "fixed", "mean", agents)),
+    ]
+    for ax in ("y", "z"):     # the paper's boxes are one trained agent over its test episodes, per axis
+        claims.append(Claim(f"achievement agents (CA, CAE, MLA, MLAE) spread narrower than the others on the "
+                            f"fixed target, F, {ax.upper()} axis (per-seed IQR over test episodes)",
+                            "Sec. IV.A.1: \"the width of the boxplot is reduced for the achievement-based agents\" "
+                            f"(Fig. {3 if ax == 'y' else 4})", "narrower",
+                            ([cell(a, "F", "fixed", ax) for a in achievement], [cell(a, "F", "fixed", ax) for a in plain])))
+    claims += [
+        Claim("MLA has the least error of the FM agents on the fixed target",
+              "Sec. IV.A.1: \"the best agent in the FM training was MLA\"; Table 5: 64.9 / 114.0",
+              "best", ("MLA", "FM", "fixed", "mean", agents)),
+        Claim("MLAE-F beats MLAE-FM on the fixed target (FM training hurt MLAE)",
+              "Sec. IV.A.1, Table 5: 39.5 / 51.4 (F) vs 125.4 / 122.8 (FM)",
+              "less", (cell("MLAE", "F", "fixed"), cell("MLAE", "FM", "fixed"))),
+        Claim("PD has the most error on the square target (vs every F agent)",
+              "Sec. IV.B.1: \"the maximum error has occurred by the PD\"; Table 6: ~300 / 319",
+              "worst", ("PD", "F", "square", "mean", agents + ["PD"])),
+        Claim("FM agents do worse than F agents on the square target (mean over the eight)",
+              "Sec. IV.B.1: \"a decline in the performance for the FM agents\"",
+              "group_less", ([cell(a, "F", "square") for a in agents], [cell(a, "FM", "square") for a in agents])),
+        Claim("MLA has the least error of the FM agents on the square target",
+              "Sec. IV.B.1: \"the well-accomplished performance of MLA\"; Table 6: 80.0 / 118.1",
+              "best", ("MLA", "FM", "square", "mean", agents)),
+        Claim("CE has the most error of the FM agents on the square target",
+              "Sec. IV.B.1: \"the least performance of CE\"", "worst", ("CE", "FM", "square", "mean", agents)),
+        Claim("CAE-F has the least error of the F agents on the blinking target",
+              "Abstract, Sec. V: best \"for a combined agent with both exponential and achievement ... blinking\" "
+              "(Table 7's mean favours MLE-F: 54.6 vs 59.4)", "best", ("CAE", "F", "blinking", "mean", agents)),
+        Claim("CAE-F has the least Y error of the F agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 51.6", "best", ("CAE", "F", "blinking", "y", agents)),
+        Claim("MLE-F has the least Z error of the F agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 52.8", "best", ("MLE", "F", "blinking", "z", agents)),
+        Claim("CAE-FM has the least Y error of the FM agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 60.6", "best", ("CAE", "FM", "blinking", "y", agents)),
+        Claim("CE-FM has the least Z error of the FM agents on the blinking target",
+              "Sec. IV.C.1, Table 7: 56.1", "best", ("CE", "FM", "blinking", "z", agents)),
+        Claim("MLAE-F is not the best F agent on the blinking target",
+              "Sec. IV.D: \"the superiority of MLAE and MLA was not found for the blinking scenario\"",
+              "not_best", ("MLAE", "F", "blinking", "mean", agents)),
+        Claim("MLA-F is not the best F agent on the blinking target", "Sec. IV.D (as above)",
+              "not_best", ("MLA", "F", "blinking", "mean", agents)),
+    ]
+    for ax in ("y", "z"):
+        claims.append(Claim(f"FM agents spread wider than F agents on the blinking target, {ax.upper()} axis "
+                            "(per-seed IQR over test episodes)",
+                            "Sec. IV.C.1: \"the FM trained agents has resulted in a longer box\" "
+                            f"(Figs. {13 if ax == 'y' else 14} vs {15 if ax == 'y' else 16})", "narrower",
+                            ([cell(a, "F", "blinking", ax) for a in agents], [cell(a, "FM", "blinking", ax) for a in agents])))
+    for a in ("CA", "CAE", "MLA"):   # "MLA, CAE and CA have much better performances than both PD and C"
+        for b in ("C", "PD"):
+            claims.append(Claim(f"{a}-F beats {b} on the fixed target",
+                                "Sec. IV.A.1: \"MLA, CAE and CA have provided much better performances than both "
+                                "PD and C\"" + ("; Sec. IV.E (CA vs the continuous reward)" if (a, b) == ("CA", "C") else ""),
+                                "less", (cell(a, "F", "fixed"), cell(b, "F", "fixed"))))
+    claims.append(Claim("CAE-F beats CA-F on the fixed target",
+                        "Sec. IV.A.1: \"combining both the achievement rewarding formula and the exponential weighting "
+                        "terms provides better performance than using the achievement rewarding alone\"",
+                        "less", (cell("CAE", "F", "fixed"), cell("CA", "F", "fixed"))))
+    claims.append(Claim("MLAE-F beats MLA-F on the fixed target", "Sec. IV.A.1 (as above, multistage pair)",
+                        "less", (cell("MLAE", "F", "fixed"), cell("MLA", "F", "fixed"))))
+    for sc in SCENARIOS:      # Sec. IV.E names MLA against the combined reward, "from the three sets of scenarios"
+        claims.append(Claim(f"multistage MLA-F beats combined CA-F on the {sc} target",
+                            "Sec. IV.E: \"the multi-level rewarding based training (MLA) ... is more beneficial ... "
+                            "than combining the three variables in one rewarding function\"",
+                            "less", (cell("MLA", "F", sc), cell("CA", "F", sc))))
+    for sc in ("square", "blinking"):   # Sec. IV.E: achievement (CA) > continuous (C); fixed is counted above
+        claims.append(Claim(f"achievement CA-F beats classical C-F on the {sc} target",
+                            "Sec. IV.E: \"achievement rewaeding (CA) is useful for increasing learning effectiveness "
+                            "... than the simple continuous rewarding function\"",
+                            "less", (cell("CA", "F", sc), cell("C", "F", sc))))
+    # Our extensions: the other multistage pairs (the paper names MLA only), and the tuned classical baseline.
+    for ml, c in (("ML", "C"), ("MLE", "CE"), ("MLAE", "CAE")):
+        for sc in ("fixed", "square"):
+            claims.append(Claim(f"multistage {ml}-F beats combined {c}-F on the {sc} target",
+                                "— (Sec. IV.E's reading extended to the other pairs)", "less",
+                                (cell(ml, "F", sc), cell(c, "F", sc)), ours=True))
+    for sc in SCENARIOS:
+        claims.append(Claim(f"MLAE-F beats the tuned PD on the {sc} target", "— (beyond the paper)", "less",
+                            (cell("MLAE", "F", sc), cell("PD-tuned", "F", sc)), ours=True))
+    return claims
