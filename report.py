@@ -224,8 +224,7 @@ def relative_difference(cells: Cells, claim: Claim) -> np.ndarray | None:
     return (a - b) / np.maximum(np.minimum(a, b), 1e-9)
 
 
-# z of the two rules: holds / does not hold is a one-sided 95 % test, equivalence a two-sided 95 % interval
-Z_ORDER, Z_EQUIV = 1.645, 1.96
+MAX_SEEDS = 1000                # the projection searches seed counts up to this
 
 
 def noise_views(rows: list, cells: Cells | None = None) -> dict:
@@ -236,26 +235,44 @@ def noise_views(rows: list, cells: Cells | None = None) -> dict:
 
 def seeds_to_decide(views: dict, claim: Claim, n_seeds: int, margin: float = MARGIN,
                     episode_factor: float = 1.0) -> dict | None:
-    """How many seeds per cell would decide `claim`, if its relative difference d stayed where it
-    is (a projection, not a promise).  The variance of d is split by bootstrapping the seeds alone
-    (training noise, shrinks as 1 / seeds) and the test episodes alone (does not shrink with seeds):
-    var(n') = var_seeds * n / n' + var_episodes.  Holds / does not hold needs |d| >= Z_ORDER sd,
-    equivalence |d| + Z_EQUIV sd <= margin; the smaller n' that meets one of them, None if neither
-    can be met by seeds alone (the test-episode noise, or |d| at the margin, is in the way).
-    `episode_factor` k projects k times as many test episodes per scenario (var_episodes / k)."""
-    parts = [relative_difference(views[what], claim) for what in ("seeds", "episodes")]
+    """The seeds per cell at which `claim` would just be decided if its relative difference d
+    (the bootstrap median) stayed where it is: a planning number, not a promise (if today's d
+    were the truth, a grid of that size would decide the claim about half the time).
+
+    The bootstrap variance of d is split by bootstrapping the seeds alone (training noise,
+    shrinks as 1 / seeds) and the test episodes alone (does not shrink with seeds):
+    var(n') = var_seeds * n / n' + var_episodes / k for n' seeds and k times the test episodes
+    (`episode_factor`).  The projected replicates are today's, shrunk about d by
+    sqrt(var(n') / var(n)), so they keep the skew of today's (e.g. of "x is best", a difference
+    against the least of the others), and the verdict rule itself is applied to them; at n' = n and
+    k = 1 they are today's replicates, so an inconclusive claim always projects to more seeds than
+    it has.  Returns the least n' <= MAX_SEEDS that decides it, MAX_SEEDS + 1 if more are needed,
+    None if no number of seeds would (the test-episode part alone is too wide)."""
     full = relative_difference(views["both"], claim)
     if full is None:
         return None
+    parts = [relative_difference(views[what], claim) for what in ("seeds", "episodes")]
     d = float(np.median(full))
     var_s, var_e = (float(np.var(p)) for p in parts)
-    var_e /= episode_factor
-    needs = []
-    for room in (abs(d) / Z_ORDER, (margin - abs(d)) / Z_EQUIV):
-        if room > 0 and room ** 2 > var_e:
-            needs.append(n_seeds * var_s / (room ** 2 - var_e) if var_s > 0 else n_seeds)
-    return {"d": d, "sd_seeds": var_s ** 0.5, "sd_episodes": var_e ** 0.5,
-            "seeds": int(np.ceil(max(min(needs), 1))) if needs else None}
+    out = {"d": d, "se_seeds": var_s ** 0.5, "se_episodes": (var_e / episode_factor) ** 0.5, "seeds": None}
+    if var_s + var_e == 0:
+        return out
+
+    def decided(n_new: float) -> bool:
+        shrink = np.sqrt((var_s * n_seeds / n_new + var_e / episode_factor) / (var_s + var_e))
+        rel = d + (full - d) * shrink
+        p = float(np.mean(rel < 0) + 0.5 * np.mean(rel == 0))
+        return verdict(p, tuple(np.percentile(rel, [2.5, 97.5])), margin) != "inconclusive"
+
+    if not decided(np.inf):
+        return out
+    if not decided(MAX_SEEDS):
+        return {**out, "seeds": MAX_SEEDS + 1}
+    lo, hi = 0, MAX_SEEDS                      # decided(hi); not decided(lo) (0 seeds: no information)
+    while hi - lo > 1:                         # the shrink falls with n', so decided() is monotone
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if decided(mid) else (mid, hi)
+    return {**out, "seeds": hi}
 
 
 def projection_table(views: dict, n_seeds: int, n_test: int, undecided: list, margin: float = MARGIN,
@@ -263,15 +280,18 @@ def projection_table(views: dict, n_seeds: int, n_test: int, undecided: list, ma
     """`seeds_to_decide` for the inconclusive claims, with the test episodes of now and `episode_factor`
     times as many, and the count still inconclusive at more seeds."""
     lines = ["### Seeds that would decide the inconclusive claims", "",
-             f"Projection (`report.seeds_to_decide`): the relative difference d held at its bootstrap median, its "
-             f"variance split into a training-noise part (bootstrap over seeds alone, shrinks as 1/seeds) and a "
-             f"test-episode part (bootstrap over episodes alone, does not). Holds / does not hold needs "
-             f"|d| ≥ {Z_ORDER} sd, equivalent |d| + {Z_EQUIV} sd ≤ {100 * margin:.0f} %. \"never\": seeds alone "
-             "cannot decide it (|d| at the margin, or the test-episode noise too large).", "",
-             f"| claim | d | sd (seeds) | sd (episodes) | seeds to decide, {n_test} test episodes | "
+             "Projection (`report.seeds_to_decide`): the seeds per cell at which the verdict rule would just "
+             "decide a claim if its relative difference d stayed at today's bootstrap median. Its bootstrap "
+             "variance is split into training noise (bootstrap over seeds alone, shrinks as 1/seeds) and "
+             "test-episode noise (bootstrap over episodes alone, does not), and today's replicates are shrunk "
+             "about d accordingly. A planning number and optimistic: if today's d were the truth, a grid of that "
+             "size would decide the claim about half the time, and claims decided today can fall back. \"never\": "
+             "no number of seeds would (the test-episode noise alone is too wide, or d sits at the margin). "
+             "se: the standard error of d from each noise alone, today.", "",
+             f"| claim | d | se (training noise) | se (test episodes) | seeds to decide, {n_test} test episodes | "
              f"… {episode_factor * n_test} test episodes |", "|---|---|---|---|---|---|"]
     need = {1: [], episode_factor: []}
-    n_txt = lambda n: "never" if n is None else (f"{n}" if n <= 1000 else "> 1000")
+    n_txt = lambda n: "never" if n is None else (f"{n}" if n <= MAX_SEEDS else f"> {MAX_SEEDS}")
     for c in undecided:
         pr = {k: seeds_to_decide(views, c, n_seeds, margin, k) for k in need}
         if pr[1] is None:
@@ -279,7 +299,7 @@ def projection_table(views: dict, n_seeds: int, n_test: int, undecided: list, ma
         for k in need:
             need[k].append(pr[k]["seeds"])
         lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | {100 * pr[1]['d']:+.0f} % | "
-                     f"{100 * pr[1]['sd_seeds']:.0f} % | {100 * pr[1]['sd_episodes']:.0f} % | "
+                     f"{100 * pr[1]['se_seeds']:.0f} % | {100 * pr[1]['se_episodes']:.0f} % | "
                      f"{n_txt(pr[1]['seeds'])} | {n_txt(pr[episode_factor]['seeds'])} |")
     left = lambda k, m: sum(n is None or n > m for n in need[k])
     for k, n_ep in ((1, n_test), (episode_factor, episode_factor * n_test)):
@@ -379,7 +399,10 @@ def episode_noise(cells: Cells, agent: str = "PD") -> str:
         key = (agent, "F", s, "mean")
         if key in cells:
             lo, hi = np.percentile(cells.boot(key), [2.5, 97.5])
-            out.append(f"{s} ±{100 * (hi - lo) / 2 / cells.point(key):.0f} %")
+            half = 100 * (hi - lo) / 2 / cells.point(key)
+            n = cells.data[key].shape[1]
+            at_32 = "" if n == 32 else f" (≈ ±{half * np.sqrt(n / 32):.0f} % at 32)"
+            out.append(f"{s} ±{half:.0f} %{at_32}")
     return ", ".join(out) or "n/a"
 
 
@@ -465,6 +488,8 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     if len(a.results) not in (1, 2) or (len(a.results) == 1) == a.pooled:
         p.error("give two files (or --pooled and two files), or one file to report")
+    if len(a.results) == 2 and (a.training or a.seed):
+        p.error("--training and --seed select from one file")
     read = lambda f: list(csv.DictReader(open(f, newline="")))
     files = [read(f) for f in a.results]
     if len(files) == 2 and not a.pooled:

@@ -282,8 +282,8 @@ def training_compute(out: Path, runs: list) -> str:
     if not known:
         return ""
     return (f"Training compute: {sum(known) / 3600:.2f} h summed over {len(known)} runs (`train_wall_s` of each "
-            f"run's meta.json, one process on one core each; testing adds a few seconds per run), "
-            f"{sum(known) / len(known) / 60:.1f} min per run.")
+            f"run's meta.json: the run's own training, by whichever command made it, one process on one core; "
+            f"testing adds about a second per run), {sum(known) / len(known) / 60:.1f} min per run.")
 
 
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
@@ -492,8 +492,10 @@ def run(a: argparse.Namespace, argv) -> int:
                 if a.checkpoints_from is not None:
                     adopt_checkpoint(Path(a.checkpoints_from) / "runs" / run_dir.name, run_dir, settings)
                 jobs.append(job)
-    print(f"{len(jobs)} training run(s) of {tc.total_steps} env steps, {min(a.jobs, max(len(jobs), 1))} "
-          f"at a time; testing on {n_test} episodes per scenario", flush=True)
+    trained = sum(not (Path(j["run_dir"]) / "actor.pt").exists() for j in jobs)
+    print(f"{len(jobs)} run(s) to do, {min(a.jobs, max(len(jobs), 1))} at a time: {trained} to train "
+          f"({tc.total_steps} env steps), {len(jobs) - trained} trained earlier, only to test; testing on "
+          f"{n_test} episodes per scenario", flush=True)
 
     base_dir = out / "runs" / "baselines"
     if (base_dir / "episodes.csv").exists():

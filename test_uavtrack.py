@@ -1510,7 +1510,8 @@ def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_ep
     same centre and spread, so a projection made on a few seeds can be checked on more."""
     z = lambda n: np.array([NormalDist().inv_cdf((k + 0.5) / n) for k in range(n)])
     rows = []
-    for agent, mean, order in zip("AB", means, (1, -1)):
+    for i, (agent, mean) in enumerate(zip("ABCDEF", means)):
+        order = 1 if i % 2 == 0 else -1
         for s, zs in enumerate(z(n_seeds)[::order]):
             values = mean + seed_sd * zs + episode_sd * z(n_episodes)[::order]
             rows += [{"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
@@ -1526,9 +1527,15 @@ def test_report_projection_splits_the_noises_and_its_seed_count_decides():
     assert np.ptp(report.noise_views(quantile_grid(4, seed_sd=0))["seeds"].boot(key)) == 0
     assert report.judge(views["both"], claim)[2] == "inconclusive"          # 20 % apart, 4 seeds of sd 2 cm
     n = report.seeds_to_decide(views, claim, 4)["seeds"]
-    assert 6 <= n <= 20
-    assert report.judge(report.Cells(quantile_grid(n)), claim)[2] == "holds"
+    assert 4 < n <= 20              # an inconclusive claim always projects beyond the seeds it has
+    # a planning number (even odds at n if d is the truth): twice n decides, a third of n does not
+    assert report.judge(report.Cells(quantile_grid(2 * n)), claim)[2] == "holds"
     assert report.judge(report.Cells(quantile_grid(max(n // 3, 2))), claim)[2] == "inconclusive"
+    # "x is best" compares x with the least of the others, a skewed difference: still beyond 4 seeds
+    best = report.Claim("A best", "s", "best", ("A", "F", "fixed", "mean", ("A", "B", "C")))
+    skewed = report.noise_views(quantile_grid(4, means=(10.0, 10.3, 10.6), seed_sd=0.5))
+    assert report.judge(skewed["both"], best)[2] == "inconclusive"
+    assert report.seeds_to_decide(skewed, best, 4)["seeds"] > 4
     # Test-episode noise alone in the way: no number of seeds decides, more test episodes do.
     noisy = report.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
     assert report.seeds_to_decide(noisy, claim, 4)["seeds"] is None
@@ -1573,6 +1580,8 @@ def test_report_cli_reports_a_subset_of_trainings_and_seeds(tmp_path, capsys):
         report.main([str(path), "--seed", "7"])                    # nothing left to report
     with pytest.raises(SystemExit):
         report.main([str(path), "--pooled"])                       # --pooled needs two files
+    with pytest.raises(SystemExit):
+        report.main([str(path), str(path), "--seed", "0"])         # a subset is of one file
 
 
 def test_report_versions_table_flags_a_real_change_only():
