@@ -11,7 +11,8 @@ import matplotlib.pyplot as plt
 import matplotlib.ticker
 import numpy as np
 
-from report import BASELINE_LABELS, Cells, SCENARIOS
+from report import BASELINE_LABELS, SCENARIOS
+from verdicts import Cells
 
 BOX_FIGURES = {("fixed", "F"): "3-4", ("fixed", "FM"): "5-6", ("square", "F"): "8-9",
                ("square", "FM"): "10-11", ("blinking", "F"): "13-14", ("blinking", "FM"): "15-16"}

@@ -26,6 +26,8 @@ import rewards as rw
 import run_experiments as rx
 import training as trn
 import uavtrack as ut
+from claims import Claim, paper_claims
+from verdicts import Cells, judge
 
 ARMS = {  # folder: (column title, what changed)
     "weights_x100": ("weights ×100", "w_p, w_v, w_a ×100"),
@@ -56,7 +58,7 @@ def with_pd(base: list, pd_rows: list) -> list:
     return [r for r in base if r["agent"] != "PD"] + [{**r, "agent": "PD"} for r in pd_rows]
 
 
-def claim_cells(claim: report.Claim) -> set:
+def claim_cells(claim: Claim) -> set:
     """The (agent, training) cells a claim reads."""
     k, a = claim.kind, claim.args
     if k in ("best", "worst", "not_best"):
@@ -67,10 +69,10 @@ def claim_cells(claim: report.Claim) -> set:
 
 def verdicts(rows: list, claims: list) -> dict:
     """{claim text: (verdict, P)} for the claims whose cells are all present."""
-    cells = report.Cells(rows)
+    cells = Cells(rows)
     out = {}
     for c in claims:
-        j = report.judge(cells, c)
+        j = judge(cells, c)
         if j is not None:
             out[c.text] = (j[2], j[0])
     return out
@@ -132,7 +134,7 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
 def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     base = rx.read_csv(root / "baseline" / "results.csv")
     rx.check_unique_episodes(base, root / "baseline" / "results.csv")
-    claims = report.paper_claims()
+    claims = paper_claims()
     columns = {"main grid": verdicts(rx.read_csv(main_grid / "results.csv"), claims) if main_grid.exists() else {},
                "baseline": verdicts(base, claims)}
     affected = {}
@@ -157,7 +159,7 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
                                              if r["scenario"] == s]))
     sweep_errors = {g: {s: point(rows, s) for s in report.SCENARIOS} for g, rows in sweep.items()}
 
-    cells = report.Cells(base)
+    cells = Cells(base)
     agents = [a for a in rw.AGENTS if any(r["agent"] == a and r["training"] == "F" for r in base)]
     rl_best = {s: min(((a, cells.point((a, "F", s, "mean"))) for a in agents), key=lambda x: x[1])
                for s in report.SCENARIOS}
@@ -168,7 +170,7 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
 
     titles = list(columns) + ["PD gains"]
     lines = [f"# Sensitivity of the verdicts to the lost choices\n\nProduced by `{command}` from "
-             f"`{root}/*/results.csv`; verdicts by the rule at the top of any `tables.md` (`report.py`). "
+             f"`{root}/*/results.csv`; verdicts by the rule at the top of any `tables.md` (`verdicts.py`). "
              "*main grid*: the committed `results/paper/` (made by older code: see the README); *baseline*: the "
              "current code with the README's decisions; each other arm: the baseline with the cells it trained "
              "replaced by its own runs (\"·\": the claim reads none of them). **Bold**: differs from the baseline. "
@@ -225,7 +227,7 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     lines += ["| agent | " + " | ".join(f"{h}: swing | {h}: fixed E" for h in head) + " |",
               "|---|" + "---|---|" * len(head)]
     swings = {a: swing(rx.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps) for a in arm_dirs}
-    arm_cells = {a: report.Cells(rx.read_csv(root / a / "results.csv")) for a in arm_dirs}
+    arm_cells = {a: Cells(rx.read_csv(root / a / "results.csv")) for a in arm_dirs}
     for agent in agents:
         row = []
         for a in arm_dirs:

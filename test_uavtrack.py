@@ -36,7 +36,9 @@ from hypothesis import given, settings, strategies as st
 
 import quad_dynamics as qd
 import tag_camera as tc
+import claims
 import report
+import verdicts
 import rewards as rw
 import scenarios as sc
 import training as trn
@@ -1458,51 +1460,51 @@ def test_report_claim_verdicts_follow_the_data():
     errors = {a: 20.0 for a in rw.AGENTS}
     errors.update(MLAE=5.0, CE=40.0, PD=60.0, **{"PD-tuned": 20.0})
     _, cells = report.tables_markdown(synthetic_rows(errors), list(rw.AGENTS), ["F", "FM"], 3, 20, "c", 1.0)
-    verdicts = {c.text: report.judge(cells, c)[2] for c in report.paper_claims()}
-    assert verdicts["MLAE-F has the least Y error of the F agents on the fixed target"] == "holds"
-    assert verdicts["CE-F has the most error of the F agents on the fixed target"] == "holds"
-    assert verdicts["PD has the most error on the square target (vs every F agent)"] == "holds"
-    assert verdicts["MLA has the least error of the FM agents on the fixed target"] == "does not hold"
-    assert verdicts["MLAE-F is not the best F agent on the blinking target"] == "does not hold"
-    assert verdicts["CA-F beats C on the fixed target"] == "equivalent"         # equal by construction
-    assert verdicts["MLAE-F beats the tuned PD on the fixed target"] == "holds"
+    by_text = {c.text: verdicts.judge(cells, c)[2] for c in claims.paper_claims()}
+    assert by_text["MLAE-F has the least Y error of the F agents on the fixed target"] == "holds"
+    assert by_text["CE-F has the most error of the F agents on the fixed target"] == "holds"
+    assert by_text["PD has the most error on the square target (vs every F agent)"] == "holds"
+    assert by_text["MLA has the least error of the FM agents on the fixed target"] == "does not hold"
+    assert by_text["MLAE-F is not the best F agent on the blinking target"] == "does not hold"
+    assert by_text["CA-F beats C on the fixed target"] == "equivalent"         # equal by construction
+    assert by_text["MLAE-F beats the tuned PD on the fixed target"] == "holds"
 
 
 def test_report_claims_counted_once_and_cited():
-    claims = report.paper_claims()
-    texts = [c.text for c in claims]
+    all_claims = claims.paper_claims()
+    texts = [c.text for c in all_claims]
     assert len(texts) == len(set(texts))
     assert sum("CA-F beats C" in t or "CA-F beats classical C-F on the fixed" in t for t in texts) == 1
-    assert all(c.source.startswith("—") == c.ours for c in claims)      # every paper claim cites its source
-    multistage = [c for c in claims if c.text.startswith("multistage")]
+    assert all(c.source.startswith("—") == c.ours for c in all_claims)      # every paper claim cites its source
+    multistage = [c for c in all_claims if c.text.startswith("multistage")]
     assert {c.text.split()[1] for c in multistage if not c.ours} == {"MLA-F"}     # Sec. IV.E names MLA only
 
 
 def test_report_equivalent_only_inside_the_margin_and_inconclusive_otherwise():
-    cells = report.Cells(synthetic_rows({"CA": 10.0, "C": 10.2, "CE": 10.0}, n_episodes=32, seeds=range(6)))
-    less = lambda a, b: report.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
-    p, rel, v, _, p_value = report.judge(cells, less("C", "CE"))   # 2 % apart, well resolved: a real difference
+    cells = verdicts.Cells(synthetic_rows({"CA": 10.0, "C": 10.2, "CE": 10.0}, n_episodes=32, seeds=range(6)))
+    less = lambda a, b: claims.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
+    p, rel, v, _, p_value = verdicts.judge(cells, less("C", "CE"))   # 2 % apart, well resolved: a real difference
     assert v == "does not hold" and rel[0] > 0
     assert p_value == 2 * min(p, 1 - p) < 0.05
-    same = report.judge(cells, less("CA", "CE"))                          # same mean, other episode noise
+    same = verdicts.judge(cells, less("CA", "CE"))                          # same mean, other episode noise
     assert same[2] == "equivalent" and same[4] < 0.05
     rows = synthetic_rows({"CA": 10.0}, n_episodes=32, seeds=range(6))
-    twin = report.Cells(rows + [{**r, "agent": "CE"} for r in rows])      # identical cells: ties count half
-    p, rel, v = report.judge(twin, less("CA", "CE"))[:3]
+    twin = verdicts.Cells(rows + [{**r, "agent": "CE"} for r in rows])      # identical cells: ties count half
+    p, rel, v = verdicts.judge(twin, less("CA", "CE"))[:3]
     assert abs(p - 0.5) < 0.05 and v == "equivalent" and rel[0] < 0 < rel[1]
     one_seed = synthetic_rows({"CA": 10.0}, n_episodes=32, seeds=(0,))                 # no seed resampling:
-    twin = report.Cells(one_seed + [{**r, "agent": "CE"} for r in one_seed])           # every replicate ties
-    assert report.judge(twin, less("CA", "CE"))[:3] == (0.5, (0.0, 0.0), "equivalent")
-    assert report.judge(cells, less("CA", "CE"), margin=0.001)[2] == "inconclusive"
-    assert report.verdict(0.5, (-0.05, 0.08)) == "equivalent" and report.verdict(0.5, (-0.05, 0.12)) == "inconclusive"
-    assert report.verdict(0.97, (0.01, 0.02)) == "holds"
+    twin = verdicts.Cells(one_seed + [{**r, "agent": "CE"} for r in one_seed])           # every replicate ties
+    assert verdicts.judge(twin, less("CA", "CE"))[:3] == (0.5, (0.0, 0.0), "equivalent")
+    assert verdicts.judge(cells, less("CA", "CE"), margin=0.001)[2] == "inconclusive"
+    assert verdicts.verdict(0.5, (-0.05, 0.08)) == "equivalent" and verdicts.verdict(0.5, (-0.05, 0.12)) == "inconclusive"
+    assert verdicts.verdict(0.97, (0.01, 0.02)) == "holds"
 
 
 def test_report_holm_rejects_in_step_down_order():
     # m = 4: thresholds 0.0125, 0.0167, 0.025, 0.05 for the sorted p-values
-    assert report.holm([0.01, 0.04, 0.015, None, 0.2]) == [True, False, True, None, False]
-    assert report.holm([0.02, 0.001]) == [True, True]          # 0.001 <= 0.025, then 0.02 <= 0.05
-    assert report.holm([0.03, 0.03]) == [False, False]         # 0.03 > 0.025 stops the procedure
+    assert verdicts.holm([0.01, 0.04, 0.015, None, 0.2]) == [True, False, True, None, False]
+    assert verdicts.holm([0.02, 0.001]) == [True, True]          # 0.001 <= 0.025, then 0.02 <= 0.05
+    assert verdicts.holm([0.03, 0.03]) == [False, False]         # 0.03 > 0.025 stops the procedure
 
 
 def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_episodes=32):
@@ -1520,28 +1522,28 @@ def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_ep
 
 
 def test_report_projection_splits_the_noises_and_its_seed_count_decides():
-    claim = report.Claim("A beats B", "s", "less", (("A", "F", "fixed", "mean"), ("B", "F", "fixed", "mean")))
+    claim = claims.Claim("A beats B", "s", "less", (("A", "F", "fixed", "mean"), ("B", "F", "fixed", "mean")))
     key = ("A", "F", "fixed", "y")
-    views = report.noise_views(quantile_grid(4))
+    views = verdicts.noise_views(quantile_grid(4))
     assert np.ptp(views["seeds"].boot(key)) > 5 * np.ptp(views["episodes"].boot(key)) > 0
-    assert np.ptp(report.noise_views(quantile_grid(4, seed_sd=0))["seeds"].boot(key)) == 0
-    assert report.judge(views["both"], claim)[2] == "inconclusive"          # 20 % apart, 4 seeds of sd 2 cm
-    n = report.seeds_to_decide(views, claim, 4)["seeds"]
+    assert np.ptp(verdicts.noise_views(quantile_grid(4, seed_sd=0))["seeds"].boot(key)) == 0
+    assert verdicts.judge(views["both"], claim)[2] == "inconclusive"          # 20 % apart, 4 seeds of sd 2 cm
+    n = verdicts.seeds_to_decide(views, claim, 4)["seeds"]
     assert 4 < n <= 20              # an inconclusive claim always projects beyond the seeds it has
     # a planning number (even odds at n if d is the truth): twice n decides, a third of n does not
-    assert report.judge(report.Cells(quantile_grid(2 * n)), claim)[2] == "holds"
-    assert report.judge(report.Cells(quantile_grid(max(n // 3, 2))), claim)[2] == "inconclusive"
+    assert verdicts.judge(verdicts.Cells(quantile_grid(2 * n)), claim)[2] == "holds"
+    assert verdicts.judge(verdicts.Cells(quantile_grid(max(n // 3, 2))), claim)[2] == "inconclusive"
     # "x is best" compares x with the least of the others, a skewed difference: still beyond 4 seeds
-    best = report.Claim("A best", "s", "best", ("A", "F", "fixed", "mean", ("A", "B", "C")))
-    skewed = report.noise_views(quantile_grid(4, means=(10.0, 10.3, 10.6), seed_sd=0.5))
-    assert report.judge(skewed["both"], best)[2] == "inconclusive"
-    assert report.seeds_to_decide(skewed, best, 4)["seeds"] > 4
+    best = claims.Claim("A best", "s", "best", ("A", "F", "fixed", "mean", ("A", "B", "C")))
+    skewed = verdicts.noise_views(quantile_grid(4, means=(10.0, 10.3, 10.6), seed_sd=0.5))
+    assert verdicts.judge(skewed["both"], best)[2] == "inconclusive"
+    assert verdicts.seeds_to_decide(skewed, best, 4)["seeds"] > 4
     # Test-episode noise alone in the way: no number of seeds decides, more test episodes do.
-    noisy = report.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
-    assert report.seeds_to_decide(noisy, claim, 4)["seeds"] is None
-    assert report.seeds_to_decide(noisy, claim, 4, episode_factor=16)["seeds"] == 1
+    noisy = verdicts.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
+    assert verdicts.seeds_to_decide(noisy, claim, 4)["seeds"] is None
+    assert verdicts.seeds_to_decide(noisy, claim, 4, episode_factor=16)["seeds"] == 1
     with pytest.raises(ValueError):
-        report.Cells([], resample=("runs",))
+        verdicts.Cells([], resample=("runs",))
 
 
 def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
@@ -1553,15 +1555,15 @@ def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
                 v = 5 + off + width * (i / 19 - 0.5) * 2
                 rows.append({"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
                              "E_y": v, "E_z": v})
-    cells = report.Cells(rows)
+    cells = verdicts.Cells(rows)
     w, n = ("W", "F", "fixed", "y"), ("N", "F", "fixed", "y")
     assert cells.spread(w) < 0.25 < 1.5 < cells.spread(n)               # per seed: W is the narrow one
     assert cells.between_seed_spread(w) > 10 > cells.between_seed_spread(n) == 0
     pooled_iqr = lambda k: np.subtract(*np.percentile(cells.data[k], [75, 25]))
     assert pooled_iqr(w) > pooled_iqr(n)                               # pooling would say the opposite
-    claim = report.Claim("W narrower", "s", "narrower", ([w], [n]))
-    assert report.judge(cells, claim)[2] == "holds"
-    low, high = report.split_halves(rows)
+    claim = claims.Claim("W narrower", "s", "narrower", ([w], [n]))
+    assert verdicts.judge(cells, claim)[2] == "holds"
+    low, high = verdicts.split_halves(rows)
     assert {r["seed"] for r in low} == {0, 1} and {r["seed"] for r in high} == {2, 3}
 
 
@@ -1598,7 +1600,7 @@ def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
     pooled = report.pooled_rows(a, b)
     assert {int(r["seed"]) for r in pooled if r["agent"] == "MLAE"} == {0, 1, 2, 3, 4, 5}
     assert sum(r["agent"] == "PD" for r in pooled) == sum(r["agent"] == "PD" for r in a)
-    assert abs(report.Cells(pooled).point(("MLAE", "F", "fixed", "y")) - 4.5) < 0.6     # between the two grids
+    assert abs(verdicts.Cells(pooled).point(("MLAE", "F", "fixed", "y")) - 4.5) < 0.6     # between the two grids
 
 
 def test_sensitivity_arm_replaces_only_the_cells_it_trained():
@@ -1606,13 +1608,13 @@ def test_sensitivity_arm_replaces_only_the_cells_it_trained():
     base = synthetic_rows({"C": 10.0, "CA": 4.0, "PD": 6.0}, n_episodes=4)
     arm = [r for r in synthetic_rows({"CA": 9.0}, n_episodes=4) if r["training"] == "F"]
     mixed = sensitivity.with_cells_of(base, arm)
-    cells = report.Cells(mixed)
+    cells = verdicts.Cells(mixed)
     assert abs(cells.point(("CA", "F", "fixed", "y")) - 9.0) < 0.3          # the arm's CA-F
     assert abs(cells.point(("CA", "FM", "fixed", "y")) - 4.0) < 0.3         # the baseline's CA-FM
     assert abs(cells.point(("C", "F", "fixed", "y")) - 10.0) < 0.3 and len(mixed) == len(base)
-    claims = {c.text: c for c in report.paper_claims()}
-    assert sensitivity.claim_cells(claims["CA-F beats PD on the fixed target"]) == {("CA", "F"), ("PD", "F")}
-    assert len(sensitivity.claim_cells(claims["MLA has the least error of the FM agents on the fixed target"])) == 8
+    claim_of = {c.text: c for c in claims.paper_claims()}
+    assert sensitivity.claim_cells(claim_of["CA-F beats PD on the fixed target"]) == {("CA", "F"), ("PD", "F")}
+    assert len(sensitivity.claim_cells(claim_of["MLA has the least error of the FM agents on the fixed target"])) == 8
     gains = sensitivity.pd_gains(2.0, 0.5)                                  # Kp = omega^2, Kd = 2 zeta omega
     assert gains.kp[1:] == (4.0, 4.0) and gains.kd[1:] == (2.0, 2.0) and sensitivity.pd_gains(*sensitivity.GUESS) == ut.PDGains()
 
