@@ -126,9 +126,10 @@ def train_and_test(job: dict) -> dict:
     if ckpt_path.exists():
         # Trained earlier (killed while testing, or episodes.csv deleted): test the checkpoint again.
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["settings"] != settings or checkpoint_version(ckpt, run_dir) != RESULTS_VERSION:
-            raise UsageError(f"{run_dir} was trained by another version or with other settings: use another "
-                             "--out, or delete it")
+        diff = made_differently(checkpoint_version(ckpt, run_dir), ckpt["settings"], settings)
+        if diff:
+            raise UsageError(f"{run_dir} was trained by another version or with other settings "
+                             f"({'; '.join(diff[:4])}): use another --out, or delete it")
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
         result = trn.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
@@ -162,9 +163,7 @@ def adopt_checkpoint(source: Path, run_dir: Path, settings: dict) -> None:
     if not (source / "actor.pt").exists() or (run_dir / "actor.pt").exists():
         return
     ckpt = load_checkpoint(source / "actor.pt")
-    diff = settings_diff(ckpt.get("settings", {}), settings)
-    if checkpoint_version(ckpt, source) != RESULTS_VERSION:
-        diff.insert(0, f"results version: {checkpoint_version(ckpt, source)} -> {RESULTS_VERSION}")
+    diff = made_differently(checkpoint_version(ckpt, source), ckpt.get("settings", {}), settings)
     if diff:
         raise UsageError(f"{source} was trained with other settings ({'; '.join(diff[:4])}): "
                          "drop --checkpoints-from to train these runs")
@@ -255,6 +254,15 @@ def settings_diff(made: dict, wanted: dict, prefix: str = "") -> list:
     return out
 
 
+def made_differently(version, made: dict, wanted: dict) -> list:
+    """What a run or checkpoint made by results version `version` with settings `made` differs in
+    from this code and the job's settings, as 'name: made -> wanted' (empty: reusable)."""
+    diff = settings_diff(made, wanted)
+    if version != RESULTS_VERSION:
+        diff.insert(0, f"results version: {version} -> {RESULTS_VERSION}")
+    return diff
+
+
 def check_finished_run(run_dir: Path, job: dict) -> None:
     """A finished run is reused only if it was made by this results version, with the job's settings
     and number of test episodes; otherwise a UsageError names what differs."""
@@ -264,9 +272,7 @@ def check_finished_run(run_dir: Path, job: dict) -> None:
                          "use another --out, or delete it to redo it")
     meta = json.loads(meta_path.read_text())
     n_done = sum(r["scenario"] == "fixed" for r in read_run_rows(run_dir / "episodes.csv"))
-    diff = settings_diff(meta.get("settings", {}), job["settings"])
-    if meta.get("results_version") != RESULTS_VERSION:
-        diff.insert(0, f"results version: {meta.get('results_version')} -> {RESULTS_VERSION}")
+    diff = made_differently(meta.get("results_version"), meta.get("settings", {}), job["settings"])
     if n_done != job["n_test"]:
         diff.append(f"test episodes: {n_done} -> {job['n_test']}")
     if diff:
