@@ -295,8 +295,8 @@ def training_compute(out: Path, runs: list) -> str:
 def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
     """results.csv, tables.md and figures/ from the finished runs under out/runs/."""
     import torch
-    import figures
-    import report
+    from experiments import figures
+    from experiments import report
     rows = read_run_rows(out / "runs" / "baselines" / "episodes.csv")
     for r in runs:
         rows += read_run_rows(out / "runs" / r / "episodes.csv")
@@ -473,7 +473,7 @@ def run_pool(jobs: list, workers: int) -> None:
 def run(a: argparse.Namespace, argv) -> int:
     out = Path(a.out)
     if a.bench:
-        import benchmark
+        from experiments import benchmark
         benchmark.main(out, **(benchmark.QUICK if a.quick else {}))    # --quick: a smoke test of it
         return 0
     tc = QUICK if a.quick else trn.TrainConfig()

@@ -36,9 +36,9 @@ from hypothesis import given, settings, strategies as st
 
 import quad_dynamics as qd
 import tag_camera as tc
-import claims
-import report
-import verdicts
+from experiments import claims
+from experiments import report
+from experiments import verdicts
 import rewards as rw
 import scenarios as sc
 import training as trn
@@ -1184,7 +1184,7 @@ import run_experiments as rx
 
 
 def test_cli_bench_quick_writes_the_table(tmp_path):
-    import benchmark
+    from experiments import benchmark
     p = run_cli("--bench", "--quick", "--out", str(tmp_path))
     assert p.returncode == 0, p.stderr
     table = json.loads((tmp_path / "bench.json").read_text())
@@ -1604,7 +1604,7 @@ def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
 
 
 def test_sensitivity_arm_replaces_only_the_cells_it_trained():
-    import sensitivity
+    from experiments import sensitivity
     base = synthetic_rows({"C": 10.0, "CA": 4.0, "PD": 6.0}, n_episodes=4)
     arm = [r for r in synthetic_rows({"CA": 9.0}, n_episodes=4) if r["training"] == "F"]
     mixed = sensitivity.with_cells_of(base, arm)
@@ -1620,7 +1620,7 @@ def test_sensitivity_arm_replaces_only_the_cells_it_trained():
 
 
 def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
-    import budget
+    from experiments import budget
     best = {20_000: 10.0, 25_000: 6.0, 30_000: 5.1, 40_000: 5.0, 50_000: 4.95, 60_000: 4.9}
     rows = [{"run": f"CA-F-s{s}", "step": step, "val_E_cm": e + 0.01 * s} for s in range(3)
             for step, e in best.items()]

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 import rewards as rw
-from claims import SCENARIOS, paper_claims
-from verdicts import FAILS, HOLDS, MARGIN, MAX_SEEDS, Cells, holm, judge, noise_views, seeds_to_decide, split_halves
+from experiments.claims import SCENARIOS, paper_claims
+from experiments.verdicts import FAILS, HOLDS, MARGIN, MAX_SEEDS, Cells, holm, judge, noise_views, seeds_to_decide, split_halves
 
 TABLE_NUMBER = {"fixed": 5, "square": 6, "blinking": 7}
 BASELINE_LABELS = ("PD", "PD-tuned")
@@ -250,7 +250,7 @@ def main(argv=None) -> None:
         p.error("no runs left after --training / --seed")
     agents, trainings, n_seeds = labels_present(runs)
     n_test = sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows)
-    command = "python report.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    command = "python -m experiments.report " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
     print(tables_markdown(rows, agents, trainings, n_seeds, n_test, command, None)[0])
 
 

@@ -27,7 +27,7 @@ import zlib
 
 import numpy as np
 
-from claims import Claim
+from experiments.claims import Claim
 
 N_BOOT = 4000                  # replicates: P resolves 1/4000, below Holm's smallest threshold (0.05 / ~45)
 HOLDS, FAILS = 0.95, 0.05

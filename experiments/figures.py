@@ -11,8 +11,8 @@ import matplotlib.pyplot as plt
 import matplotlib.ticker
 import numpy as np
 
-from report import BASELINE_LABELS, SCENARIOS
-from verdicts import Cells
+from experiments.report import BASELINE_LABELS, SCENARIOS
+from experiments.verdicts import Cells
 
 BOX_FIGURES = {("fixed", "F"): "3-4", ("fixed", "FM"): "5-6", ("square", "F"): "8-9",
                ("square", "FM"): "10-11", ("blinking", "F"): "13-14", ("blinking", "FM"): "15-16"}
@@ -147,5 +147,5 @@ if __name__ == "__main__":
     p.add_argument("--labels", nargs=2, default=("before", "after"))
     a = p.parse_args()
     read = lambda f: curves_by_run(list(csv.DictReader(open(f))))
-    command = "python figures.py " + " ".join(f'"{x}"' if " " in x else x for x in sys.argv[1:])
+    command = "python -m experiments.figures " + " ".join(f'"{x}"' if " " in x else x for x in sys.argv[1:])
     print(before_after(read(a.before), read(a.after), a.run, Path(a.out), command, tuple(a.labels)))

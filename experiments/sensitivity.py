@@ -11,7 +11,7 @@ README, "Sensitivity"), with its results.csv, tables.md, curves.csv and figures:
 An arm's grid is the baseline's with the cells the arm trained replaced by the arm's own runs, so
 its verdicts differ from the baseline's only through the arm's change.
 
-    python sensitivity.py      # writes results/sensitivity/summary.md, pd_gains/ and figures/
+    python -m experiments.sensitivity    # writes results/sensitivity/summary.md, pd_gains/ and figures/
 """
 from __future__ import annotations
 
@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-import report
+from experiments import report
 import rewards as rw
 import run_experiments as rx
 import training as trn
 import uavtrack as ut
-from claims import Claim, paper_claims
-from verdicts import Cells, judge
+from experiments.claims import Claim, paper_claims
+from experiments.verdicts import Cells, judge
 
 ARMS = {  # folder: (column title, what changed)
     "weights_x100": ("weights ×100", "w_p, w_v, w_a ×100"),
@@ -105,7 +105,7 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import matplotlib.ticker
-    import figures
+    from experiments import figures
     fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharex=True)
     for ax, scenario in zip(axes, report.SCENARIOS):
         for z in ZETAS:
@@ -250,7 +250,7 @@ def main(argv=None) -> int:
         print(f"error: {root}/baseline/results.csv is missing: make the baseline arm first (README, Sensitivity)",
               file=sys.stderr)
         return 2
-    command = "python sensitivity.py" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
+    command = "python -m experiments.sensitivity" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
     md = summary(root, Path(a.main), a.test_episodes, command)
     rx.atomic_write(root / "summary.md", lambda tmp: Path(tmp).write_text(md))
     print(md)

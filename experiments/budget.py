@@ -1,7 +1,7 @@
 """The budget study: how many env steps a training run needs (results/budget/).
 
     python run_experiments.py --agent C ML CA MLAE --training F --seeds 3 --steps 60000 --out results/budget
-    python budget.py                      # -> results/budget/summary.md and figures/budget_curves.png
+    python -m experiments.budget                  # -> results/budget/summary.md and figures/budget_curves.png
 
 Agent selection keeps the best validated actor, so what a budget B buys is the best validation
 error up to B.  For an agent without stages (C, CA) a run of budget B is exactly the first B steps
@@ -125,7 +125,7 @@ def figure(curve_rows: list, path: Path, command: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import matplotlib.ticker
-    import figures
+    from experiments import figures
     runs = best_so_far(curve_rows)
     raw = {}
     for r in curve_rows:
@@ -156,11 +156,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     out = Path(a.dir)
     if not (out / "curves.csv").exists():
-        print(f"error: {out}/curves.csv is missing: run the study first (see `python budget.py --help`)",
+        print(f"error: {out}/curves.csv is missing: run the study first (see `python -m experiments.budget --help`)",
               file=sys.stderr)
         return 2
     rows = list(csv.DictReader(open(out / "curves.csv", newline="")))
-    command = "python budget.py" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
+    command = "python -m experiments.budget" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
     short = list(csv.DictReader(open(a.compare, newline=""))) if a.compare else None
     md, _ = summary(rows, command, short)
     (out / "figures").mkdir(exist_ok=True)
