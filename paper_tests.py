@@ -1,8 +1,7 @@
 """The paper's tests (Sec. IV) for any policy: each scenario's seeded test episodes, flown by
 `uavtrack.evaluate`, scored as the rows of results.csv.
 
-Every agent in results/ and both PD baselines are scored by `score` (run_experiments.test_rows
-calls it), so an agent trained anywhere else, e.g. by another library on the Gymnasium
+Every agent in results/ and both PD baselines are scored by `score`, so an agent trained anywhere else, e.g. by another library on the Gymnasium
 environment UAVTrack-v0 (uavtrack_gym.py), is scored on exactly the same episodes, camera noise
 included, by the same call:
 
@@ -21,7 +20,8 @@ import numpy as np
 import scenarios as sc
 import uavtrack as ut
 
-SCENARIOS = ("fixed", "square", "blinking")      # Sec. IV.A-C
+SCENARIOS = sc.SCENARIOS                         # Sec. IV.A-C (owned by scenarios.py)
+BASELINES = ("PD", "PD-tuned")                   # the paper's PD, and the PD with gains tuned by uavtrack.tune_pd
 FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -39,7 +39,11 @@ def score(policy: Policy, n_episodes: int = 32, agent: str = "policy", training:
     per episode with the columns of results.csv (FIELDS): the test errors E_y, E_z (RMS of the
     true error, cm; an exit counts at the area bound from then on, see uavtrack.evaluate), the
     measured errors, and whether the UAV left the area.  `agent`, `training` and `seed` only
-    label the rows (the training seed of the agent, not a test seed)."""
+    label the rows (the training seed of the agent, not a test seed).  A policy that returns an
+    action of the wrong shape or a non-finite one raises ValueError (TrackingEnv.step): nothing
+    NaN is ever scored."""
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes <= 0:
+        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
     rows = []
     for scenario in SCENARIOS:
         res = ut.evaluate(policy, episodes(scenario, n_episodes), sc.TEST_STEPS[scenario],

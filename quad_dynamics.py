@@ -90,6 +90,21 @@ def body_z_axis(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndar
     return z
 
 
+def rotation_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """ZYX Euler rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll), shape (N, 3, 3).
+
+    Its columns are the body axes in the world frame; the third is body_z_axis."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    R = np.empty(np.shape(roll) + (3, 3))
+    R[..., 0, 0], R[..., 0, 1] = cy * cp, cy * sp * sr - sy * cr
+    R[..., 1, 0], R[..., 1, 1] = sy * cp, sy * sp * sr + cy * cr
+    R[..., 2, 0], R[..., 2, 1] = -sp, cp * sr
+    R[..., :, 2] = body_z_axis(roll, pitch, yaw)
+    return R
+
+
 @lru_cache(maxsize=None)
 def _substep_weights(n_sub: int, dt: float, cfg: QuadConfig):
     """Powers and sums that unroll n_sub substeps of the lags and of semi-implicit Euler.

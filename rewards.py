@@ -22,7 +22,6 @@ class RewardConfig:
     frame_half_widths_m: tuple = (0.4, 0.2, 0.1, 0.05, 0.025)  # SPEC: K = 5 nested square frames f_1..f_K
     frame_bonuses: tuple = (20.0, 40.0, 60.0, 80.0, 100.0)     # paper Sec. IV: c_1..c_5
     reward_scale: float = 0.01        # decision: uniform scale for all agents (TD3 stability, see README)
-    stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)             # decision: Algorithm 2 stage lengths
     cumulative_stages: bool = True    # SPEC: stage k rewards terms 1..k; False -> only term k
 
     def __post_init__(self):
@@ -101,7 +100,7 @@ def stage_mask(stage: int, cfg: RewardConfig) -> tuple:
 
 
 def stage_at(progress: float, stage_fractions: tuple) -> int:
-    """Algorithm 2 stage (1, 2 or 3) for a training progress in [0, 1] (RewardConfig.stage_fractions)."""
+    """Algorithm 2 stage (1, 2 or 3) for a training progress in [0, 1] (TrainConfig.stage_fractions)."""
     edges = np.cumsum(stage_fractions)
     return int(min(np.searchsorted(edges, progress, side="right"), 2)) + 1
 

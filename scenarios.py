@@ -21,6 +21,8 @@ class World(Protocol):
     dt_s: float
 
 FIXED, SQUARE, BLINKING = 0, 1, 2
+SCENARIOS = ("fixed", "square", "blinking")                     # the paper's test scenarios, Sec. IV.A-C
+BLINK_PERIOD_S = 3.0                                            # decision: the blinking tag jumps every 3 s
 
 
 @dataclass
@@ -30,8 +32,7 @@ class Targets:
     center: np.ndarray          # (N, 3) fixed position, square centre, or blinking base
     side_m: np.ndarray          # (N,) square side
     speed_mps: np.ndarray       # (N,) speed along the square
-    jumps: np.ndarray           # (N, M, 2) blinking (y, z) offsets, one per period
-    blink_period_s: float = 3.0
+    jumps: np.ndarray           # (N, M, 2) blinking (y, z) offsets, one per BLINK_PERIOD_S
 
     def position(self, t_s: float) -> np.ndarray:
         pos = self.center.copy()
@@ -48,7 +49,7 @@ class Targets:
             pos[sq, 1:] += yz * (0.5 * self.side_m[sq])[:, None]
         bl = self.kind == BLINKING
         if bl.any():
-            k = int(t_s // self.blink_period_s) % self.jumps.shape[1]
+            k = int(t_s // BLINK_PERIOD_S) % self.jumps.shape[1]
             pos[bl, 1:] += self.jumps[bl, k]
         return pos
 
@@ -65,6 +66,21 @@ class EpisodeSet:
 
     def __len__(self) -> int:
         return self.drone_start.shape[0]
+
+    def draw(self, rng: np.random.Generator, n: int, env_steps: int) -> tuple["EpisodeSet", int]:
+        """As an episode source (EpisodeSource): the same episodes at every reset, rewarded by all
+        three terms (Algorithm 2 stage 3)."""
+        if n != len(self):
+            raise ValueError(f"{len(self)} episodes for an environment of {n} UAVs")
+        return self, 3
+
+
+class EpisodeSource(Protocol):
+    """Where a TrackingEnv's episodes come from at each reset: an EpisodeSet (the same episodes every
+    time: tests, validation) or training.Curriculum (Algorithms 1-2's schedule on the env's clock)."""
+
+    def draw(self, rng: np.random.Generator, n: int, env_steps: int) -> tuple[EpisodeSet, int]:
+        """n episodes and the Algorithm 2 stage (1-3) that rewards them, at env step `env_steps`."""
 
 
 def nominal_center(cfg: World, n: int) -> np.ndarray:
@@ -133,7 +149,7 @@ def scenario_episodes(scenario: str, n: int, seed: int, cfg: World) -> EpisodeSe
     if scenario == "square":
         return square_episodes(np.full(n, SQUARE_TEST["side_m"]), SQUARE_TEST["speed_mps"], offset, cfg)
     if scenario == "blinking":
-        periods = int(np.ceil(TEST_STEPS["blinking"] * cfg.dt_s / 3.0)) + 1
+        periods = int(np.ceil(TEST_STEPS["blinking"] * cfg.dt_s / BLINK_PERIOD_S)) + 1
         jumps = np.stack([rng.uniform(-0.4, 0.4, (n, periods)), rng.uniform(-0.3, 0.3, (n, periods))], -1)
         jumps[:, 0] = 0.0
         return blinking_episodes(jumps, offset, cfg)

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from quad_dynamics import rotation_matrix
+
 
 @dataclass(frozen=True)
 class CameraConfig:
@@ -51,28 +53,9 @@ class CameraConfig:
         return 1.0 / self.dropout_mean_burst
 
 
-def rotation_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """ZYX Euler rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll), shape (N, 3, 3).
-
-    Its columns are the body axes in the world frame."""
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    R = np.empty(np.shape(roll) + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
-    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
-    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -sp, cp * sr, cp * cr
-    return R
-
-
 # Corner offsets of a tag facing -x (towards the UAV), in units of half its side: (4, 3).
 _CORNERS = np.array([[0, 1, 1], [0, -1, 1], [0, -1, -1], [0, 1, -1]], dtype=float)
 _PREVIOUS_CORNER = [3, 0, 1, 2]
-
-
-def tag_corners_world(tag_center: np.ndarray, side_m: float) -> np.ndarray:
-    """Corners of a tag facing -x (towards the UAV) centred at tag_center (N, 3): (N, 4, 3)."""
-    return tag_center[:, None, :] + (0.5 * side_m) * _CORNERS
 
 
 def _pixels(points_body: np.ndarray, cfg: CameraConfig) -> tuple:
@@ -88,6 +71,22 @@ def project(points_body: np.ndarray, cfg: CameraConfig) -> np.ndarray:
     return np.stack(_pixels(points_body, cfg), axis=-1)
 
 
+def _corners_body(R: np.ndarray, rel_world: np.ndarray, cfg: CameraConfig) -> np.ndarray:
+    """The tag's corners in the body frame, R^T (c - p), from the UAV's rotations R (N, 3, 3) and
+    the tag centre relative to the UAV (N, 3): (4, N, 3), corners on the leading axis."""
+    corners = rel_world[:, None, :] + (0.5 * cfg.tag_side_m) * _CORNERS        # (N, 4, 3), world, from the UAV
+    return np.ascontiguousarray((corners @ R).transpose(1, 0, 2))
+
+
+def tag_corner_pixels(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> tuple:
+    """Where the tag's four corners fall in the image of N vehicles: (pixels (N, 4, 2) as (u, v),
+    in front of the camera (N, 4) bool).  For pictures (UAVTrack-v0's render) and pose solvers."""
+    body = _corners_body(rotation_matrix(roll, pitch, yaw), tag_center - drone_pos, cfg)
+    front = body[..., 0] > 1e-3
+    body[..., 0] = np.where(front, body[..., 0], 1.0)
+    return project(body, cfg).transpose(1, 0, 2), front.T
+
+
 def tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> np.ndarray:
     """Geometric detectability of the tag for N vehicles, bool (N,)."""
     rel_world = tag_center - drone_pos
@@ -100,8 +99,7 @@ def _visible(R: np.ndarray, rel_world: np.ndarray, dist: np.ndarray, cfg: Camera
 
     Corners go to the leading axis, (4, N): numpy reduces over a short leading axis
     fast, over a short last one slowly (and einsum is ~7x slower than matmul here)."""
-    corners = rel_world[:, None, :] + (0.5 * cfg.tag_side_m) * _CORNERS        # (N, 4, 3), world, from the UAV
-    corners_body = np.ascontiguousarray((corners @ R).transpose(1, 0, 2))      # R^T (c - p), (4, N, 3)
+    corners_body = _corners_body(R, rel_world, cfg)                            # (4, N, 3)
     depth = corners_body[..., 0]
     in_front = depth.min(axis=0) > 1e-3
     corners_body[..., 0] = np.where(depth > 1e-3, depth, 1.0)                 # behind the camera: any finite value

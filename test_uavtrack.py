@@ -36,7 +36,7 @@ from hypothesis import given, settings, strategies as st
 
 import quad_dynamics as qd
 import tag_camera as tc
-from experiments import claims
+from experiments import claims, store
 from experiments import report
 from experiments import verdicts
 import rewards as rw
@@ -516,7 +516,7 @@ def test_table4_labels():
 @pytest.mark.parametrize("progress,stage", [(0.0, 1), (0.2, 1), (0.33, 1), (1 / 3, 2), (0.34, 2), (0.5, 2),
                                             (0.66, 2), (2 / 3, 3), (0.67, 3), (0.9, 3), (1.0, 3)])
 def test_stage_at_boundaries(progress, stage):
-    assert rw.stage_at(progress, rw.RewardConfig().stage_fractions) == stage
+    assert rw.stage_at(progress, trn.TrainConfig().stage_fractions) == stage
 
 
 def test_stage_mask_cumulative_and_alternative():
@@ -940,7 +940,7 @@ def make_env(drone_start, moving=False, agent="MLAE", max_steps=200, **kw):
     start = np.atleast_2d(np.asarray(drone_start, float))
     eps = sc.fixed_episodes(start, cfg)
     eps.moving = moving
-    env = ut.TrackingEnv(len(start), lambda r, n: eps, rw.AGENTS[agent], max_steps=max_steps, **kw)
+    env = ut.TrackingEnv(len(start), eps, rw.AGENTS[agent], max_steps=max_steps, **kw)
     return env
 
 
@@ -1003,18 +1003,18 @@ def test_pd_closes_the_loop_on_a_fixed_target():
 # --------------------------------------------------------------------------- the fair experiment (issue 9)
 
 def test_curriculum_stage_clock_runs_over_the_td3_phase():
-    c = ut.Curriculum("F", total_steps=20_000, pd_explr_stps=5_000)
+    c = trn.Curriculum("F", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
     # the PD exploration steps are all stage 1; the 15 000 TD3 steps split 5 000 / 5 000 / 5 000
     assert [c.stage(s) for s in (0, 4_999, 5_000, 9_999, 10_000, 14_999, 15_000, 19_999)] == [1, 1, 1, 1, 2, 2, 3, 3]
     for total, pd in ((3_000, 600), (60_000, 5_000)):             # at any budget
-        c = ut.Curriculum("F", total, pd)
+        c = trn.Curriculum("F", trn.TrainConfig(total_steps=total, pd_explr_stps=pd))
         stages = np.array([c.stage(s) for s in range(pd, total)])
         np.testing.assert_allclose(np.bincount(stages)[1:] / (total - pd), [1 / 3] * 3, atol=1e-3)
-    fm = ut.Curriculum("FM", 20_000, 5_000)
+    fm = trn.Curriculum("FM", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
     assert fm.moving_from == 10_000 and not fm.moving(9_999) and fm.moving(10_000)
-    assert not any(ut.Curriculum("F", 20_000, 5_000).moving(s) for s in (0, 10_000, 19_999))
+    assert not any(trn.Curriculum("F", trn.TrainConfig()).moving(s) for s in (0, 10_000, 19_999))
     with pytest.raises(ValueError, match="F or FM"):
-        ut.Curriculum("M")
+        trn.Curriculum("M")
 
 
 SMALL_RUN = trn.TrainConfig(total_steps=900, pd_explr_stps=300, validate_every=300, n_validation=4)
@@ -1075,7 +1075,7 @@ def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatc
     assert np.abs(fresh_final - fresh_own).max() > 1e-5          # the two readings do differ on this run
     # The stage clock: every step is in the stage the TD3-phase clock gives its episode's start (a third
     # of the TD3 steps each: stage 2 from env step 500, stage 3 from 700), and the updates are counted so.
-    clock = ut.Curriculum("F", SMALL_RUN.total_steps, SMALL_RUN.pd_explr_stps)
+    clock = trn.Curriculum("F", SMALL_RUN)
     starts = seen["episode_start"]
     episode_of = np.searchsorted(starts, np.arange(SMALL_RUN.total_steps), side="right") - 1
     expected = np.array([clock.stage(starts[e]) for e in episode_of])
@@ -1164,7 +1164,7 @@ def test_cli_quick_writes_the_output_contract(quick_run):
             "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
         ckpt = torch.load(out / "runs" / run / "actor.pt", weights_only=True)
-        assert ckpt["agent"] == "MLAE" and ckpt["format"] == rx.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
+        assert ckpt["agent"] == "MLAE" and ckpt["format"] == store.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
     with open(out / "curves.csv", newline="") as f:
         assert {r["run"] for r in csv.DictReader(f)} == {"MLAE-F-s0", "MLAE-FM-s0"}
     assert not list(out.rglob("*.tmp*")), "no temporary file may be left behind"
@@ -1377,9 +1377,9 @@ def test_cli_ctrl_c_is_one_line_exit_130_and_resumes(quick_run, tmp_path):
 
 def test_merge_refuses_a_test_episode_twice():
     row = {"agent": "C", "training": "F", "seed": "0", "scenario": "fixed", "episode": "3"}
-    rx.check_unique_episodes([row, {**row, "episode": "4"}], "x")
-    with pytest.raises(rx.UsageError, match="C/F/0/fixed/3 .* appears twice"):
-        rx.check_unique_episodes([row, {**row, "E_y": "1"}, row], "results.csv")
+    store.check_unique_episodes([row, {**row, "episode": "4"}], "x")
+    with pytest.raises(store.UsageError, match="C/F/0/fixed/3 .* appears twice"):
+        store.check_unique_episodes([row, {**row, "E_y": "1"}, row], "results.csv")
 
 
 @settings(max_examples=15, deadline=None)
@@ -1651,7 +1651,7 @@ def test_cli_checkpoints_from_tests_another_folders_runs_on_more_episodes(quick_
     assert "tested the checkpoint" in p.stdout and "steps/s" not in p.stdout      # no training happened
     run, old = out / "runs" / "MLAE-F-s0", src / "runs" / "MLAE-F-s0"
     assert (run / "curve.csv").read_bytes() == (old / "curve.csv").read_bytes()
-    rows = rx.read_run_rows(run / "episodes.csv")
+    rows = store.read_rows(run / "episodes.csv")
     assert [sum(r["scenario"] == s for r in rows) for s in paper_tests.SCENARIOS] == [6, 6, 6]
     # a checkpoint trained with other settings is refused, not tested under the new ones
     code, err = cli_in_process(["--quick", "--training", "F", "--checkpoints-from", str(src), "--penalty-scale",
@@ -1705,9 +1705,8 @@ def test_gym_rollout_is_bit_identical_to_tracking_env_through_the_curriculum():
     actions = 0.5 * np.random.default_rng(0).uniform(-1, 1, (600, 2))
     env = ug.UAVTrackEnv(agent, "FM", total_steps=600, pd_explr_stps=150)
     tc_ = dataclasses.replace(trn.TrainConfig(), total_steps=600, pd_explr_stps=150)
-    assert env.curriculum == tc_.curriculum("FM", rw.RewardConfig())        # train's own schedule
-    native = ut.TrackingEnv(1, None, rw.AGENTS[agent], seed=seed, curriculum=tc_.curriculum("FM", rw.RewardConfig()),
-                            start_jitter_m=tc_.start_jitter_m)
+    assert env.curriculum == trn.Curriculum("FM", tc_)        # train's own schedule
+    native = ut.TrackingEnv(1, trn.Curriculum("FM", tc_), rw.AGENTS[agent], seed=seed)
     seeded = iter([seed])
 
     def native_reset():
@@ -1791,7 +1790,7 @@ def test_gym_observation_bounds_hold_random_and_pd_episodes_including_exits():
 def test_gym_batch_samples_n_training_episodes_and_matches_tracking_env():
     tc_ = trn.TrainConfig()
     batch = ug.UAVTrackBatch(6, "MLA", "F")
-    native = ut.TrackingEnv(6, None, rw.AGENTS["MLA"], seed=4, curriculum=tc_.curriculum("F", rw.RewardConfig()))
+    native = ut.TrackingEnv(6, trn.Curriculum("F", tc_), rw.AGENTS["MLA"], seed=4)
     actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))
     (sg, ig), (sn, inn) = batch.reset(seed=4), native.reset()
     assert len({tuple(p) for p in native.episodes.drone_start}) == 6                 # n episodes, not one
@@ -1836,15 +1835,14 @@ def test_gym_discount_and_reward_scale_price_the_endings_and_a_wrong_discount_is
         assert info["area_exceeded"] and env.discount == discount and env.reward_scale == scale
         np.testing.assert_allclose(r, scale * worst / (1 - discount), rtol=1e-6)    # Algorithm 3, README 13
     env.check_discount(0.9)
-    with pytest.raises(ValueError, match=r"discount 0\.9 .* with 0\.99: make the environment with discount=0\.99"):
+    with pytest.raises(ValueError, match=r"discount 0\.9 .* with 0\.99: make both the same"):
         env.check_discount(0.99)
 
 
 def test_paper_tests_give_the_rows_of_results_csv():
     pd = ut.pd_policy(ut.PDGains())
     rows = paper_tests.score(pd, 4, "PD", "-", 0)
-    assert rows == run_experiments.test_rows(pd, "PD", "-", 0, 4)
-    assert list(rows[0]) == run_experiments.RESULT_FIELDS == paper_tests.FIELDS
+    assert list(rows[0]) == store.RESULT_FIELDS == paper_tests.FIELDS
     # the call sequence run_experiments used before the tests were public, seeds written out
     for scenario, seed in (("fixed", 1), ("square", 2), ("blinking", 3)):
         eps = sc.scenario_episodes(scenario, 4, seed, ut.EnvConfig())
@@ -1858,11 +1856,50 @@ def test_paper_tests_give_the_rows_of_results_csv():
     assert paper_tests.episodes("blinking", 4).drone_start.tobytes() == eps.drone_start.tobytes()
 
 
-def test_gymnasium_is_imported_only_by_the_gym_module():
+# The import graph's layers: a module may import only modules of lower layers (the world never imports
+# the learner, the learner never the experiments); every module of the repository is listed here.
+LAYERS = {
+    "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "uavtrack": 2,        # the world
+    "nets": 3, "td3": 4,                                                                        # the learner
+    "training": 5, "paper_tests": 6, "uavtrack_gym": 7,                                         # composed
+    "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.benchmark": 8,
+    "experiments.verdicts": 9, "experiments.report": 10, "experiments.figures": 11,
+    "experiments.sensitivity": 12, "experiments.budget": 12,
+    "run_experiments": 13,                                                                      # the command line
+}
+
+
+def repository_imports() -> dict:
+    """{module: the repository's modules it imports}, from the source of every non-test .py file."""
     import ast
-    for module in ("td3", "nets", "uavtrack", "scenarios", "rewards", "quad_dynamics", "tag_camera", "paper_tests",
-                   "run_experiments", "report", "figures", "benchmark"):
-        tree = ast.parse((HERE / f"{module}.py").read_text())
-        names = {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
-        names |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
-        assert not {n for n in names if n and n.split(".")[0] in ("gymnasium", "uavtrack_gym")}, module
+    files = [p for p in HERE.rglob("*.py") if not p.name.startswith("test_") and "results" not in p.parts
+             and not any(part.startswith(".") for part in p.relative_to(HERE).parts)]
+    name = lambda p: ".".join(p.relative_to(HERE).with_suffix("").parts).removesuffix(".__init__")
+    modules = {name(p): p for p in files}
+    graph = {}
+    for mod, path in modules.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                found |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        graph[mod] = found
+    return graph
+
+
+def upward_imports(graph: dict, layers: dict) -> dict:
+    """{module: the repository modules it imports from its own or a higher layer}."""
+    out = {mod: {m for m in imported if m in layers and m != mod and layers[m] >= layers[mod]}
+           for mod, imported in graph.items()}
+    return {m: v for m, v in out.items() if v}
+
+
+def test_layers_every_module_imports_only_lower_layers():
+    graph = repository_imports()
+    assert set(graph) == set(LAYERS), f"modules missing from LAYERS or gone: {set(graph) ^ set(LAYERS)}"
+    assert upward_imports(graph, LAYERS) == {}
+    assert [m for m, imported in graph.items() if any(i.split(".")[0] == "gymnasium" for i in imported)] == \
+        ["uavtrack_gym"]
+    # the rule catches what it is for: the world importing the learner (as uavtrack once did for actor_policy)
+    assert upward_imports({**graph, "uavtrack": graph["uavtrack"] | {"td3"}}, LAYERS) == {"uavtrack": {"td3"}}

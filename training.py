@@ -13,9 +13,25 @@ import numpy as np
 import torch
 
 import rewards as rw
-from scenarios import concat_episodes, scenario_episodes
+from scenarios import EpisodeSet, concat_episodes, scenario_episodes, training_episodes
 from td3 import TD3, TD3Config
-from uavtrack import Curriculum, EnvConfig, TrackingEnv, actor_policy, evaluate, pd_action
+from uavtrack import EnvConfig, TrackingEnv, check_discount, evaluate, pd_action
+
+
+TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then moving (Algorithm 1)
+
+
+def run_name(agent: str, training: str, seed: int) -> str:
+    """A training run's name, e.g. MLAE-F-s0: its folder under runs/ and its label in every table."""
+    return f"{agent}-{training}-s{seed}"
+
+
+def parse_run_name(name: str) -> tuple[str, str, int]:
+    """(agent, training, seed) of a run_name."""
+    agent, training, seed = name.split("-")
+    if not seed.startswith("s") or not seed[1:].isdigit():
+        raise ValueError(f"{name!r} is not a run name (agent-training-sSEED)")
+    return agent, training, int(seed[1:])
 
 
 @dataclass(frozen=True)
@@ -30,10 +46,51 @@ class TrainConfig:
     start_jitter_m: float = 0.05          # decision: uniform jitter on the RP starts
     relabel_buffer: bool = True           # decision: ML transitions get the current stage's reward when
                                           # sampled (False: the stale reward of the stage that stored them)
+    stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # decision: Algorithm 2 stage lengths, shares of the TD3 phase
 
-    def curriculum(self, training: str, reward_cfg: rw.RewardConfig) -> Curriculum:
-        return Curriculum(training, self.total_steps, self.pd_explr_stps, self.fm_fixed_fraction,
-                          reward_cfg.stage_fractions)
+    def with_budget(self, total_steps: int) -> "TrainConfig":
+        """This schedule at another budget: PDExplrStps at most a quarter of it (the rule of --steps)."""
+        if total_steps <= 0:
+            raise ValueError(f"a training budget must be a positive number of env steps, got {total_steps}")
+        return dataclasses.replace(self, total_steps=total_steps, pd_explr_stps=min(self.pd_explr_stps, total_steps // 4))
+
+
+@dataclass(frozen=True)
+class Curriculum:
+    """Algorithms 1-2's schedule on one clock, the env steps of a training run: which
+    targets an episode gets (F: fixed; FM: fixed, then moving squares) and which
+    Algorithm 2 stage rewards it.  Both change only at an episode start.  An episode
+    source of the env (scenarios.EpisodeSource).
+
+    The stage clock runs over the TD3 phase only (env steps after PDExplrStps, one
+    TD3 update each), so each stage gets its `stage_fractions` share of the TD3
+    updates at any budget; the PD exploration steps are in stage 1."""
+    training: str                        # F or FM
+    cfg: TrainConfig = TrainConfig()     # the schedule's numbers
+    env_cfg: EnvConfig = EnvConfig()     # where the targets are
+
+    def __post_init__(self):
+        if self.training not in TRAININGS:
+            raise ValueError(f"training must be F or FM, got {self.training!r}")
+
+    @property
+    def moving_from(self) -> int:
+        """The env step from which FM's episodes have moving targets (never, for F)."""
+        c = self.cfg
+        return int(c.total_steps * c.fm_fixed_fraction) if self.training == "FM" else c.total_steps
+
+    def moving(self, step: int) -> bool:
+        return step >= self.moving_from
+
+    def stage(self, step: int) -> int:
+        """Algorithm 2 stage of an episode starting at env step `step`."""
+        td3_steps = max(self.cfg.total_steps - self.cfg.pd_explr_stps, 1)
+        return rw.stage_at(max(step - self.cfg.pd_explr_stps, 0) / td3_steps, self.cfg.stage_fractions)
+
+    def draw(self, rng: np.random.Generator, n: int, env_steps: int) -> tuple[EpisodeSet, int]:
+        """n training episodes (RP starts with jitter, or squares) and their stage, at env step `env_steps`."""
+        stage = self.stage(env_steps)
+        return training_episodes(self.moving(env_steps), rng, self.env_cfg, self.cfg.start_jitter_m, n), stage
 
 
 @dataclass
@@ -115,30 +172,18 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     every minibatch carries the current stage's reward, unless
     `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
     """
-    if env_cfg.discount != td3_cfg.discount:
-        raise ValueError("EnvConfig.discount prices the terminal endings and must equal TD3Config.discount")
+    check_discount(env_cfg, td3_cfg.discount)
     agent_type = rw.AGENTS[agent_label]
-    curriculum = tc.curriculum(training, reward_cfg)       # raises on a training other than F or FM
-    run = f"{agent_label}-{training}-s{seed}"
+    curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
+    run = run_name(agent_label, training, seed)
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
     agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
-    env = TrackingEnv(1, None, agent_type, env_cfg, reward_cfg, seed=seed, curriculum=curriculum,
-                      start_jitter_m=tc.start_jitter_m)
+    env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
     buffer_stage = None                                # the stage the stored rewards were priced for
-    val_eps = validation_set(training, env_cfg, tc)
-    result = TrainResult(actor_state=copy.deepcopy(agent.actor.state_dict()))
+    selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent)
+    result = TrainResult(actor_state={})
     t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
-
-    def validate(selectable: bool):
-        res = evaluate(actor_policy(agent), val_eps, env_cfg.max_epsd_stps, tc.validation_seed, env_cfg=env_cfg)
-        score = float(res["E"].mean())
-        result.curve.append((step, "M" if env.episodes.moving else "F", env.stage, score))
-        if selectable and score < result.best_score:
-            result.best_score, result.best_step = score, step
-            result.actor_state = copy.deepcopy(agent.actor.state_dict())
-        return score
-
     while step < tc.total_steps:
         s, info = env.reset()                          # the curriculum picks targets and stage at env.env_steps
         episode += 1
@@ -148,6 +193,7 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
             buffer_stage = env.stage
         # FM's agent is selected among the actors that have flown moving targets only.
         selectable = training == "F" or env.episodes.moving
+        phase = "M" if env.episodes.moving else "F"
         done = False
         while not done and step < tc.total_steps:
             if step < tc.pd_explr_stps:      # Algorithm 1: PD exploration boost
@@ -170,17 +216,48 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
                 check_finite(run, step, **losses)
             if step >= next_val:
                 next_val += tc.validate_every
-                score = validate(selectable)
+                score = selection.validate(agent, step, phase, env.stage, selectable)
                 if progress is not None:
-                    progress(step=step, episode=episode, stage=env.stage, phase="M" if env.episodes.moving else "F",
-                             score=score, best=result.best_score, elapsed=time.perf_counter() - t0)
-    if not result.curve or result.curve[-1][0] != step:
-        validate(selectable)
-    if result.best_score == np.inf:      # tiny budgets only: no selectable validation yet, keep the last actor
-        result.best_score, result.best_step = result.curve[-1][3], step
-        result.actor_state = copy.deepcopy(agent.actor.state_dict())
+                    progress(step=step, episode=episode, stage=env.stage, phase=phase,
+                             score=score, best=selection.best_score, elapsed=time.perf_counter() - t0)
+    selection.finish(agent, step, phase, env.stage, selectable)
+    result.actor_state, result.curve = selection.actor_state, selection.curve
+    result.best_step, result.best_score = selection.best_step, selection.best_score
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+class Selection:
+    """Agent selection (a decision; the paper selects agents but its procedure is lost): every
+    `validate_every` env steps the current actor flies the seeded validation set, and the
+    selectable actor with the least mean E is kept; the validations are the learning curve."""
+
+    def __init__(self, episodes: EpisodeSet, tc: TrainConfig, env_cfg: EnvConfig, reward_cfg: rw.RewardConfig,
+                 agent: TD3):
+        self.episodes, self.tc, self.env_cfg, self.reward_cfg = episodes, tc, env_cfg, reward_cfg
+        self.curve = []                       # rows: (env step, phase, stage, validation E cm)
+        self.best_score, self.best_step = np.inf, 0
+        self.actor_state = copy.deepcopy(agent.actor.state_dict())
+
+    def validate(self, agent: TD3, step: int, phase: str, stage: int, selectable: bool) -> float:
+        """Score the current actor at env step `step`; keep it if selectable and the best so far."""
+        res = evaluate(actor_policy(agent), self.episodes, self.env_cfg.max_epsd_stps, self.tc.validation_seed,
+                       env_cfg=self.env_cfg, reward_cfg=self.reward_cfg)
+        score = float(res["E"].mean())
+        self.curve.append((step, phase, stage, score))
+        if selectable and score < self.best_score:
+            self.best_score, self.best_step = score, step
+            self.actor_state = copy.deepcopy(agent.actor.state_dict())
+        return score
+
+    def finish(self, agent: TD3, step: int, phase: str, stage: int, selectable: bool) -> None:
+        """At the end of training: validate the last actor unless it just was; with no selectable
+        validation at all (tiny budgets only) keep the last actor."""
+        if not self.curve or self.curve[-1][0] != step:
+            self.validate(agent, step, phase, stage, selectable)
+        if self.best_score == np.inf:
+            self.best_score, self.best_step = self.curve[-1][3], step
+            self.actor_state = copy.deepcopy(agent.actor.state_dict())
 
 
 def check_finite(run: str, step: int, **quantities) -> None:
@@ -190,6 +267,11 @@ def check_finite(run: str, step: int, **quantities) -> None:
     for name, value in quantities.items():
         if not np.all(np.isfinite(value)):
             raise FloatingPointError(f"run {run}: non-finite {name} at env step {step}")
+
+
+def actor_policy(agent: TD3):
+    """A TD3 actor as a policy of uavtrack.evaluate: the deterministic mu(s), no exploration noise."""
+    return lambda s, O: agent.select_action(s)
 
 
 def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:

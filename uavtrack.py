@@ -1,6 +1,6 @@
-"""UAV target tracking: the paper's environment, PD controller, curriculum and
-evaluation, composed from quad_dynamics, tag_camera, rewards, td3.  Training
-(Algorithm 1) is in training.py.
+"""UAV target tracking: the paper's environment (Sec. III, Algorithm 3), the PD controller and
+evaluation, composed from quad_dynamics, tag_camera, rewards and scenarios.  The world knows
+nothing of the learner: training (Algorithms 1-2) is in training.py.
 
 Frames: x forward (towards the tag), y left, z up.  The tag moves in the plane
 x = x_tag; relative quantities are target minus UAV, in the level heading frame.
@@ -13,9 +13,8 @@ import numpy as np
 
 import quad_dynamics as qd
 import rewards as rw
-from scenarios import EpisodeSet, fixed_episodes, rp_starts, training_episodes
+from scenarios import EpisodeSet, EpisodeSource, fixed_episodes, rp_starts
 from tag_camera import CameraConfig, TagDetector
-from td3 import TD3
 
 
 @dataclass(frozen=True)
@@ -43,6 +42,15 @@ class PDGains:
     kp_yaw: float = 1.0                   # decision: 1/s
 
 
+def check_discount(cfg: EnvConfig, learner_discount: float) -> None:
+    """Raise ValueError unless a learner discounts as the env prices Algorithm 3's endings
+    (EnvConfig.discount: an exit pays r_worst / (1 - gamma), a success r + gamma r_best / (1 - gamma))."""
+    if learner_discount != cfg.discount:
+        raise ValueError(f"the endings are priced with discount {cfg.discount} (EnvConfig.discount: an exit pays "
+                         f"r_worst / (1 - gamma), a success r + gamma r_best / (1 - gamma)) but the learner "
+                         f"discounts with {learner_discount}: make both the same")
+
+
 # --------------------------------------------------------------------------- PD controller
 
 def pd_accel(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -> np.ndarray:
@@ -62,41 +70,6 @@ def pd_action(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -
     return np.clip(pd_accel(O, gains, cfg, kp, kd)[:, 1:] / cfg.max_accel_mps2, -1.0, 1.0)
 
 
-# --------------------------------------------------------------------------- the training schedule
-
-@dataclass(frozen=True)
-class Curriculum:
-    """Algorithms 1-2's schedule on one clock, the env steps of a training run: which
-    targets an episode gets (F: fixed; FM: fixed, then moving squares) and which
-    Algorithm 2 stage rewards it.  Both change only at an episode start.
-
-    The stage clock runs over the TD3 phase only (env steps after PDExplrStps, one
-    TD3 update each), so each stage gets its `stage_fractions` share of the TD3
-    updates at any budget; the PD exploration steps are in stage 1."""
-    training: str = "F"                  # F or FM
-    total_steps: int = 20_000            # TrainConfig.total_steps
-    pd_explr_stps: int = 5_000           # TrainConfig.pd_explr_stps
-    fm_fixed_fraction: float = 0.5       # TrainConfig.fm_fixed_fraction
-    stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # RewardConfig.stage_fractions
-
-    def __post_init__(self):
-        if self.training not in ("F", "FM"):
-            raise ValueError(f"training must be F or FM, got {self.training!r}")
-
-    @property
-    def moving_from(self) -> int:
-        """The env step from which FM's episodes have moving targets (never, for F)."""
-        return int(self.total_steps * self.fm_fixed_fraction) if self.training == "FM" else self.total_steps
-
-    def moving(self, step: int) -> bool:
-        return step >= self.moving_from
-
-    def stage(self, step: int) -> int:
-        """Algorithm 2 stage of an episode starting at env step `step`."""
-        td3_steps = max(self.total_steps - self.pd_explr_stps, 1)
-        return rw.stage_at(max(step - self.pd_explr_stps, 0) / td3_steps, self.stage_fractions)
-
-
 # --------------------------------------------------------------------------- environment
 
 class TrackingEnv:
@@ -106,9 +79,9 @@ class TrackingEnv:
     action      = (c_y, c_z) in [-1, 1]^2 (Sec. III.D), (N, 2); the PD flies x and yaw.
     info["O"]   = the 9-value observation O_t; also "detected", "true_rel", "success", "area_exceeded".
 
-    Episodes come from `sampler(rng, n) -> EpisodeSet`, or, with a `curriculum`,
-    from the training distribution the curriculum gives at the env's own step
-    counter `env_steps` (which also sets the Algorithm 2 `stage` at each reset).
+    Episodes come from `source` (scenarios.EpisodeSource) at each reset: an EpisodeSet
+    (the same episodes every time) or training.Curriculum, which draws from the training
+    distribution at the env's own step counter `env_steps` and sets the Algorithm 2 `stage`.
     Endings (Algorithm 3), decided on the simulator's ground truth:
       * success (fixed targets only): terminated, and pays the value of hovering
         on the target for ever, r + gamma * r_best / (1 - gamma), so ending early
@@ -121,21 +94,17 @@ class TrackingEnv:
     There is no auto-reset: call reset() again.
     """
 
-    def __init__(self, n: int, sampler, agent: rw.AgentType | None = None,
+    def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
-                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None,
-                 curriculum: Curriculum | None = None, start_jitter_m: float = 0.05):
-        self.n, self.sampler = n, sampler
-        self.curriculum, self.start_jitter_m = curriculum, start_jitter_m
+                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None):
+        self.n, self.source = n, source
         self.env_steps = 0                              # steps since construction: the curriculum's clock
         self.agent = agent or rw.AGENTS["C"]
         self.cfg, self.reward_cfg, self.quad_cfg, self.camera_cfg = env_cfg, reward_cfg, quad_cfg, camera_cfg
         self.pd_gains = pd_gains
         self.max_steps = max_steps or env_cfg.max_epsd_stps
-        self.stage = 3                                  # Algorithm 2 stage; the curriculum sets it at reset
-        self.observation_space_high = np.array([*reward_cfg.max_rel_pos_m, np.inf, np.inf], np.float32)
-        self.action_space_low, self.action_space_high = -np.ones(2, np.float32), np.ones(2, np.float32)
+        self.stage = 3                                  # Algorithm 2 stage; the source sets it at reset
         self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
         self._r_worst, self._r_best = rw.reward_bounds(self.agent, reward_cfg)
 
@@ -143,14 +112,9 @@ class TrackingEnv:
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        self.episodes = (options or {}).get("episodes")
-        if self.episodes is None and self.curriculum is not None:
-            self.stage = self.curriculum.stage(self.env_steps)                 # Algorithm 2
-            self.episodes = training_episodes(self.curriculum.moving(self.env_steps), self.rng, self.cfg,
-                                              self.start_jitter_m, self.n)
-        elif self.episodes is None:
-            self.episodes = self.sampler(self.rng, self.n)
-        assert len(self.episodes) == self.n, "sampler must return n episodes"
+        self.episodes, self.stage = self.source.draw(self.rng, self.n, self.env_steps)     # Algorithm 2 stage
+        if len(self.episodes) != self.n:
+            raise ValueError(f"the episode source gave {len(self.episodes)} episodes for {self.n} UAVs")
         self.quad = qd.QuadState.hover(self.episodes.drone_start)
         self.t_s, self.steps = 0.0, 0
         self.camera = TagDetector(self.n, self.camera_cfg, self.rng)
@@ -160,11 +124,16 @@ class TrackingEnv:
         self.rel_vel = np.zeros((self.n, 3))
         self.rel_acc = np.zeros((self.n, 3))
         self.prev_drone_vel = self._drone_vel_heading()
-        info = self._info(np.ones(self.n, bool), tag - self.quad.pos)
+        self.last_detected = np.ones(self.n, bool)      # the first fix is a detection
+        info = self._info(self.last_detected, tag - self.quad.pos)
         return self._state(), info
 
     def step(self, action: np.ndarray):
-        action = np.minimum(np.maximum(np.asarray(action, float).reshape(self.n, 2), -1.0), 1.0)
+        action = np.asarray(action, float)
+        if action.size != 2 * self.n or not np.isfinite(action).all():
+            raise ValueError(f"an action must be {self.n} finite (c_y, c_z) pair(s), shape ({self.n}, 2); got "
+                             f"shape {action.shape}: {np.array2string(action.ravel()[:6], precision=3)}")
+        action = np.minimum(np.maximum(action.reshape(self.n, 2), -1.0), 1.0)
         cfg = self.cfg
         accel = pd_accel(self.observation(), self.pd_gains, cfg)    # PD owns x (and yaw below)
         accel[:, 1:] = cfg.max_accel_mps2 * action                  # TD3 (or the PD) owns y, z
@@ -176,6 +145,7 @@ class TrackingEnv:
         tag = self.episodes.targets.position(self.t_s)
         meas, detected = self.camera.measure(self.quad.pos, self.quad.roll, self.quad.pitch, self.quad.yaw, tag)
         self._estimate(meas, detected)
+        self.last_detected = detected
 
         yz, v_yz, a_yz = self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.rel_acc[:, 1:]
         terms = rw.reward_terms(yz, v_yz, a_yz, self.agent, self.reward_cfg)
@@ -263,8 +233,8 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     in the area can have, so losing the target never scores better than
     tracking it, on either axis.
     """
-    env = TrackingEnv(len(episodes), None, max_steps=steps, **env_kwargs)
-    s, info = env.reset(seed=seed, options={"episodes": episodes})
+    env = TrackingEnv(len(episodes), episodes, max_steps=steps, **env_kwargs)
+    s, info = env.reset(seed=seed)
     n = len(episodes)
     alive = np.ones(n, bool)
     err_true = np.zeros((steps, n, 2))
@@ -289,10 +259,6 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     if record:
         out["series"] = {k: np.asarray(v) for k, v in series.items()}
     return out
-
-
-def actor_policy(agent: TD3):
-    return lambda s, O: agent.select_action(s)
 
 
 def pd_policy(gains: PDGains, cfg: EnvConfig = EnvConfig()):

@@ -11,7 +11,7 @@ so that any RL library can train on exactly this task and be scored on exactly t
 over `uavtrack.TrackingEnv`: a rollout through them is bit-identical to one through it.
 
 What the environment owns, so that a learner needs nothing of `training.train`:
-  * the schedule: a `uavtrack.Curriculum` built by `TrainConfig.curriculum`, as `train` builds it,
+  * the schedule: a `training.Curriculum` of the TrainConfig, as `train` builds it,
     on the env's own step counter: FM's switch to moving targets and Algorithm 2's stage, both at
     episode starts; the stage clock runs over the TD3 phase (the steps after pd_explr_stps);
   * the reward: Eq. (1)-(7) for the agent type (Table 4), scaled by `reward_scale`, with
@@ -20,7 +20,7 @@ What the environment owns, so that a learner needs nothing of `training.train`:
   * PD-boosted exploration (Algorithm 1): for the first `pd_explr_stps` steps (`exploring`) the
     paper's learner flies `pd_explore(info["O"], rng)`, the PD with Gaussian noise, and only
     fills its replay buffer; `info["O"]` (the 9-value observation O_t) is in every reset and step.
-The paper's tests: `paper_tests.score(policy)` (this module imports it as `score_on_paper_tests`).
+The paper's tests: `paper_tests.score(policy)`.
 """
 from __future__ import annotations
 
@@ -32,12 +32,10 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
-import paper_tests
 import rewards as rw
+import tag_camera
 import training as trn
 import uavtrack as ut
-
-score_on_paper_tests = paper_tests.score
 
 # Observation bounds.  The observation is the *estimate* of (y, z, v_y, v_z); Algorithm 3 ends an
 # episode on the first step where the *true* |y| > 1.0 m or |z| > 0.8 m, so the last observation
@@ -64,6 +62,68 @@ def observation_high(reward_cfg: rw.RewardConfig = rw.RewardConfig()) -> np.ndar
     return np.array([y_m + AREA_MARGIN_M, z_m + AREA_MARGIN_M, SPEED_BOUND_MPS, SPEED_BOUND_MPS], np.float32)
 
 
+# --------------------------------------------------------------------------- the picture (render_mode="rgb_array")
+
+CAMERA_PANEL_PX = (240, 320)             # (height, width): the camera image at half its 480 x 640 resolution
+VIEW_PANEL_PX = 240                      # the y-z view: a square of this side
+VIEW_HALF_M = 1.6                        # ... showing +-1.6 m about the tag's nominal centre
+SKY, TAG, HUD, UAV, AREA = (205, 222, 240), (25, 25, 25), (250, 250, 250), (31, 119, 180), (170, 170, 170)
+SEEN, MISSED = (44, 160, 44), (214, 39, 40)
+
+
+def _fill(img: np.ndarray, inside: np.ndarray, color) -> None:
+    img[inside] = color
+
+
+def _convex_mask(shape: tuple, corners: np.ndarray) -> np.ndarray:
+    """Pixels (rows, cols) inside the convex polygon `corners` (K, 2) of (col, row) points."""
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]] + 0.5
+    side = []
+    for (x0, y0), (x1, y1) in zip(corners, np.roll(corners, -1, axis=0)):
+        side.append((x1 - x0) * (rows - y0) - (y1 - y0) * (cols - x0))
+    side = np.stack(side)
+    return (side >= 0).all(axis=0) | (side <= 0).all(axis=0)
+
+
+def frame(env: ut.TrackingEnv, i: int = 0, trail: np.ndarray | None = None) -> np.ndarray:
+    """UAV i of a TrackingEnv as a picture, (240, 560, 3) uint8: on the left its camera image (the
+    tag where the pinhole model puts it, the aim point, and the detection flag: green = the tag
+    was detected this frame, red = missed); on the right the y-z plane seen from behind the UAV
+    (y to the left, as in the image): the tag, the UAV (with `trail` (K, 2), its past (y, z)),
+    and the area around the tag that Algorithm 3 ends the episode outside of."""
+    h, w = CAMERA_PANEL_PX
+    cam = np.empty((h, w, 3), np.uint8)
+    cam[:] = SKY
+    q, tag = env.quad, env.episodes.targets.position(env.t_s)
+    uv, front = tag_camera.tag_corner_pixels(q.pos[i:i + 1], q.roll[i:i + 1], q.pitch[i:i + 1], q.yaw[i:i + 1],
+                                             tag[i:i + 1], env.camera_cfg)
+    if front.all():
+        _fill(cam, _convex_mask((h, w), uv[0] * (w / env.camera_cfg.image_w_px)), TAG)
+    cam[h // 2, w // 2 - 8:w // 2 + 9] = HUD
+    cam[h // 2 - 8:h // 2 + 9, w // 2] = HUD
+    cam[6:20, 6:20] = SEEN if env.last_detected[i] else MISSED
+    view = np.empty((VIEW_PANEL_PX, VIEW_PANEL_PX, 3), np.uint8)
+    view[:] = HUD
+    centre = np.array([0.0, env.cfg.tag_center_z_m])
+    px = lambda yz: np.stack([(VIEW_HALF_M - (yz[..., 0] - centre[0])) / (2 * VIEW_HALF_M) * VIEW_PANEL_PX,
+                              (VIEW_HALF_M - (yz[..., 1] - centre[1])) / (2 * VIEW_HALF_M) * VIEW_PANEL_PX], -1)
+    y_m, z_m = env.reward_cfg.max_rel_pos_m
+    box = px(tag[i, 1:] + np.array([[y_m, z_m], [-y_m, z_m], [-y_m, -z_m], [y_m, -z_m]]))
+    c0, r0 = np.clip(box.min(axis=0).astype(int), 0, VIEW_PANEL_PX - 1)
+    c1, r1 = np.clip(box.max(axis=0).astype(int), 0, VIEW_PANEL_PX - 1)
+    view[r0, c0:c1 + 1] = view[r1, c0:c1 + 1] = AREA
+    view[r0:r1 + 1, c0] = view[r0:r1 + 1, c1] = AREA
+    half = 0.5 * env.camera_cfg.tag_side_m
+    _fill(view, _convex_mask(view.shape[:2], px(tag[i, 1:] + half * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]))), TAG)
+    rows, cols = np.mgrid[0:VIEW_PANEL_PX, 0:VIEW_PANEL_PX] + 0.5
+    for k, yz in enumerate([] if trail is None else trail):
+        c, r = px(np.asarray(yz))
+        _fill(view, (cols - c) ** 2 + (rows - r) ** 2 <= 2.0, tuple(int(v + (255 - v) * 0.6) for v in UAV))
+    c, r = px(q.pos[i, 1:])
+    _fill(view, (cols - c) ** 2 + (rows - r) ** 2 <= 36.0, UAV)
+    return np.concatenate([cam, view], axis=1)
+
+
 class _Task:
     """What both forms share: the TrackingEnv of the paper's task and the helpers a learner needs."""
 
@@ -72,9 +132,16 @@ class _Task:
                env_cfg: ut.EnvConfig, reward_cfg: rw.RewardConfig) -> None:
         if agent not in rw.AGENTS:
             raise ValueError(f"unknown agent {agent!r}: use one of {' '.join(rw.AGENTS)} (Table 4)")
+        for name, value, ok, need in (
+                ("total_steps", total_steps, lambda v: v > 0, "a positive number of env steps"),
+                ("pd_explr_stps", pd_explr_stps, lambda v: v >= 0, "a non-negative number of env steps"),
+                ("discount", discount, lambda v: 0 < v < 1, "in (0, 1)"),
+                ("reward_scale", reward_scale, lambda v: v > 0, "positive")):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.number))
+                                      or not np.isfinite(value) or not ok(value)):
+                raise ValueError(f"{name} must be {need}, got {value!r}")
         if total_steps is not None:     # as run_experiments --steps: PDExplrStps at most a quarter of it
-            train_cfg = dataclasses.replace(train_cfg, total_steps=total_steps,
-                                            pd_explr_stps=min(train_cfg.pd_explr_stps, total_steps // 4))
+            train_cfg = train_cfg.with_budget(total_steps)
         if pd_explr_stps is not None:
             train_cfg = dataclasses.replace(train_cfg, pd_explr_stps=pd_explr_stps)
         if discount is not None:
@@ -82,9 +149,8 @@ class _Task:
         if reward_scale is not None:
             reward_cfg = dataclasses.replace(reward_cfg, reward_scale=reward_scale)
         self.agent, self.training, self.train_cfg = rw.AGENTS[agent], training, train_cfg
-        self.curriculum = train_cfg.curriculum(training, reward_cfg)    # raises on a training other than F/FM
-        self.tracking_env = ut.TrackingEnv(n, None, self.agent, env_cfg, reward_cfg, curriculum=self.curriculum,
-                                           start_jitter_m=train_cfg.start_jitter_m)
+        self.curriculum = trn.Curriculum(training, train_cfg, env_cfg)    # raises on a training other than F/FM
+        self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg)
         self.discount, self.reward_scale = env_cfg.discount, reward_cfg.reward_scale
         self.pd_explr_stps, self.pd_explr_noise = train_cfg.pd_explr_stps, train_cfg.pd_explr_noise
         self._high = observation_high(reward_cfg)
@@ -106,11 +172,9 @@ class _Task:
         return self.env_steps < self.pd_explr_stps
 
     def check_discount(self, discount: float) -> None:
-        """Raise ValueError unless a learner's discount is the one the endings are priced with."""
-        if discount != self.discount:
-            raise ValueError(f"UAVTrack-v0 prices Algorithm 3's endings with discount {self.discount} (an exit pays "
-                             f"r_worst / (1 - gamma), a success r + gamma r_best / (1 - gamma)) but the learner "
-                             f"discounts with {discount}: make the environment with discount={discount}")
+        """Raise ValueError unless a learner's discount is the one the endings are priced with
+        (make the environment with discount= the learner's)."""
+        ut.check_discount(self.tracking_env.cfg, discount)
 
     def pd_action(self, O: np.ndarray) -> np.ndarray:
         """The PD's y-z command as an action in [-1, 1]^2 from the observation O_t (info["O"]),
@@ -151,24 +215,36 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     which draws the episodes and the camera's noise.  The defaults are the paper's run: 20 000 steps,
     5 000 of PD exploration; `total_steps` alone also sets pd_explr_stps = min(5 000, total_steps / 4).
     """
-    metadata = {"render_modes": [], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
                  pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
                  train_cfg: trn.TrainConfig = trn.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
-                 reward_cfg: rw.RewardConfig = rw.RewardConfig()):
+                 reward_cfg: rw.RewardConfig = rw.RewardConfig(), render_mode: str | None = None):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
         self._build(1, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg, env_cfg,
                     reward_cfg)
         self.observation_space = spaces.Box(-self._high, self._high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._ended = True
+        self._trail = []
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self.tracking_env.rng = self.np_random          # one generator: Gymnasium's, seeded by reset(seed=)
         s, info = self.tracking_env.reset()
         self._ended = False
+        self._trail = []
         return self._observe(s[0]), self._info(info)
+
+    def render(self) -> np.ndarray | None:
+        """render_mode "rgb_array": the camera image and the y-z view of the current step (`frame`)."""
+        if self.render_mode is None:
+            return None
+        self._trail = (self._trail + [self.tracking_env.quad.pos[0, 1:].copy()])[-40:]
+        return frame(self.tracking_env, 0, np.array(self._trail[:-1]))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._ended:

@@ -5,8 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import rewards as rw
-
-SCENARIOS = ("fixed", "square", "blinking")
+from scenarios import SCENARIOS
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,11 @@ import matplotlib.pyplot as plt
 import matplotlib.ticker
 import numpy as np
 
-from experiments.report import BASELINE_LABELS, SCENARIOS
+from experiments import store
 from experiments.verdicts import Cells
+from paper_tests import BASELINES
+from scenarios import SCENARIOS
+from training import parse_run_name
 
 BOX_FIGURES = {("fixed", "F"): "3-4", ("fixed", "FM"): "5-6", ("square", "F"): "8-9",
                ("square", "FM"): "10-11", ("blinking", "F"): "13-14", ("blinking", "FM"): "15-16"}
@@ -21,17 +24,15 @@ SERIES_FIGURE = {"fixed": 7, "square": 12, "blinking": 17}
 
 def save(fig, path: Path, command: str) -> Path:
     fig.text(0.01, 0.005, command, fontsize=7, color="gray")
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    store.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 
 def boxplots(cells: Cells, agents: list, trainings: list, fig_dir: Path, command: str) -> list:
     """One figure per scenario x training type, Y and Z side by side; all seeds' episodes pooled."""
     paths = []
-    labels = agents + list(BASELINE_LABELS)
+    labels = agents + list(BASELINES)
     for scenario in SCENARIOS:
         for t in trainings:
             fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
@@ -51,14 +52,14 @@ def boxplots(cells: Cells, agents: list, trainings: list, fig_dir: Path, command
 def learning_curves(curves: dict, fig_dir: Path, command: str, references: dict | None = None) -> Path:
     """curves: {run name: [(env step, validation E cm), ...]}, one panel per agent type;
     references: {label: validation E cm} drawn as horizontal lines (the PD baselines)."""
-    agents = list(dict.fromkeys(r.split("-")[0] for r in curves))
+    agents = list(dict.fromkeys(parse_run_name(r)[0] for r in curves))
     cols = min(4, len(agents))
     rows = int(np.ceil(len(agents) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(max(3.6 * cols, 7.5), 3.0 * rows + 0.6), squeeze=False,
                              sharey=True)
     for ax, agent in zip(axes.ravel(), agents):
         for run, c in curves.items():
-            a, t, _ = run.split("-")
+            a, t, _ = parse_run_name(run)
             if a == agent:
                 ax.plot([x[0] for x in c], [x[1] for x in c], color="C0" if t == "F" else "C1", lw=1, alpha=0.8,
                         label=t)

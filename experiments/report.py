@@ -6,11 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 import rewards as rw
-from experiments.claims import SCENARIOS, paper_claims
+from paper_tests import BASELINES
+from scenarios import SCENARIOS
+from training import TRAININGS, parse_run_name, run_name
+from experiments.claims import paper_claims
 from experiments.verdicts import FAILS, HOLDS, MARGIN, MAX_SEEDS, Cells, holm, judge, noise_views, seeds_to_decide, split_halves
 
 TABLE_NUMBER = {"fixed": 5, "square": 6, "blinking": 7}
-BASELINE_LABELS = ("PD", "PD-tuned")
 
 
 # --------------------------------------------------------------------------- Tables 5-7
@@ -27,7 +29,7 @@ def scenario_table(cells: Cells, scenario: str, agents: list, trainings: list) -
     lines = [f"### Table {TABLE_NUMBER[scenario]}: median error (cm), {scenario} target", "",
              "| Agent | " + " | ".join(f"{t} E_y | {t} E_z" for t in trainings) + " |",
              "|" + "---|" * (1 + 2 * len(trainings))]
-    for agent in agents + list(BASELINE_LABELS):
+    for agent in agents + list(BASELINES):
         cols = [fmt_cell(cells, (agent, t, scenario, axis)) for t in trainings for axis in ("y", "z")]
         lines.append(f"| {agent} | " + " | ".join(cols) + " |")
     # The paper's "error reduction rate": the best RL agent of a column against the paper's PD.
@@ -177,9 +179,9 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
 
 def labels_present(runs: list) -> tuple:
     """(agents in Table 4 order, trainings, number of seeds) of a list of run names."""
-    parsed = [r.split("-") for r in runs]
+    parsed = [parse_run_name(r) for r in runs]
     agents = [a for a in rw.AGENTS if any(p[0] == a for p in parsed)]
-    trainings = [t for t in ("F", "FM") if any(p[1] == t for p in parsed)]
+    trainings = [t for t in TRAININGS if any(p[1] == t for p in parsed)]
     return agents, trainings, len({p[2] for p in parsed})
 
 
@@ -245,7 +247,7 @@ def main(argv=None) -> None:
     rows = pooled_rows(*files) if a.pooled else [
         r for r in files[0] if r["training"] == "-" or ((a.training is None or r["training"] in a.training)
                                                         and (a.seed is None or int(r["seed"]) in a.seed))]
-    runs = sorted({f"{r['agent']}-{r['training']}-s{r['seed']}" for r in rows if r["training"] != "-"})
+    runs = sorted({run_name(r["agent"], r["training"], r["seed"]) for r in rows if r["training"] != "-"})
     if not runs:
         p.error("no runs left after --training / --seed")
     agents, trainings, n_seeds = labels_present(runs)

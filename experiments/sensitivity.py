@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import report
+from experiments import report, store
 import rewards as rw
-import run_experiments as rx
+import paper_tests
 import training as trn
 import uavtrack as ut
 from experiments.claims import Claim, paper_claims
+from scenarios import SCENARIOS
 from experiments.verdicts import Cells, judge
 
 ARMS = {  # folder: (column title, what changed)
@@ -80,7 +81,7 @@ def verdicts(rows: list, claims: list) -> dict:
 
 def pd_sweep(n_test: int) -> dict:
     """{(omega, zeta): the PD's test rows} on the same seeded test episodes as every agent."""
-    return {(w, z): rx.test_rows(ut.pd_policy(pd_gains(w, z)), "PD", "-", 0, n_test)
+    return {(w, z): paper_tests.score(ut.pd_policy(pd_gains(w, z)), n_test, "PD")
             for w in OMEGAS for z in ZETAS}
 
 
@@ -107,7 +108,7 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
     import matplotlib.ticker
     from experiments import figures
     fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharex=True)
-    for ax, scenario in zip(axes, report.SCENARIOS):
+    for ax, scenario in zip(axes, SCENARIOS):
         for z in ZETAS:
             ax.plot(OMEGAS, [sweep_errors[(w, z)][scenario] for w in OMEGAS], marker=".", label=f"ζ = {z}")
         ax.plot(GUESS[0], sweep_errors[GUESS][scenario], "kx", ms=10, mew=2, label="our guess (Kp = Kd = 1)")
@@ -132,17 +133,17 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
 
 
 def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
-    base = rx.read_csv(root / "baseline" / "results.csv")
-    rx.check_unique_episodes(base, root / "baseline" / "results.csv")
+    base = store.read_csv(root / "baseline" / "results.csv")
+    store.check_unique_episodes(base, root / "baseline" / "results.csv")
     claims = paper_claims()
-    columns = {"main grid": verdicts(rx.read_csv(main_grid / "results.csv"), claims) if main_grid.exists() else {},
+    columns = {"main grid": verdicts(store.read_csv(main_grid / "results.csv"), claims) if main_grid.exists() else {},
                "baseline": verdicts(base, claims)}
     affected = {}
     for arm, (title, _) in ARMS.items():
         path = root / arm / "results.csv"
         if not path.exists():
             continue
-        arm_rows = rx.read_csv(path)
+        arm_rows = store.read_csv(path)
         trained = {(r["agent"], r["training"]) for r in arm_rows if r["training"] != "-"}
         affected[title] = {c.text for c in claims if claim_cells(c) & trained}
         columns[title] = verdicts(with_cells_of(base, arm_rows), claims)
@@ -151,18 +152,18 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     sweep = pd_sweep(n_test)
     pd_dir = root / "pd_gains"
     pd_dir.mkdir(parents=True, exist_ok=True)
-    rx.write_csv(pd_dir / "results.csv", [{**r, "agent": f"PD(omega={w},zeta={z})"} for (w, z), rows in sweep.items()
-                                          for r in rows], rx.RESULT_FIELDS)
+    store.write_csv(pd_dir / "results.csv", [{**r, "agent": f"PD(omega={w},zeta={z})"} for (w, z), rows in sweep.items()
+                                          for r in rows], store.RESULT_FIELDS)
     pd_claims = [c for c in claims if ("PD", "F") in claim_cells(c)]
     pd_verdicts = {g: verdicts(with_pd(base, rows), pd_claims) for g, rows in sweep.items()}
     point = lambda rows, s: float(np.median([0.5 * (float(r["E_y"]) + float(r["E_z"])) for r in rows
                                              if r["scenario"] == s]))
-    sweep_errors = {g: {s: point(rows, s) for s in report.SCENARIOS} for g, rows in sweep.items()}
+    sweep_errors = {g: {s: point(rows, s) for s in SCENARIOS} for g, rows in sweep.items()}
 
     cells = Cells(base)
     agents = [a for a in rw.AGENTS if any(r["agent"] == a and r["training"] == "F" for r in base)]
     rl_best = {s: min(((a, cells.point((a, "F", s, "mean"))) for a in agents), key=lambda x: x[1])
-               for s in report.SCENARIOS}
+               for s in SCENARIOS}
     tuned_rows = [r for r in base if r["agent"] == "PD-tuned"]
     tuned = next((g for g, rows in sweep.items() if [r["E_y"] for r in rows] == [r["E_y"] for r in tuned_rows]), None)
     (root / "figures").mkdir(exist_ok=True)
@@ -204,13 +205,13 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
               ", ".join(f"{t} {changed[t]}" for t in titles[2:]) + "."]
 
     # The paper's headline number against the PD's gains.
-    rates = {s: [100 * (e[s] - rl_best[s][1]) / e[s] for e in sweep_errors.values()] for s in report.SCENARIOS}
+    rates = {s: [100 * (e[s] - rl_best[s][1]) / e[s] for e in sweep_errors.values()] for s in SCENARIOS}
     lines += ["", "### The paper's PD against its gains", "",
               f"`pd_gains/results.csv` has the PD's test rows for each gain set; `figures/pd_gains.png` plots them. "
               "Error reduction rate of the baseline's best F agent against the PD (the paper reports up to 86 %):", "",
               "| scenario | best F agent (cm) | PD, our guess (cm) | rate vs our guess | PD over the sweep (cm) | "
               "rate over the sweep | PD-tuned (cm) |", "|---|---|---|---|---|---|---|"]
-    for s in report.SCENARIOS:
+    for s in SCENARIOS:
         errs = [e[s] for e in sweep_errors.values()]
         tuned_e = cells.point(("PD-tuned", "F", s, "mean"))
         lines.append(f"| {s} | {rl_best[s][0]} {rl_best[s][1]:.2f} | {sweep_errors[GUESS][s]:.2f} | "
@@ -226,8 +227,8 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     head = ["baseline"] + [ARMS[a][0] for a in arm_dirs[1:]]
     lines += ["| agent | " + " | ".join(f"{h}: swing | {h}: fixed E" for h in head) + " |",
               "|---|" + "---|---|" * len(head)]
-    swings = {a: swing(rx.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps) for a in arm_dirs}
-    arm_cells = {a: Cells(rx.read_csv(root / a / "results.csv")) for a in arm_dirs}
+    swings = {a: swing(store.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps) for a in arm_dirs}
+    arm_cells = {a: Cells(store.read_csv(root / a / "results.csv")) for a in arm_dirs}
     for agent in agents:
         row = []
         for a in arm_dirs:
@@ -252,7 +253,7 @@ def main(argv=None) -> int:
         return 2
     command = "python -m experiments.sensitivity" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
     md = summary(root, Path(a.main), a.test_episodes, command)
-    rx.atomic_write(root / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    store.atomic_write(root / "summary.md", lambda tmp: Path(tmp).write_text(md))
     print(md)
     return 0
 

@@ -1,0 +1,271 @@
+"""The run store: what a training run leaves on disk, and when a stored run may be reused.
+
+A results folder holds runs/<run>/ (run = training.run_name, e.g. MLAE-F-s0) with
+  meta.json     who made it: results version, git commit, the run's whole settings, selected step
+  curve.csv     the validation curve (agent selection)
+  actor.pt      the selected actor (the checkpoint), committed with the results so any clone can re-test it
+  episodes.csv  the test rows (paper_tests.FIELDS); written last: its presence marks the run finished
+and runs/baselines/ (the PD baselines' rows, the tuned gains, meta.json).  Every file is written to a
+temporary name and renamed (`atomic_write`), so no half-written file is ever read as complete.
+
+A stored run, checkpoint or baseline is reused only if it was made by this RESULTS_VERSION with the
+job's settings (and, for test rows, the same number of test episodes); otherwise `refuse_reuse` raises
+one UsageError naming what differs.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import os
+import subprocess
+from dataclasses import asdict
+from pathlib import Path
+
+import paper_tests
+import rewards as rw
+import training as trn
+import uavtrack as ut
+from td3 import TD3Config
+
+RESULT_FIELDS = paper_tests.FIELDS           # the columns of episodes.csv and results.csv
+# 2: networks in nets.py (flat parameter vectors; format 1 was torch.nn state dicts)
+# 3: a checkpoint carries its run's settings and results version
+CHECKPOINT_FORMAT = 3
+# Bumped whenever training or testing changes what a run produces, so runs of different versions are
+# never mixed (docs/history.md says what each changed).
+RESULTS_VERSION = 3
+REPO = Path(__file__).resolve().parent.parent
+
+
+class UsageError(Exception):
+    """Bad input or an unusable stored run: reported as one line and exit code 2."""
+
+
+# --------------------------------------------------------------------------- atomic files
+
+def atomic_write(path: Path, write) -> None:
+    """Write via `write(tmp_path)` to a temporary sibling, then rename into place."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:                      # interrupted or failed: no temporary file is left behind
+        tmp.unlink(missing_ok=True)
+
+
+def write_csv(path: Path, rows: list, fields: list) -> None:
+    def w(tmp):
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+    atomic_write(path, w)
+
+
+def write_json(path: Path, obj) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1)))
+
+
+def read_csv(path: Path) -> list:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def read_rows(path: Path) -> list:
+    """Test rows (episodes.csv or results.csv), refused if their columns are not RESULT_FIELDS."""
+    rows = read_csv(path)
+    if not rows or list(rows[0]) != RESULT_FIELDS:
+        raise UsageError(f"{path} was written by an incompatible version of uavtrack (columns "
+                         f"{list(rows[0]) if rows else 'none'}): delete {path.parent} or use another --out")
+    return rows
+
+
+def check_unique_episodes(rows: list, where) -> None:
+    """Refuse rows in which a test episode appears twice: it would weigh double in every statistic."""
+    seen = set()
+    for r in rows:
+        key = tuple(str(r[k]) for k in ("agent", "training", "seed", "scenario", "episode"))
+        if key in seen:
+            raise UsageError(f"{where}: test episode {'/'.join(key)} (agent/training/seed/scenario/episode) "
+                             "appears twice: each run must be merged once")
+        seen.add(key)
+
+
+def n_test_episodes(rows: list) -> int:
+    """Test episodes per scenario in the rows of one run (or of one baseline)."""
+    first = rows[0]["agent"]
+    return sum(r["scenario"] == "fixed" and r["agent"] == first for r in rows)
+
+
+# --------------------------------------------------------------------------- settings
+
+def normalise_settings(settings: dict) -> dict:
+    """A run's settings in today's layout, so that runs stored by older code compare with today's
+    jobs: Algorithm 2's stage_fractions moved from reward_cfg to train_cfg; a config field added
+    since takes its default (a new field's default always reproduces the code before it)."""
+    s = copy.deepcopy(settings)
+    if "stage_fractions" in s.get("reward_cfg", {}):
+        s.setdefault("train_cfg", {}).setdefault("stage_fractions", s["reward_cfg"].pop("stage_fractions"))
+    for key, cls in (("train_cfg", trn.TrainConfig), ("reward_cfg", rw.RewardConfig), ("env_cfg", ut.EnvConfig)):
+        if key in s:
+            for field, default in json.loads(json.dumps(asdict(cls()))).items():
+                s[key].setdefault(field, default)
+    return s
+
+
+def configs(settings: dict) -> tuple:
+    """(TrainConfig, RewardConfig, EnvConfig, TD3Config) rebuilt from a run's settings."""
+    s = normalise_settings(settings)
+    fields = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return (trn.TrainConfig(**fields(s["train_cfg"])), rw.RewardConfig(**fields(s["reward_cfg"])),
+            ut.EnvConfig(**fields(s["env_cfg"])), TD3Config(bf16_hidden=s["bf16"]))
+
+
+def settings_diff(made: dict, wanted: dict, prefix: str = "") -> list:
+    """The settings (dotted names) in which `made` differs from `wanted`, as 'name: made -> wanted'."""
+    out = []
+    for k in sorted(set(made) | set(wanted)):
+        a, b = made.get(k), wanted.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += settings_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a} -> {b}")
+    return out
+
+
+def refuse_reuse(where: Path, version, made: dict, wanted: dict, fix: str, extra: tuple = ()) -> None:
+    """The one reuse rule of runs, checkpoints and baselines: raise a UsageError naming the
+    differences (results version, settings, and `extra` ones such as the test episodes) and `fix`,
+    what to do about them; nothing when there are none."""
+    diff = settings_diff(normalise_settings(made), normalise_settings(wanted)) + list(extra)
+    if version != RESULTS_VERSION:
+        diff.insert(0, f"results version: {version} -> {RESULTS_VERSION}")
+    if diff:
+        raise UsageError(f"{where} was made differently ({'; '.join(diff[:4])}): {fix}")
+
+
+def git_commit() -> str:
+    """The code's git commit (with '+' if the tree has changes), or 'unknown' outside a checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
+# --------------------------------------------------------------------------- one run's folder
+
+class RunDir:
+    """The folder of one run (or of the baselines) under <out>/runs/."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.meta, self.curve = self.path / "meta.json", self.path / "curve.csv"
+        self.actor, self.episodes = self.path / "actor.pt", self.path / "episodes.csv"
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    def finished(self) -> bool:
+        return self.episodes.exists()
+
+    def read_meta(self) -> dict:
+        if not self.meta.exists():
+            raise UsageError(f"{self.path} has no meta.json: it was made by an older version of uavtrack; "
+                             "use another --out, or delete it to redo it")
+        return json.loads(self.meta.read_text())
+
+    def remove_temporaries(self) -> None:
+        """Files left by a process that was killed while writing (its run restarts from zero)."""
+        for tmp in self.path.glob(".*.tmp*"):
+            tmp.unlink()
+
+    def check_finished(self, settings: dict, n_test: int) -> None:
+        """A finished run is reused only if made by this results version with these settings and
+        number of test episodes."""
+        meta = self.read_meta()
+        n_done = n_test_episodes(read_rows(self.episodes))
+        refuse_reuse(self.path, meta.get("results_version"), meta.get("settings", {}), settings,
+                     "use another --out, or delete it to redo it",
+                     extra=() if n_done == n_test else (f"test episodes: {n_done} -> {n_test}",))
+
+    def load_checkpoint(self, settings: dict | None = None) -> dict:
+        """The selected actor, checked for format and (given `settings`) for being reusable."""
+        ckpt = load_checkpoint(self.actor)
+        if settings is not None:
+            refuse_reuse(self.actor, checkpoint_version(ckpt, self), ckpt.get("settings", {}), settings,
+                         "use another --out, or delete it to retrain it")
+        return ckpt
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A selected actor written by run_experiments' worker, or a UsageError saying what to do."""
+    import torch
+    try:
+        ckpt = torch.load(path, weights_only=True)
+        ok = isinstance(ckpt, dict) and {"actor", "agent", "training", "seed"} <= set(ckpt)
+    except Exception as e:               # truncated, corrupt, or not a torch file at all
+        raise UsageError(f"checkpoint {path} cannot be read ({type(e).__name__}): delete {path.parent} "
+                         "and rerun to retrain it")
+    if not ok:
+        raise UsageError(f"{path} is not a uavtrack checkpoint: delete {path.parent} and rerun to retrain it")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise UsageError(f"{path} was written by an incompatible version of uavtrack (checkpoint format "
+                         f"{ckpt.get('format', 1)}, expected {CHECKPOINT_FORMAT}): delete {path.parent} "
+                         "and rerun to retrain it")
+    return ckpt
+
+
+def checkpoint_version(ckpt: dict, run: RunDir):
+    """The results version that trained a checkpoint: its own field, or (checkpoints written before
+    the field existed, same format) the one its run's meta.json records."""
+    if "results_version" in ckpt:
+        return ckpt["results_version"]
+    return json.loads(run.meta.read_text()).get("results_version") if run.meta.exists() else None
+
+
+def save_checkpoint(run: RunDir, actor_state: dict, agent: str, training: str, seed: int, best_step: int,
+                    settings: dict) -> None:
+    import torch
+    atomic_write(run.actor, lambda tmp: torch.save(
+        {"format": CHECKPOINT_FORMAT, "actor": actor_state, "agent": agent, "training": training, "seed": seed,
+         "best_step": best_step, "settings": settings, "results_version": RESULTS_VERSION}, tmp))
+
+
+def adopt_checkpoint(source: RunDir, run: RunDir, settings: dict) -> None:
+    """Copy a trained run's checkpoint, curve and meta.json into `run`, so that the worker tests it
+    instead of training; refused (nothing copied) if it was made with other settings; nothing when
+    `source` has no checkpoint (the run is trained)."""
+    if not source.actor.exists() or run.actor.exists():
+        return
+    ckpt = load_checkpoint(source.actor)
+    refuse_reuse(source.path, checkpoint_version(ckpt, source), ckpt.get("settings", {}), settings,
+                 "drop --checkpoints-from to train these runs")
+    run.path.mkdir(parents=True, exist_ok=True)
+    for src, dst in ((source.curve, run.curve), (source.meta, run.meta), (source.actor, run.actor)):
+        if src.exists():             # the checkpoint last: it marks the copy whole
+            atomic_write(dst, lambda tmp, src=src: Path(tmp).write_bytes(src.read_bytes()))
+
+
+def check_baselines(base: RunDir, n_test: int) -> None:
+    """Stored baselines are reused only if made by this results version on n_test episodes."""
+    meta = json.loads(base.meta.read_text()) if base.meta.exists() else {}
+    n_done = n_test_episodes(read_rows(base.episodes))
+    refuse_reuse(base.path, meta.get("results_version"), {}, {}, "delete it or use another --out",
+                 extra=() if n_done == n_test else (f"test episodes: {n_done} -> {n_test}",))
+
+
+def training_compute(runs_dir: Path, runs: list) -> str:
+    """The training time of the runs, summed from their meta.json (one process and thread each)."""
+    walls = [json.loads(RunDir(runs_dir / r).meta.read_text()).get("train_wall_s") for r in runs
+             if RunDir(runs_dir / r).meta.exists()]
+    known = [w for w in walls if w is not None]
+    if not known:
+        return ""
+    return (f"Training compute: {sum(known) / 3600:.2f} h summed over {len(known)} runs (`train_wall_s` of each "
+            f"run's meta.json: the run's own training, by whichever command made it, one process on one core; "
+            f"testing adds about a second per run), {sum(known) / len(known) / 60:.1f} min per run.")
