@@ -133,11 +133,9 @@ def step(state: QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray,
     integrated exactly over each physics substep (so the first-order step
     response is exact); the translation uses semi-implicit Euler.  The K
     substeps are computed at once, not in a Python loop: the lags have closed
-    forms and Euler is linear in the thrust accelerations (see _substep_weights).
-    Same numbers as the loop to rounding (tested).  Measured against the loop:
-    5.8x faster at N = 1 (187 -> 32 us), where the per-call overhead of numpy
-    dominates; not faster at N = 1024 (0.75-1.2x, depending on the allocator's
-    state), where the (K, N) temporaries no longer stay in cache.
+    forms and Euler is linear in the thrust accelerations (see _substep_weights):
+    the same numbers as the loop to rounding (tested), without numpy's per-call
+    overhead at small N (docs/performance.md).
     Returns a new state; the input is not modified.
     """
     n_sub, dt = int(round(duration_s / cfg.physics_dt_s)), cfg.physics_dt_s

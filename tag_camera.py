@@ -98,7 +98,7 @@ def _visible(R: np.ndarray, rel_world: np.ndarray, dist: np.ndarray, cfg: Camera
     and its distance (N,).
 
     Corners go to the leading axis, (4, N): numpy reduces over a short leading axis
-    fast, over a short last one slowly (and einsum is ~7x slower than matmul here)."""
+    fast, over a short last one slowly (docs/performance.md)."""
     corners_body = _corners_body(R, rel_world, cfg)                            # (4, N, 3)
     depth = corners_body[..., 0]
     in_front = depth.min(axis=0) > 1e-3

@@ -293,6 +293,18 @@ def test_tag_outside_horizontal_fov_not_visible():
     assert not _vis((1.5, -1.5, 0.0))
 
 
+def test_tag_outside_vertical_fov_not_visible():
+    # level drone, tag 1.5 m ahead at height z: its top corners at z + 0.08 project to
+    # v = 240 - 381.36115 (z + 0.08) / 1.5, inside the image while v >= 0, i.e. z <= 240 * 1.5 / 381.36115 - 0.08
+    # = 0.94399 - 0.08 = 0.86399 m; the bottom edge is the mirror image (v <= 480 while z >= -0.86399 m).
+    assert _vis((1.5, 0.0, 0.86)) and _vis((1.5, 0.0, -0.86))
+    assert not _vis((1.5, 0.0, 0.87)) and not _vis((1.5, 0.0, -0.87))
+    # a positive (nose-down) pitch turns the view down, so the tag leaves through the top sooner;
+    # pitching the nose up by 5 deg brings the tag at 0.87 m back inside.
+    assert _vis((1.5, 0.0, 0.87), pitch=-np.deg2rad(5.0))
+    assert not _vis((1.5, 0.0, 0.80), pitch=np.deg2rad(5.0))
+
+
 def test_tag_range_limits():
     cfg = tc.CameraConfig(min_tag_px=1.0)          # isolate range from apparent size
     assert _vis((5.9, 0.0, 0.0), cfg=cfg)
@@ -1126,6 +1138,76 @@ def test_an_exit_counts_both_axes_at_the_area_bound():
     assert np.all(res["E"][1] > res["E"][0])
 
 
+def test_an_exit_counts_for_the_rest_of_the_episode_even_if_the_uav_flies_back_in():
+    # The UAV starts 0.95 m to the side of the tag, is pushed out past the 1.0 m bound for 10 steps,
+    # then the PD flies it back: from the exit step on, every step counts at the bound (1.0 m, 0.8 m).
+    cfg = ut.EnvConfig()
+    eps = sc.fixed_episodes(np.array([[0, 0.95, 1.0]]), cfg)
+    pd = ut.pd_policy(ut.PDGains(kp=(1.0, 4.0, 4.0), kd=(1.0, 4.0, 4.0)))
+    calls = iter(range(10 ** 6))
+    policy = lambda s, O: np.array([[1.0, 0.0]]) if next(calls) < 10 else pd(s, O)
+    res = ut.evaluate(policy, eps, 150, seed=0, record=True)
+    true_y = res["series"]["true_rel"][:, 0, 0]
+    exit_k = int(np.argmax(np.abs(true_y) > 1.0))
+    assert exit_k > 0 and np.abs(true_y[-1]) < 0.2                # it left, and it came back to the tag
+    assert res["exited"][0]
+    np.testing.assert_array_equal(res["series"]["scored"][exit_k:, 0], [[1.0, 0.8]] * (150 - exit_k))
+    np.testing.assert_allclose(res["E"][0], 100 * np.sqrt(np.mean(res["series"]["scored"][:, 0] ** 2, axis=0)))
+
+
+def test_tune_pd_returns_the_gains_that_flew_best():
+    # Re-fly the returned gains and their grid neighbours on the RP starts, one evaluate per gain set:
+    # the returned set must score no worse than any neighbour, with the search's own score.
+    kp_grid, kd_grid = (2.0, 4.0, 8.0, 16.0, 32.0), (2.0, 4.0, 8.0, 16.0)
+    best = ut.tune_pd(kp_grid=kp_grid, kd_grid=kd_grid)
+    starts, cfg = sc.rp_starts(), ut.EnvConfig()
+
+    def flown(kp, kd):
+        g = ut.PDGains(kp=(1.0, kp, kp), kd=(1.0, kd, kd))
+        return float(ut.evaluate(ut.pd_policy(g), sc.fixed_episodes(starts, cfg), cfg.max_epsd_stps, 0)["E"].mean())
+
+    kp, kd = best.kp[1], best.kd[1]
+    assert best.kp[1] == best.kp[2] and best.kd[1] == best.kd[2] and best.kp[0] == best.kd[0] == 1.0
+    i, j = kp_grid.index(kp), kd_grid.index(kd)
+    neighbours = [(kp_grid[a], kd_grid[b]) for a, b in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1))
+                  if 0 <= a < len(kp_grid) and 0 <= b < len(kd_grid)]
+    assert neighbours
+    mine = flown(kp, kd)
+    assert all(mine <= flown(a, b) for a, b in neighbours)
+
+
+def test_tracking_env_refuses_non_finite_and_wrong_shape_actions():
+    env = ut.TrackingEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()))
+    env.reset(seed=0)
+    for bad, word in ((np.array([[0.1, np.nan], [0.0, 0.0]]), "nan"), (np.array([[np.inf, 0.0], [0.0, 0.0]]), "inf"),
+                      (np.zeros(3), r"shape \(3,\)")):
+        with pytest.raises(ValueError, match=word):
+            env.step(bad)
+    s, *_ = env.step(np.zeros((2, 2)))                     # nothing was flown on the bad actions
+    assert env.steps == 1 and np.isfinite(s).all()
+
+
+def test_paper_tests_score_refuses_a_policy_that_returns_nan_or_the_wrong_shape():
+    import paper_tests
+    with pytest.raises(ValueError, match="nan"):
+        paper_tests.score(lambda s, O: np.full((len(s), 2), np.nan), 2)
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        paper_tests.score(lambda s, O: np.zeros((len(s), 3)), 2)
+    for n in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="n_episodes must be a positive integer"):
+            paper_tests.score(lambda s, O: np.zeros((len(s), 2)), n)
+
+
+def test_validation_flies_with_the_runs_own_reward_config(monkeypatch):
+    seen = []
+    real = ut.evaluate
+    monkeypatch.setattr(trn, "evaluate", lambda *a, **k: seen.append(k.get("reward_cfg")) or real(*a, **k))
+    rc = dataclasses.replace(rw.RewardConfig(), max_rel_pos_m=(1.2, 0.9))
+    trn.train("C", "F", 0, trn.TrainConfig(total_steps=60, pd_explr_stps=30, validate_every=30, n_validation=2),
+              reward_cfg=rc)
+    assert seen and all(r is rc for r in seen)
+
+
 # --------------------------------------------------------------------------- the command line, end to end
 
 def run_cli(*args, cwd=None):
@@ -1837,6 +1919,50 @@ def test_gym_discount_and_reward_scale_price_the_endings_and_a_wrong_discount_is
     env.check_discount(0.9)
     with pytest.raises(ValueError, match=r"discount 0\.9 .* with 0\.99: make both the same"):
         env.check_discount(0.99)
+
+
+@pytest.mark.parametrize("kwargs, word", [({"total_steps": -5}, "total_steps must be a positive"),
+                                          ({"total_steps": 0}, "total_steps must be a positive"),
+                                          ({"pd_explr_stps": -1}, "pd_explr_stps must be a non-negative"),
+                                          ({"discount": 1.0}, r"discount must be in \(0, 1\)"),
+                                          ({"reward_scale": float("nan")}, "reward_scale must be positive"),
+                                          ({"agent": "XY"}, "unknown agent 'XY'"),
+                                          ({"render_mode": "ansi"}, "render_mode must be None or one of"),
+                                          ({"flight": 1}, "unexpected keyword argument 'flight'")])
+def test_gym_make_refuses_bad_arguments_naming_the_value(kwargs, word):
+    with pytest.raises((ValueError, TypeError), match=word):
+        gymnasium.make("UAVTrack-v0", **kwargs)
+
+
+def test_gym_step_refuses_a_nan_action_and_never_flies_on_it():
+    env = gymnasium.make("UAVTrack-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="nan"):
+        env.step(np.array([np.nan, 0.0], np.float32))
+    s, r, *_ = env.step(np.zeros(2, np.float32))
+    assert np.isfinite(s).all() and np.isfinite(r)
+
+
+def test_gym_render_rgb_array_shows_the_tag_where_the_camera_sees_it():
+    env = gymnasium.make("UAVTrack-v0", render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    env.reset(seed=3)
+    img = env.render()
+    assert img.shape == (ug.CAMERA_PANEL_PX[0], ug.CAMERA_PANEL_PX[1] + ug.VIEW_PANEL_PX, 3) and img.dtype == np.uint8
+    # the tag's dark pixels in the camera panel lie where tag_camera projects its corners (half resolution)
+    te = env.unwrapped.tracking_env
+    q, tag = te.quad, te.episodes.targets.position(te.t_s)
+    uv, front = tc.tag_corner_pixels(q.pos, q.roll, q.pitch, q.yaw, tag, te.camera_cfg)
+    assert front.all()
+    cam = img[:, :ug.CAMERA_PANEL_PX[1]]
+    rows, cols = np.nonzero((cam == ug.TAG).all(axis=2))
+    lo, hi = uv[0].min(axis=0) / 2, uv[0].max(axis=0) / 2
+    assert len(rows) > 50 and lo[0] - 1 <= cols.min() and cols.max() <= hi[0] + 1
+    assert lo[1] - 1 <= rows.min() and rows.max() <= hi[1] + 1
+    assert (cam[6:20, 6:20] == ug.SEEN).all()              # the first fix is a detection
+    plain = gymnasium.make("UAVTrack-v0")
+    plain.reset(seed=3)
+    assert plain.render() is None                          # no render_mode: nothing drawn
 
 
 def test_paper_tests_give_the_rows_of_results_csv():

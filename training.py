@@ -141,8 +141,8 @@ def validation_set(training: str, cfg: EnvConfig, tc: TrainConfig) -> tuple:
 def _flushing_denormals(fn):
     """Run fn with denormal floats flushed to zero (x86 FTZ/DAZ), then restore the default.
 
-    Denormals appear late in training and cost ~8 % of the update time here (measured
-    on MLAE-F); the flag is per thread and affects numpy too, so it is not left on."""
+    Denormals appear late in training and slow the updates (docs/performance.md); the
+    flag is per thread and affects numpy too, so it is not left on."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         torch.set_flush_denormal(True)

@@ -37,21 +37,10 @@ import tag_camera
 import training as trn
 import uavtrack as ut
 
-# Observation bounds.  The observation is the *estimate* of (y, z, v_y, v_z); Algorithm 3 ends an
-# episode on the first step where the *true* |y| > 1.0 m or |z| > 0.8 m, so the last observation
-# lies past the area by up to one step of travel plus the estimator's error.  From the physics: the
-# y-z command is at most 2 m/s^2 (no overshoot: first-order attitude and thrust lags, drag only
-# slows), so a UAV starting at rest reaches at most sqrt(2 * 2 m/s^2 * 2 m) = 2.8 m/s across the
-# 2 m wide area in y (2.5 m/s across 1.6 m in z), plus the tag's 0.2 m/s and the 0.28 m/s of its
-# 90 degree turn at a square's corner: 3.3 m/s.  Declared: |v| <= 4.0 m/s; position = area bound + 0.5 m (one 0.1 s
-# step at 4 m/s, plus 0.1 m of estimate error).  Measured on the raw TrackingEnv estimates, each UAV
-# up to its ending: 18 000 UAVs = 5 policies (uniform random actions, held random actions, full
-# thrust, the PD + noise 0.3 and 1.0) x 4 episode kinds (RP starts, training squares, the fixed and
-# square tests) x 300 UAVs x 3 seeds; every random-action UAV but one exited.  Largest values:
-# |y| 1.33 m, |z| 1.04 m, |v_y| 2.41 m/s, |v_z| 2.38 m/s.  (Blinking test episodes, which this env
-# never emits, reach 1.89 m and 5.6 m/s: after a jump the tracker's velocity spikes, and when the
-# next frames are missed it coasts on that spike.)  An estimate past the bounds is clipped to them,
-# with a warning; the test of the bounds checks the unclipped values.
+# Observation bounds (docs/gym.md derives them and says how they were checked): the estimate of
+# (y, z) may pass the area by one step of travel plus the estimator's error, and |v| stays below what a
+# 2 m/s^2 command reaches across the area plus the tag's own motion.  An estimate past the bounds is
+# clipped to them, with a warning.
 AREA_MARGIN_M = 0.5
 SPEED_BOUND_MPS = 4.0
 
