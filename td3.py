@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, asdict
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -72,6 +73,15 @@ class TwinCritic(StackedMLP):
         return self.forward(torch.cat([state, action], dim=1), nets=1)[0]
 
 
+class Minibatch(NamedTuple):
+    state: torch.Tensor          # (B, state_dim)
+    action: torch.Tensor         # (B, action_dim)
+    next_state: torch.Tensor     # (B, state_dim)
+    reward: torch.Tensor         # (B, 1)
+    not_done: torch.Tensor       # (B, 1): 1 - terminated
+    state_action: torch.Tensor   # (B, state_dim + action_dim): [state | action], the critic's input
+
+
 class ReplayBuffer:
     """Ring buffer of transitions, one preallocated row per transition:
     [state | action | reward | not_done | next_state].  A minibatch is one gather
@@ -81,6 +91,10 @@ class ReplayBuffer:
         self.size, self.ptr, self.count = size, 0, 0
         self.state_dim, self.action_dim = state_dim, action_dim
         self.rows = torch.zeros(size, 2 * state_dim + action_dim + 2)
+        sd, ad = state_dim, action_dim
+        self.columns = {"state": slice(0, sd), "action": slice(sd, sd + ad), "reward": slice(sd + ad, sd + ad + 1),
+                        "not_done": slice(sd + ad + 1, sd + ad + 2), "next_state": slice(sd + ad + 2, None),
+                        "state_action": slice(0, sd + ad)}      # a row's fields, as column slices
 
     def add(self, state, action, next_state, reward, terminated) -> None:
         """Add a batch of transitions (leading axis) or a single one."""
@@ -100,7 +114,7 @@ class ReplayBuffer:
 
     def rewards(self) -> np.ndarray:
         """The stored rewards, in insertion order while the buffer has not wrapped, (count,)."""
-        return self.rows[:self.count, self.state_dim + self.action_dim].numpy().copy()
+        return self.rows[:self.count, self.columns["reward"]].numpy()[:, 0].copy()
 
     def set_rewards(self, reward: np.ndarray) -> None:
         """Relabel: replace the rewards of the stored transitions (rows 0..count-1), e.g. when
@@ -108,14 +122,12 @@ class ReplayBuffer:
         reward = np.asarray(reward, np.float32).reshape(-1)
         if reward.shape[0] != self.count:
             raise ValueError(f"{reward.shape[0]} rewards for {self.count} stored transitions")
-        self.rows[:self.count, self.state_dim + self.action_dim] = torch.from_numpy(reward)
+        self.rows[:self.count, self.columns["reward"]] = torch.from_numpy(reward)[:, None]
 
-    def sample(self, batch_size: int, generator: torch.Generator):
-        """(state, action, next_state, reward, not_done, state_action) of a uniform minibatch."""
+    def sample(self, batch_size: int, generator: torch.Generator) -> Minibatch:
+        """A uniform minibatch (with replacement) of the stored transitions."""
         batch = self.rows[torch.randint(0, self.count, (batch_size,), generator=generator)]
-        sd, ad = self.state_dim, self.action_dim
-        return (batch[:, :sd], batch[:, sd:sd + ad], batch[:, sd + ad + 2:], batch[:, sd + ad:sd + ad + 1],
-                batch[:, sd + ad + 1:sd + ad + 2], batch[:, :sd + ad])
+        return Minibatch(*(batch[:, self.columns[field]] for field in Minibatch._fields))
 
 
 class TD3:

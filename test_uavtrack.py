@@ -783,6 +783,21 @@ def test_td3_iteration_matches_an_autograd_reference():
             torch.testing.assert_close(p, q.detach(), rtol=1e-4, atol=1e-6)
 
 
+def test_td3_replay_buffer_minibatch_fields_are_the_added_transition():
+    s, a, s2 = np.array([1, 2, 3, 4.]), np.array([-0.5, 0.25]), np.array([5, 6, 7, 8.])
+    buffer = ReplayBuffer(4, 2, 10)
+    buffer.add(s, a, s2, 1.5, True)
+    b = buffer.sample(3, torch.Generator().manual_seed(0))
+    for got, want in [(b.state, s), (b.action, a), (b.next_state, s2), (b.reward, [1.5]), (b.not_done, [0.0]),
+                      (b.state_action, np.concatenate([s, a]))]:
+        np.testing.assert_array_equal(got.numpy(), np.tile(np.asarray(want, np.float32), (3, 1)))
+    buffer.add(s2, -a, s, -0.5, False)
+    np.testing.assert_array_equal(buffer.rewards(), [1.5, -0.5])
+    buffer.set_rewards(np.array([-1.0, 2.0]))
+    np.testing.assert_array_equal(buffer.rewards(), [-1.0, 2.0])
+    np.testing.assert_array_equal(buffer.rows[1].numpy(), np.concatenate([s2, -a, [2.0, 1.0], s]))
+
+
 def test_bellman_target_terminated_vs_bootstrapped_first_loss():
     # One transition copied through the whole buffer, so every minibatch is that transition and the
     # first critic loss is sum_k (Q_k(s, a) - y)^2 with the critic as it was before the step.
