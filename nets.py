@@ -11,6 +11,11 @@ for the totals): the whole of it 1.26-1.40x the autograd version it replaced;
 the items below say what each piece bought.  `test_uavtrack.py` checks every
 gradient against autograd and a whole TD3 iteration against torch.optim.
 
+The backward pass reads the activations its forward pass kept, so it takes the
+forward's output as a receipt: if another forward of the same network ran in
+between (and replaced those activations), backward raises instead of returning
+wrong gradients.
+
 Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out),
 biases b_l (G, 1, out); layer l computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l)
 except after the last layer, which is returned as is.
@@ -42,6 +47,7 @@ class StackedMLP:
             for p in (w, b):
                 p.copy_(torch.rand(p.shape, generator=generator) * (2 * bound) - bound)
         self._inputs = [None] * len(self.weights)   # x_l of the last forward pass, for backward()
+        self._output = None                          # what the last forward pass returned: backward's receipt
 
     @staticmethod
     def _views(flat: torch.Tensor, shapes: list) -> tuple:
@@ -68,6 +74,7 @@ class StackedMLP:
                 x = torch.bmm(x, w[:nets]).add_(b[:nets])   # outer product in backward)
             if l < last:
                 x.relu_()
+        self._output = x
         return x
 
     __call__ = forward
@@ -76,13 +83,20 @@ class StackedMLP:
         """Is layer l computed in bfloat16?  Only the hidden-to-hidden layers, and only when asked."""
         return self.bf16_hidden and 0 < l < len(self.weights) - 1
 
-    def backward(self, grad_out: torch.Tensor, param_grads: bool = True, input_grad: bool = False):
-        """Back-propagate d loss / d output (nets, B, out) through the last forward pass.
+    def backward(self, output: torch.Tensor, grad_out: torch.Tensor, param_grads: bool = True,
+                 input_grad: bool = False):
+        """Back-propagate d loss / d output (nets, B, out) through the forward pass that returned
+        `output` (or a view of it); raises if another forward of this network ran since.
 
         Writes d loss / d parameters into `grad` when `param_grads` (networks not
         in that forward pass get no gradient written); returns d loss / d input
         (nets, B, in) when `input_grad`, else None.
         """
+        kept = self._output
+        if kept is None or (output is not kept and output._base is not kept):
+            raise RuntimeError(f"{type(self).__name__}.backward: `output` is not what this network's last "
+                               "forward pass returned; another forward of the same network ran in between and "
+                               "replaced the activations backward needs (call backward before the next forward)")
         g = grad_out
         nets = g.shape[0]
         for l in reversed(range(len(self.weights))):
@@ -114,7 +128,7 @@ class StackedMLP:
         new.flat, new.grad = self.flat.clone(), torch.zeros_like(self.grad)
         new.weights, new.biases = self._views(new.flat, shapes)
         new.grad_weights, new.grad_biases = self._views(new.grad, shapes)
-        new._inputs = [None] * len(self.weights)
+        new._inputs, new._output = [None] * len(self.weights), None
         return new
 
     def state_dict(self) -> dict:

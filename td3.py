@@ -45,16 +45,22 @@ class Actor(StackedMLP):
     def __init__(self, state_dim: int, action_dim: int, hidden: int, max_action: float, generator, bf16=False):
         super().__init__([state_dim, hidden, hidden, action_dim], 1, generator, bf16)
         self.max_action = max_action
+        self._mlp_out = self._action = None          # the last call's MLP output and action, for backward
 
     def __call__(self, state: torch.Tensor) -> torch.Tensor:
         """Actions (B, action_dim) for states (B, state_dim)."""
-        self._action = self.max_action * torch.tanh(self.forward(state)[0])
+        self._mlp_out = self.forward(state)
+        self._action = self.max_action * torch.tanh(self._mlp_out[0])
         return self._action
 
-    def backward_from_action(self, grad_action: torch.Tensor) -> None:
-        """Parameter gradients from d loss / d action of the last call (d tanh(z)/dz = 1 - tanh^2)."""
+    def backward_from_action(self, action: torch.Tensor, grad_action: torch.Tensor) -> None:
+        """Parameter gradients from d loss / d action of the call that returned `action`
+        (d tanh(z)/dz = 1 - tanh^2); raises if the actor ran again since."""
+        if action is not self._action:
+            raise RuntimeError("Actor.backward_from_action: `action` is not what the actor's last call "
+                               "returned; the actor ran again in between (call backward before the next call)")
         a, m = self._action, self.max_action
-        self.backward((grad_action * (m - a * a / m))[None])
+        self.backward(self._mlp_out, (grad_action * (m - a * a / m))[None])
 
 
 class TwinCritic(StackedMLP):
@@ -176,18 +182,20 @@ class TD3:
         target_q = torch.addcmul(reward, not_done, target_q, value=cfg.discount)
 
         # Critic step: both critics regress onto the same target.
-        td_error = self.critic.forward(state_action) - target_q                  # (2, B, 1)
+        q = self.critic.forward(state_action)                                    # (2, B, 1)
+        td_error = q - target_q
         critic_loss = td_error.square().sum() / B
-        self.critic.backward(td_error.mul_(2.0 / B))
+        self.critic.backward(q, td_error.mul_(2.0 / B))
         self.critic_optimizer.step()
         out = {"critic_loss": critic_loss.item()}
 
         # Delayed policy update: the actor and the targets move every policy_delay critic steps.
         if self.total_it % cfg.policy_delay == 0:
-            q1 = self.critic.q1(state, self.actor(state))
-            grad_x = self.critic.backward(torch.full_like(q1, -1.0 / B)[None], param_grads=False,
+            pi = self.actor(state)
+            q1 = self.critic.q1(state, pi)
+            grad_x = self.critic.backward(q1, torch.full_like(q1, -1.0 / B)[None], param_grads=False,
                                           input_grad=True)                         # d(-mean Q1)/d[s, a]
-            self.actor.backward_from_action(grad_x[0, :, self.state_dim:])
+            self.actor.backward_from_action(pi, grad_x[0, :, self.state_dim:])
             self.actor_optimizer.step()
             # Soft target updates: theta' <- tau theta + (1 - tau) theta', one vector op per network.
             self.critic_target.flat.lerp_(self.critic.flat, cfg.tau)

@@ -660,8 +660,7 @@ def test_twin_critic_heads_independent_and_shape():
         torch.testing.assert_close(h @ c.weights[2][k] + c.biases[2][k], q[k])
     # no cross-talk: back-propagating Q1 alone writes gradients into head 1's slices only
     c.grad.fill_(7.0)
-    c.q1(s, a)
-    c.backward(torch.full((1, 7, 1), 0.3))
+    c.backward(c.q1(s, a), torch.full((1, 7, 1), 0.3))
     for g in c.grad_weights + c.grad_biases:
         assert torch.all(g[1] == 7.0)
         assert torch.count_nonzero(g[0] - 7.0) > 0
@@ -686,7 +685,7 @@ def test_hand_written_backward_matches_autograd(nets):
     grad_out = torch.randn(nets, 11, 3, generator=gen)
     net.grad.zero_()
     out = net.forward(x, nets=nets)
-    grad_x = net.backward(grad_out, input_grad=True)
+    grad_x = net.backward(out, grad_out, input_grad=True)
     ref_params = [p[:nets].clone().requires_grad_() for p in net.parameters()]
     ref_x = x.clone().requires_grad_()
     ref_out = _autograd_mlp(ref_params, ref_x, 3)
@@ -699,8 +698,8 @@ def test_hand_written_backward_matches_autograd(nets):
             assert torch.count_nonzero(mine[1]) == 0          # the network not run gets no gradient
     # param_grads=False leaves the gradients alone and still returns d loss / d input
     before = net.grad.clone()
-    net.forward(x, nets=nets)
-    torch.testing.assert_close(net.backward(grad_out, param_grads=False, input_grad=True), ref_x.grad)
+    again = net.forward(x, nets=nets)
+    torch.testing.assert_close(net.backward(again, grad_out, param_grads=False, input_grad=True), ref_x.grad)
     assert torch.equal(net.grad, before)
 
 
@@ -714,8 +713,8 @@ def test_bf16_hidden_layers_stay_close_to_fp32():
     gen = torch.Generator().manual_seed(0)
     x, g = torch.randn(2, 256, 6, generator=gen), torch.randn(2, 256, 1, generator=gen)
     out32, out16 = fp32.forward(x), bf16.forward(x)
-    fp32.backward(g)
-    bf16.backward(g)
+    fp32.backward(out32, g)
+    bf16.backward(out16, g)
     rel = lambda a, b: float((a - b).norm() / b.norm())
     assert rel(out16, out32) < 5e-3 and rel(bf16.grad, fp32.grad) < 8e-2
     assert not torch.equal(out16, out32)                          # it really ran in bf16
@@ -781,6 +780,47 @@ def test_td3_iteration_matches_an_autograd_reference():
                       (agent.critic_target, critic_t)]:
         for p, q in zip(mine.parameters(), ref):
             torch.testing.assert_close(p, q.detach(), rtol=1e-4, atol=1e-6)
+
+
+def test_nets_backward_after_another_forward_raises():
+    # forward A, forward B, backward of A: the activations kept are B's, so A's gradients cannot be had.
+    from nets import StackedMLP
+    net = StackedMLP([6, 32, 16, 3], 2, torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(2)
+    x, y, g = torch.randn(2, 11, 6, generator=gen), torch.randn(2, 11, 6, generator=gen), torch.ones(2, 11, 3)
+    with pytest.raises(RuntimeError, match="another forward of the same network ran in between"):
+        net.backward(torch.zeros(2, 11, 3), g)                                # no forward at all
+    out_x = net.forward(x)
+    net.forward(y)
+    with pytest.raises(RuntimeError, match="another forward of the same network ran in between"):
+        net.backward(out_x, g)
+    with pytest.raises(RuntimeError, match="another forward"):
+        net.backward(out_x[:1], g[:1])                                        # a view of the stale output
+    # the last forward's output, or a view of it, is accepted: B's gradient equals a fresh B pass's
+    out_y = net.forward(y)
+    net.backward(out_y, g)
+    fresh = net.grad.clone()
+    net.forward(x)
+    net.backward(net.forward(y), g)
+    assert torch.equal(net.grad, fresh)
+    net.backward(net.forward(y[:1], nets=1)[0][None], g[:1])          # a view of it (as TwinCritic.q1 returns)
+
+
+def test_td3_actor_backward_after_another_call_raises():
+    agent = TD3(4, 2, 1.0, SMALL, seed=0)
+    s = torch.randn(5, 4, generator=torch.Generator().manual_seed(0))
+    pi = agent.actor(s)
+    agent.select_action(np.zeros(4))                  # action selection between the forward and its backward
+    with pytest.raises(RuntimeError, match="the actor ran again in between"):
+        agent.actor.backward_from_action(pi, torch.ones(5, 2))
+    pi = agent.actor(s)
+    agent.actor.forward(s)                            # a bare forward of the MLP is caught too
+    with pytest.raises(RuntimeError, match="another forward of the same network ran in between"):
+        agent.actor.backward_from_action(pi, torch.ones(5, 2))
+    # target networks are separate objects: their forwards do not disturb the online networks
+    pi = agent.actor(s)
+    agent.actor_target(s)
+    agent.actor.backward_from_action(pi, torch.ones(5, 2))
 
 
 def test_td3_replay_buffer_minibatch_fields_are_the_added_transition():
