@@ -9,7 +9,8 @@ that Adam and the soft target update are a few vector operations each.
 Measured (interleaved A/B in one process, `python run_experiments.py --bench`
 for the totals): the whole of it 1.26-1.40x the autograd version it replaced;
 the items below say what each piece bought.  `test_uavtrack.py` checks every
-gradient against autograd and a whole TD3 iteration against torch.optim.
+gradient against autograd and whole TD3 iterations against the autograd
+reference (experiments/reference_td3.py).
 
 The backward pass reads the activations its forward pass kept, so it takes the
 forward's output as a receipt: if another forward of the same network ran in

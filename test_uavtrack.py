@@ -739,49 +739,6 @@ def test_flat_adam_matches_torch_optim_adam():
     assert (p_mine - start).abs().min() > 1e-3                  # every coordinate moved
 
 
-def test_td3_iteration_matches_an_autograd_reference():
-    # Two TD3 iterations (critic only, then critic + actor + targets) against the same update written with
-    # autograd and torch.optim.Adam on copies of the networks, from the same minibatches and target noise.
-    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
-    agent = TD3(4, 2, 1.0, cfg, seed=0)
-    _fill(agent)
-    clone = lambda net: [p.clone().requires_grad_() for p in net.parameters()]
-    actor, critic = clone(agent.actor), clone(agent.critic)
-    actor_t, critic_t = [p.detach() for p in clone(agent.actor_target)], [p.detach() for p in clone(agent.critic_target)]
-    opt_a, opt_c = torch.optim.Adam(actor, lr=cfg.actor_lr), torch.optim.Adam(critic, lr=cfg.critic_lr)
-    mu = lambda params, s: torch.tanh(_autograd_mlp(params, s[None], 3)[0])
-    Q = lambda params, s, a: _autograd_mlp(params, torch.cat([s, a], 1).expand(2, -1, -1), 3)
-    gen = torch.Generator()
-    gen.set_state(agent.generator.get_state())
-    rows = agent.buffer.rows[:agent.buffer.count]
-    for it in (1, 2):
-        batch = rows[torch.randint(0, agent.buffer.count, (cfg.batch_size,), generator=gen)]
-        s, a, r, nd, s2 = batch[:, :4], batch[:, 4:6], batch[:, 6:7], batch[:, 7:8], batch[:, 8:]
-        noise = (torch.randn(a.shape, generator=gen) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-        with torch.no_grad():
-            a2 = (mu(actor_t, s2) + noise).clamp(-1, 1)
-            y = r + nd * cfg.discount * Q(critic_t, s2, a2).min(dim=0).values
-        critic_loss = ((Q(critic, s, a) - y) ** 2).mean(dim=(1, 2)).sum()
-        opt_c.zero_grad()
-        critic_loss.backward()
-        opt_c.step()
-        out = agent.train()
-        assert out["critic_loss"] == pytest.approx(critic_loss.item(), rel=1e-5)
-        if it == 2:
-            actor_loss = -Q(critic, s, mu(actor, s))[0].mean()
-            opt_a.zero_grad()
-            actor_loss.backward()          # critic grads are computed too but not used: opt_c does not step
-            opt_a.step()
-            with torch.no_grad():
-                for t, o in zip(actor_t + critic_t, actor + critic):
-                    t.lerp_(o, cfg.tau)
-            assert out["actor_loss"] == pytest.approx(actor_loss.item(), rel=1e-5)
-    for mine, ref in [(agent.actor, actor), (agent.critic, critic), (agent.actor_target, actor_t),
-                      (agent.critic_target, critic_t)]:
-        for p, q in zip(mine.parameters(), ref):
-            torch.testing.assert_close(p, q.detach(), rtol=1e-4, atol=1e-6)
-
-
 def test_nets_backward_after_another_forward_raises():
     # forward A, forward B, backward of A: the activations kept are B's, so A's gradients cannot be had.
     from nets import StackedMLP
@@ -836,6 +793,32 @@ def test_td3_replay_buffer_minibatch_fields_are_the_added_transition():
     buffer.set_rewards(np.array([-1.0, 2.0]))
     np.testing.assert_array_equal(buffer.rewards(), [-1.0, 2.0])
     np.testing.assert_array_equal(buffer.rows[1].numpy(), np.concatenate([s2, -a, [2.0, 1.0], s]))
+
+
+def test_td3_train_matches_the_autograd_reference():
+    # td3.TD3.train (gradients by hand, flat Adam, one-vector soft updates) against experiments/reference_td3.py
+    # (torch.nn, autograd, torch.optim.Adam) started from the same weights, sharing the replay buffer, with a
+    # copy of the agent's generator: the same minibatches and target noise.  Six iterations at policy_delay 2:
+    # three critic-only steps and three with the delayed actor step and the soft target updates.
+    from experiments.reference_td3 import ReferenceTD3, load_stacked
+    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, discount=0.9, tau=0.05, policy_noise=0.3,
+                    noise_clip=0.4, actor_lr=1e-3, critic_lr=2e-3)   # not the defaults: each is read from cfg
+    agent = TD3(4, 2, 2.0, cfg, seed=0)                               # max_action 2: the noise scales with it
+    _fill(agent)
+    ref = ReferenceTD3(agent)
+    for it in range(1, 7):
+        mine, theirs = agent.train(), ref.train()
+        assert set(mine) == set(theirs) == ({"critic_loss", "actor_loss"} if it % 2 == 0 else {"critic_loss"})
+        for k in mine:
+            assert mine[k] == pytest.approx(theirs[k], rel=1e-6), (it, k)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        expected = copy.deepcopy(getattr(ref, name))
+        load_stacked(expected, getattr(agent, name))                # the agent's weights in nn.Linear layout
+        for p, q in zip(expected.parameters(), getattr(ref, name).parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7, msg=name)
+        moved = copy.deepcopy(expected)
+        load_stacked(moved, getattr(TD3(4, 2, 2.0, cfg, seed=0), name))  # and they did move from the start
+        assert not all(torch.equal(p, q) for p, q in zip(moved.parameters(), expected.parameters())), name
 
 
 def test_bellman_target_terminated_vs_bootstrapped_first_loss():

@@ -2,9 +2,10 @@
 
 Prints one table and writes it to DIR/bench.json:
   (a) simulator vehicle-steps/s (dynamics + camera + reward) at N = 1 and N = 1024;
-  (b) TD3 updates/s of td3.py and of a plain reference update written here the
-      obvious way (two critic modules, default Adam, per-parameter soft update),
-      interleaved repeats in one process, and their ratio;
+  (b) TD3 updates/s of td3.py and of the plain reference update
+      (experiments/reference_td3.py: torch.nn modules, autograd, default Adam,
+      per-parameter soft update) on the same buffer, interleaved repeats in one
+      process, and their ratio;
   (c) the FLOP ceiling of one update from the layer sizes and the matmul rate
       measured in the same run, and the fraction td3.py reaches;
   (d) end-to-end training env-steps/s, one run on one core and two runs on two
@@ -15,7 +16,6 @@ Medians of several repeats; on a shared machine the ratios are what count.
 """
 from __future__ import annotations
 
-import copy
 import json
 import multiprocessing as mp
 import time
@@ -23,16 +23,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
 
 import rewards as rw
 import scenarios as sc
 import training as trn
 import uavtrack as ut
+from experiments.reference_td3 import ReferenceTD3
 from td3 import TD3, TD3Config
 
-STATE_DIM, ACTION_DIM, HIDDEN, BATCH = 4, 2, 256, 256
+STATE_DIM, ACTION_DIM, HIDDEN, BATCH = 4, 2, TD3Config().hidden, TD3Config().batch_size
 
 
 # --------------------------------------------------------------------------- (a) simulator
@@ -48,47 +47,7 @@ def sim_steps_per_s(n: int, steps: int) -> float:
     return n * steps / (time.perf_counter() - t)
 
 
-# --------------------------------------------------------------------------- (b) plain reference TD3 update
-
-class PlainTD3:
-    """Fujimoto-style update, written the straightforward way, for comparison only."""
-
-    def __init__(self):
-        mlp = lambda i, o: nn.Sequential(nn.Linear(i, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(),
-                                         nn.Linear(HIDDEN, o))
-        self.actor, self.q1, self.q2 = mlp(STATE_DIM, ACTION_DIM), mlp(STATE_DIM + ACTION_DIM, 1), \
-            mlp(STATE_DIM + ACTION_DIM, 1)
-        self.actor_t, self.q1_t, self.q2_t = (copy.deepcopy(m) for m in (self.actor, self.q1, self.q2))
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
-        self.critic_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=3e-4)
-        n = 100_000
-        self.s, self.a = torch.randn(n, STATE_DIM), torch.rand(n, ACTION_DIM) * 2 - 1
-        self.s2, self.r, self.nd = torch.randn(n, STATE_DIM), torch.randn(n, 1), torch.ones(n, 1)
-        self.it = 0
-
-    def train(self):
-        self.it += 1
-        idx = np.random.randint(0, len(self.s), BATCH)
-        s, a, s2, r, nd = (torch.as_tensor(x.numpy()[idx]) for x in (self.s, self.a, self.s2, self.r, self.nd))
-        with torch.no_grad():
-            noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
-            a2 = (torch.tanh(self.actor_t(s2)) + noise).clamp(-1, 1)
-            sa2 = torch.cat([s2, a2], 1)
-            y = r + nd * 0.99 * torch.min(self.q1_t(sa2), self.q2_t(sa2))
-        sa = torch.cat([s, a], 1)
-        loss = F.mse_loss(self.q1(sa), y) + F.mse_loss(self.q2(sa), y)
-        self.critic_opt.zero_grad()
-        loss.backward()
-        self.critic_opt.step()
-        if self.it % 2 == 0:
-            actor_loss = -self.q1(torch.cat([s, torch.tanh(self.actor(s))], 1)).mean()
-            self.actor_opt.zero_grad()
-            actor_loss.backward()
-            self.actor_opt.step()
-            for net, tgt in ((self.actor, self.actor_t), (self.q1, self.q1_t), (self.q2, self.q2_t)):
-                for p, pt in zip(net.parameters(), tgt.parameters()):
-                    pt.data.copy_(0.005 * p.data + 0.995 * pt.data)
-
+# --------------------------------------------------------------------------- (b) td3.py vs the reference update
 
 def shipped_td3(bf16_hidden: bool = False) -> TD3:
     agent = TD3(STATE_DIM, ACTION_DIM, 1.0, TD3Config(buffer_size=100_000, bf16_hidden=bf16_hidden), seed=0)
@@ -168,7 +127,7 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
     sim1 = np.median([sim_steps_per_s(1, sim_steps[0]) for _ in range(repeats)])
     sim1024 = np.median([sim_steps_per_s(1024, sim_steps[1]) for _ in range(repeats)])
     trains = {"td3": shipped_td3().train, "td3_bf16": shipped_td3(bf16_hidden=True).train,
-              "plain": PlainTD3().train}
+              "plain": ReferenceTD3(shipped_td3()).train}
     rates = {k: [] for k in (*trains, "mm32", "mm16")}
     for _ in range(repeats):                                   # interleaved, same conditions
         for k, train in trains.items():
