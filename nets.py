@@ -1,16 +1,14 @@
 """TD3's networks with the chain rule written out, and Adam on a flat parameter vector.
 
 Why by hand: at TD3's sizes (batch 256, two hidden layers of 256) one update
-is about a dozen 256x256x256 matmuls, ~2.7 ms of arithmetic on one core here,
-and autograd plus torch.optim add milliseconds of bookkeeping around them.
+is about a dozen 256x256x256 matmuls, and autograd plus torch.optim add
+bookkeeping of the same order around them (`python run_experiments.py --bench`
+compares the two; docs/performance.md has the numbers).
 A network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2: the
 twin critics Q1 and Q2) whose parameters are views into one flat tensor, so
 that Adam and the soft target update are a few vector operations each.
-Measured (interleaved A/B in one process, `python run_experiments.py --bench`
-for the totals): the whole of it 1.26-1.40x the autograd version it replaced;
-the items below say what each piece bought.  `test_uavtrack.py` checks every
-gradient against autograd and whole TD3 iterations against the autograd
-reference (experiments/reference_td3.py).
+`test_uavtrack.py` checks every gradient against autograd and whole TD3
+iterations against the autograd reference (experiments/reference_td3.py).
 
 The backward pass reads the activations its forward pass kept, so it takes the
 forward's output as a receipt: if another forward of the same network ran in
@@ -28,7 +26,7 @@ import math
 import torch
 
 # relu'(z) g as one kernel: g where the layer's output is > 0 (the same as z > 0), else 0
-# (10x faster here than g * (x > 0), which materialises a boolean mask and promotes it).
+# (g * (x > 0) would materialise a boolean mask and promote it).
 _relu_backward = torch.ops.aten.threshold_backward
 
 
@@ -71,8 +69,8 @@ class StackedMLP:
             self._inputs[l] = x
             if self._low(l):                           # bfloat16 operands and product (fp32 accumulation), back to fp32
                 x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
-            else:                                      # bmm + in-place bias: 1.06x over baddbmm (with the
-                x = torch.bmm(x, w[:nets]).add_(b[:nets])   # outer product in backward)
+            else:                                      # bmm + in-place bias rather than baddbmm: measured faster
+                x = torch.bmm(x, w[:nets]).add_(b[:nets])
             if l < last:
                 x.relu_()
         self._output = x
@@ -146,8 +144,8 @@ class Adam:
     """Adam (Kingma & Ba, 2015) on one flat parameter vector, torch.optim.Adam's arithmetic
     (bias-corrected moments, eps outside the square root): five vector operations per step.
 
-    As fast as torch.optim.Adam(fused=True) on the same flat vector (0.99x, measured), and
-    unlike it does not import torch._dynamo (~1.5 s per process) on construction."""
+    As fast as torch.optim.Adam(fused=True) on the same flat vector, and unlike it does not
+    import torch._dynamo (a slow import, once per process) on construction."""
 
     def __init__(self, param: torch.Tensor, grad: torch.Tensor, lr: float,
                  betas: tuple = (0.9, 0.999), eps: float = 1e-8):

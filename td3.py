@@ -36,7 +36,7 @@ class TD3Config:
     policy_delay: int = 2        # Fujimoto default, critic updates per actor update
     expl_noise: float = 0.1      # Fujimoto default, Gaussian exploration noise (x max_action)
     buffer_size: int = 1_000_000  # Fujimoto default
-    bf16_hidden: bool = False    # opt-in: hidden-layer matmuls in bfloat16 (AMX), 1.3x the fp32 updates; README (performance)
+    bf16_hidden: bool = False    # opt-in: hidden-layer matmuls in bfloat16 (AMX), faster updates; docs/performance.md
 
 
 class Actor(StackedMLP):
@@ -65,8 +65,8 @@ class Actor(StackedMLP):
 
 class TwinCritic(StackedMLP):
     """Q1 and Q2 on [s, a]: two independent (state+action) -> hidden -> hidden -> 1 networks,
-    stacked so that each layer is one batched matmul for the pair (measured: the same speed
-    as two separate matmuls, 0.99x; kept because the pair is then one line per layer)."""
+    stacked so that each layer is one batched matmul for the pair (no faster than two separate
+    matmuls; kept because the pair is then one line per layer)."""
 
     def __init__(self, state_dim: int, action_dim: int, hidden: int, generator, bf16=False):
         super().__init__([state_dim + action_dim, hidden, hidden, 1], 2, generator, bf16)
@@ -91,7 +91,7 @@ class Minibatch(NamedTuple):
 class ReplayBuffer:
     """Ring buffer of transitions, one preallocated row per transition:
     [state | action | reward | not_done | next_state].  A minibatch is one gather
-    whose columns are the fields (one index op instead of five: ~80 us, ~2 % of an update)."""
+    whose columns are the fields (one index op instead of five)."""
 
     def __init__(self, state_dim: int, action_dim: int, size: int):
         self.size, self.ptr, self.count = size, 0, 0
