@@ -15,7 +15,7 @@ import torch
 import rewards as rw
 from scenarios import concat_episodes, scenario_episodes
 from td3 import TD3, TD3Config
-from uavtrack import Curriculum, EnvConfig, TrackingEnv, actor_policy, evaluate, pd_action
+from uavtrack import ACTION_DIM, MAX_ACTION, STATE_DIM, Curriculum, EnvConfig, TrackingEnv, actor_policy, evaluate, pd_action
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     curriculum = tc.curriculum(training, reward_cfg)       # raises on a training other than F or FM
     run = f"{agent_label}-{training}-s{seed}"
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
-    agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
+    agent = TD3(STATE_DIM, ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed)
     env = TrackingEnv(1, None, agent_type, env_cfg, reward_cfg, seed=seed, curriculum=curriculum,
                       start_jitter_m=tc.start_jitter_m)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
@@ -194,7 +194,7 @@ def check_finite(run: str, step: int, **quantities) -> None:
 
 def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
     """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of)."""
-    agent = TD3(4, 2, 1.0, dataclasses.replace(td3_cfg, buffer_size=1))
+    agent = TD3(STATE_DIM, ACTION_DIM, MAX_ACTION, dataclasses.replace(td3_cfg, buffer_size=1))
     agent.actor.load_state_dict(actor_state)
     return agent
 

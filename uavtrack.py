@@ -99,6 +99,10 @@ class Curriculum:
 
 # --------------------------------------------------------------------------- environment
 
+# The learner's side of the env (Sec. III.C-D): s_t = (y_rel, z_rel, vy_rel, vz_rel), a_t = (c_y, c_z) in [-1, 1]^2.
+STATE_DIM, ACTION_DIM, MAX_ACTION = 4, 2, 1.0
+
+
 class TrackingEnv:
     """N UAVs tracking N tags; Gymnasium-style API without requiring gymnasium.
 

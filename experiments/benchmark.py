@@ -31,7 +31,7 @@ import uavtrack as ut
 from experiments.reference_td3 import ReferenceTD3
 from td3 import TD3, TD3Config
 
-STATE_DIM, ACTION_DIM, HIDDEN, BATCH = 4, 2, TD3Config().hidden, TD3Config().batch_size
+STATE_DIM, ACTION_DIM, HIDDEN, BATCH = ut.STATE_DIM, ut.ACTION_DIM, TD3Config().hidden, TD3Config().batch_size
 
 
 # --------------------------------------------------------------------------- (a) simulator
@@ -50,7 +50,7 @@ def sim_steps_per_s(n: int, steps: int) -> float:
 # --------------------------------------------------------------------------- (b) td3.py vs the reference update
 
 def shipped_td3(bf16_hidden: bool = False) -> TD3:
-    agent = TD3(STATE_DIM, ACTION_DIM, 1.0, TD3Config(buffer_size=100_000, bf16_hidden=bf16_hidden), seed=0)
+    agent = TD3(STATE_DIM, ACTION_DIM, ut.MAX_ACTION, TD3Config(buffer_size=100_000, bf16_hidden=bf16_hidden), seed=0)
     n = 100_000
     agent.buffer.add(np.random.randn(n, STATE_DIM), np.random.uniform(-1, 1, (n, ACTION_DIM)),
                      np.random.randn(n, STATE_DIM), np.random.randn(n), np.zeros(n))
