@@ -94,8 +94,9 @@ class StackedMLP:
         kept = self._output
         if kept is None or (output is not kept and output._base is not kept):
             raise RuntimeError(f"{type(self).__name__}.backward: `output` is not what this network's last "
-                               "forward pass returned; another forward of the same network ran in between and "
-                               "replaced the activations backward needs (call backward before the next forward)")
+                               "forward pass returned (another forward of the same network ran in between and "
+                               "replaced the activations backward needs, or none ran): call backward before "
+                               "the network's next forward")
         g = grad_out
         nets = g.shape[0]
         for l in reversed(range(len(self.weights))):
