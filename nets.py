@@ -1,15 +1,19 @@
 """TD3's networks with the chain rule written out, and Adam on a flat parameter vector.
 
 Why by hand: at TD3's sizes (batch 256, two hidden layers of 256) one update
-is about a dozen 256x256x256 matmuls, ~2.7 ms of arithmetic on one core here,
-and autograd plus torch.optim add milliseconds of bookkeeping around them.
+is about a dozen 256x256x256 matmuls, and autograd plus torch.optim add
+bookkeeping of the same order around them (`python run_experiments.py --bench`
+compares the two; docs/performance.md has the numbers).
 A network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2: the
 twin critics Q1 and Q2) whose parameters are views into one flat tensor, so
 that Adam and the soft target update are a few vector operations each.
-Measured (interleaved A/B in one process, `python run_experiments.py --bench`
-for the totals): the whole of it 1.26-1.40x the autograd version it replaced;
-the items below say what each piece bought.  `test_uavtrack.py` checks every
-gradient against autograd and a whole TD3 iteration against torch.optim.
+`test_uavtrack.py` checks every gradient against autograd and whole TD3
+iterations against the autograd reference (experiments/reference_td3.py).
+
+The backward pass reads the activations its forward pass kept, so it takes the
+forward's output as a receipt: if another forward of the same network ran in
+between (and replaced those activations), backward raises instead of returning
+wrong gradients.
 
 Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out),
 biases b_l (G, 1, out); layer l computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l)
@@ -22,7 +26,7 @@ import math
 import torch
 
 # relu'(z) g as one kernel: g where the layer's output is > 0 (the same as z > 0), else 0
-# (10x faster here than g * (x > 0), which materialises a boolean mask and promotes it).
+# (g * (x > 0) would materialise a boolean mask and promote it).
 _relu_backward = torch.ops.aten.threshold_backward
 
 
@@ -42,6 +46,7 @@ class StackedMLP:
             for p in (w, b):
                 p.copy_(torch.rand(p.shape, generator=generator) * (2 * bound) - bound)
         self._inputs = [None] * len(self.weights)   # x_l of the last forward pass, for backward()
+        self._output = None                          # what the last forward pass returned: backward's receipt
 
     @staticmethod
     def _views(flat: torch.Tensor, shapes: list) -> tuple:
@@ -64,10 +69,11 @@ class StackedMLP:
             self._inputs[l] = x
             if self._low(l):                           # bfloat16 operands and product (fp32 accumulation), back to fp32
                 x = torch.bmm(x.bfloat16(), w[:nets].bfloat16()).float().add_(b[:nets])
-            else:                                      # bmm + in-place bias: 1.06x over baddbmm (with the
-                x = torch.bmm(x, w[:nets]).add_(b[:nets])   # outer product in backward)
+            else:                                      # bmm + in-place bias rather than baddbmm: measured faster
+                x = torch.bmm(x, w[:nets]).add_(b[:nets])
             if l < last:
                 x.relu_()
+        self._output = x
         return x
 
     __call__ = forward
@@ -76,13 +82,21 @@ class StackedMLP:
         """Is layer l computed in bfloat16?  Only the hidden-to-hidden layers, and only when asked."""
         return self.bf16_hidden and 0 < l < len(self.weights) - 1
 
-    def backward(self, grad_out: torch.Tensor, param_grads: bool = True, input_grad: bool = False):
-        """Back-propagate d loss / d output (nets, B, out) through the last forward pass.
+    def backward(self, output: torch.Tensor, grad_out: torch.Tensor, param_grads: bool = True,
+                 input_grad: bool = False):
+        """Back-propagate d loss / d output (nets, B, out) through the forward pass that returned
+        `output` (or a view of it); raises if another forward of this network ran since.
 
         Writes d loss / d parameters into `grad` when `param_grads` (networks not
         in that forward pass get no gradient written); returns d loss / d input
         (nets, B, in) when `input_grad`, else None.
         """
+        kept = self._output
+        if kept is None or (output is not kept and output._base is not kept):
+            raise RuntimeError(f"{type(self).__name__}.backward: `output` is not what this network's last "
+                               "forward pass returned (another forward of the same network ran in between and "
+                               "replaced the activations backward needs, or none ran): call backward before "
+                               "the network's next forward")
         g = grad_out
         nets = g.shape[0]
         for l in reversed(range(len(self.weights))):
@@ -114,7 +128,7 @@ class StackedMLP:
         new.flat, new.grad = self.flat.clone(), torch.zeros_like(self.grad)
         new.weights, new.biases = self._views(new.flat, shapes)
         new.grad_weights, new.grad_biases = self._views(new.grad, shapes)
-        new._inputs = [None] * len(self.weights)
+        new._inputs, new._output = [None] * len(self.weights), None
         return new
 
     def state_dict(self) -> dict:
@@ -131,8 +145,8 @@ class Adam:
     """Adam (Kingma & Ba, 2015) on one flat parameter vector, torch.optim.Adam's arithmetic
     (bias-corrected moments, eps outside the square root): five vector operations per step.
 
-    As fast as torch.optim.Adam(fused=True) on the same flat vector (0.99x, measured), and
-    unlike it does not import torch._dynamo (~1.5 s per process) on construction."""
+    As fast as torch.optim.Adam(fused=True) on the same flat vector, and unlike it does not
+    import torch._dynamo (a slow import, once per process) on construction."""
 
     def __init__(self, param: torch.Tensor, grad: torch.Tensor, lr: float,
                  betas: tuple = (0.9, 0.999), eps: float = 1e-8):

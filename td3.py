@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, asdict
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -35,7 +36,7 @@ class TD3Config:
     policy_delay: int = 2        # Fujimoto default, critic updates per actor update
     expl_noise: float = 0.1      # Fujimoto default, Gaussian exploration noise (x max_action)
     buffer_size: int = 1_000_000  # Fujimoto default
-    bf16_hidden: bool = False    # opt-in: hidden-layer matmuls in bfloat16 (AMX), 1.3x the fp32 updates; README (performance)
+    bf16_hidden: bool = False    # opt-in: hidden-layer matmuls in bfloat16 (AMX), faster updates; docs/performance.md
 
 
 class Actor(StackedMLP):
@@ -44,22 +45,28 @@ class Actor(StackedMLP):
     def __init__(self, state_dim: int, action_dim: int, hidden: int, max_action: float, generator, bf16=False):
         super().__init__([state_dim, hidden, hidden, action_dim], 1, generator, bf16)
         self.max_action = max_action
+        self._mlp_out = self._action = None          # the last call's MLP output and action, for backward
 
     def __call__(self, state: torch.Tensor) -> torch.Tensor:
         """Actions (B, action_dim) for states (B, state_dim)."""
-        self._action = self.max_action * torch.tanh(self.forward(state)[0])
+        self._mlp_out = self.forward(state)
+        self._action = self.max_action * torch.tanh(self._mlp_out[0])
         return self._action
 
-    def backward_from_action(self, grad_action: torch.Tensor) -> None:
-        """Parameter gradients from d loss / d action of the last call (d tanh(z)/dz = 1 - tanh^2)."""
+    def backward_from_action(self, action: torch.Tensor, grad_action: torch.Tensor) -> None:
+        """Parameter gradients from d loss / d action of the call that returned `action`
+        (d tanh(z)/dz = 1 - tanh^2); raises if the actor ran again since."""
+        if action is not self._action:
+            raise RuntimeError("Actor.backward_from_action: `action` is not what the actor's last call "
+                               "returned; the actor ran again in between (call backward before the next call)")
         a, m = self._action, self.max_action
-        self.backward((grad_action * (m - a * a / m))[None])
+        self.backward(self._mlp_out, (grad_action * (m - a * a / m))[None])
 
 
 class TwinCritic(StackedMLP):
     """Q1 and Q2 on [s, a]: two independent (state+action) -> hidden -> hidden -> 1 networks,
-    stacked so that each layer is one batched matmul for the pair (measured: the same speed
-    as two separate matmuls, 0.99x; kept because the pair is then one line per layer)."""
+    stacked so that each layer is one batched matmul for the pair (no faster than two separate
+    matmuls; kept because the pair is then one line per layer)."""
 
     def __init__(self, state_dim: int, action_dim: int, hidden: int, generator, bf16=False):
         super().__init__([state_dim + action_dim, hidden, hidden, 1], 2, generator, bf16)
@@ -72,15 +79,28 @@ class TwinCritic(StackedMLP):
         return self.forward(torch.cat([state, action], dim=1), nets=1)[0]
 
 
+class Minibatch(NamedTuple):
+    state: torch.Tensor          # (B, state_dim)
+    action: torch.Tensor         # (B, action_dim)
+    next_state: torch.Tensor     # (B, state_dim)
+    reward: torch.Tensor         # (B, 1)
+    not_done: torch.Tensor       # (B, 1): 1 - terminated
+    state_action: torch.Tensor   # (B, state_dim + action_dim): [state | action], the critic's input
+
+
 class ReplayBuffer:
     """Ring buffer of transitions, one preallocated row per transition:
     [state | action | reward | not_done | next_state].  A minibatch is one gather
-    whose columns are the fields (one index op instead of five: ~80 us, ~2 % of an update)."""
+    whose columns are the fields (one index op instead of five)."""
 
     def __init__(self, state_dim: int, action_dim: int, size: int):
         self.size, self.ptr, self.count = size, 0, 0
         self.state_dim, self.action_dim = state_dim, action_dim
         self.rows = torch.zeros(size, 2 * state_dim + action_dim + 2)
+        sd, ad = state_dim, action_dim
+        self.columns = {"state": slice(0, sd), "action": slice(sd, sd + ad), "reward": slice(sd + ad, sd + ad + 1),
+                        "not_done": slice(sd + ad + 1, sd + ad + 2), "next_state": slice(sd + ad + 2, None),
+                        "state_action": slice(0, sd + ad)}      # a row's fields, as column slices
 
     def add(self, state, action, next_state, reward, terminated) -> None:
         """Add a batch of transitions (leading axis) or a single one."""
@@ -100,7 +120,7 @@ class ReplayBuffer:
 
     def rewards(self) -> np.ndarray:
         """The stored rewards, in insertion order while the buffer has not wrapped, (count,)."""
-        return self.rows[:self.count, self.state_dim + self.action_dim].numpy().copy()
+        return self.rows[:self.count, self.columns["reward"]].numpy()[:, 0].copy()
 
     def set_rewards(self, reward: np.ndarray) -> None:
         """Relabel: replace the rewards of the stored transitions (rows 0..count-1), e.g. when
@@ -108,14 +128,12 @@ class ReplayBuffer:
         reward = np.asarray(reward, np.float32).reshape(-1)
         if reward.shape[0] != self.count:
             raise ValueError(f"{reward.shape[0]} rewards for {self.count} stored transitions")
-        self.rows[:self.count, self.state_dim + self.action_dim] = torch.from_numpy(reward)
+        self.rows[:self.count, self.columns["reward"]] = torch.from_numpy(reward)[:, None]
 
-    def sample(self, batch_size: int, generator: torch.Generator):
-        """(state, action, next_state, reward, not_done, state_action) of a uniform minibatch."""
+    def sample(self, batch_size: int, generator: torch.Generator) -> Minibatch:
+        """A uniform minibatch (with replacement) of the stored transitions."""
         batch = self.rows[torch.randint(0, self.count, (batch_size,), generator=generator)]
-        sd, ad = self.state_dim, self.action_dim
-        return (batch[:, :sd], batch[:, sd:sd + ad], batch[:, sd + ad + 2:], batch[:, sd + ad:sd + ad + 1],
-                batch[:, sd + ad + 1:sd + ad + 2], batch[:, :sd + ad])
+        return Minibatch(*(batch[:, self.columns[field]] for field in Minibatch._fields))
 
 
 class TD3:
@@ -164,18 +182,20 @@ class TD3:
         target_q = torch.addcmul(reward, not_done, target_q, value=cfg.discount)
 
         # Critic step: both critics regress onto the same target.
-        td_error = self.critic.forward(state_action) - target_q                  # (2, B, 1)
+        q = self.critic.forward(state_action)                                    # (2, B, 1)
+        td_error = q - target_q
         critic_loss = td_error.square().sum() / B
-        self.critic.backward(td_error.mul_(2.0 / B))
+        self.critic.backward(q, td_error.mul_(2.0 / B))
         self.critic_optimizer.step()
         out = {"critic_loss": critic_loss.item()}
 
         # Delayed policy update: the actor and the targets move every policy_delay critic steps.
         if self.total_it % cfg.policy_delay == 0:
-            q1 = self.critic.q1(state, self.actor(state))
-            grad_x = self.critic.backward(torch.full_like(q1, -1.0 / B)[None], param_grads=False,
+            pi = self.actor(state)
+            q1 = self.critic.q1(state, pi)
+            grad_x = self.critic.backward(q1, torch.full_like(q1, -1.0 / B)[None], param_grads=False,
                                           input_grad=True)                         # d(-mean Q1)/d[s, a]
-            self.actor.backward_from_action(grad_x[0, :, self.state_dim:])
+            self.actor.backward_from_action(pi, grad_x[0, :, self.state_dim:])
             self.actor_optimizer.step()
             # Soft target updates: theta' <- tau theta + (1 - tau) theta', one vector op per network.
             self.critic_target.flat.lerp_(self.critic.flat, cfg.tau)

@@ -672,8 +672,7 @@ def test_twin_critic_heads_independent_and_shape():
         torch.testing.assert_close(h @ c.weights[2][k] + c.biases[2][k], q[k])
     # no cross-talk: back-propagating Q1 alone writes gradients into head 1's slices only
     c.grad.fill_(7.0)
-    c.q1(s, a)
-    c.backward(torch.full((1, 7, 1), 0.3))
+    c.backward(c.q1(s, a), torch.full((1, 7, 1), 0.3))
     for g in c.grad_weights + c.grad_biases:
         assert torch.all(g[1] == 7.0)
         assert torch.count_nonzero(g[0] - 7.0) > 0
@@ -698,7 +697,7 @@ def test_hand_written_backward_matches_autograd(nets):
     grad_out = torch.randn(nets, 11, 3, generator=gen)
     net.grad.zero_()
     out = net.forward(x, nets=nets)
-    grad_x = net.backward(grad_out, input_grad=True)
+    grad_x = net.backward(out, grad_out, input_grad=True)
     ref_params = [p[:nets].clone().requires_grad_() for p in net.parameters()]
     ref_x = x.clone().requires_grad_()
     ref_out = _autograd_mlp(ref_params, ref_x, 3)
@@ -711,8 +710,8 @@ def test_hand_written_backward_matches_autograd(nets):
             assert torch.count_nonzero(mine[1]) == 0          # the network not run gets no gradient
     # param_grads=False leaves the gradients alone and still returns d loss / d input
     before = net.grad.clone()
-    net.forward(x, nets=nets)
-    torch.testing.assert_close(net.backward(grad_out, param_grads=False, input_grad=True), ref_x.grad)
+    again = net.forward(x, nets=nets)
+    torch.testing.assert_close(net.backward(again, grad_out, param_grads=False, input_grad=True), ref_x.grad)
     assert torch.equal(net.grad, before)
 
 
@@ -726,8 +725,8 @@ def test_bf16_hidden_layers_stay_close_to_fp32():
     gen = torch.Generator().manual_seed(0)
     x, g = torch.randn(2, 256, 6, generator=gen), torch.randn(2, 256, 1, generator=gen)
     out32, out16 = fp32.forward(x), bf16.forward(x)
-    fp32.backward(g)
-    bf16.backward(g)
+    fp32.backward(out32, g)
+    bf16.backward(out16, g)
     rel = lambda a, b: float((a - b).norm() / b.norm())
     assert rel(out16, out32) < 5e-3 and rel(bf16.grad, fp32.grad) < 8e-2
     assert not torch.equal(out16, out32)                          # it really ran in bf16
@@ -752,47 +751,86 @@ def test_flat_adam_matches_torch_optim_adam():
     assert (p_mine - start).abs().min() > 1e-3                  # every coordinate moved
 
 
-def test_td3_iteration_matches_an_autograd_reference():
-    # Two TD3 iterations (critic only, then critic + actor + targets) against the same update written with
-    # autograd and torch.optim.Adam on copies of the networks, from the same minibatches and target noise.
-    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
-    agent = TD3(4, 2, 1.0, cfg, seed=0)
+def test_nets_backward_after_another_forward_raises():
+    # forward A, forward B, backward of A: the activations kept are B's, so A's gradients cannot be had.
+    from nets import StackedMLP
+    net = StackedMLP([6, 32, 16, 3], 2, torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(2)
+    x, y, g = torch.randn(2, 11, 6, generator=gen), torch.randn(2, 11, 6, generator=gen), torch.ones(2, 11, 3)
+    with pytest.raises(RuntimeError, match="another forward of the same network ran in between"):
+        net.backward(torch.zeros(2, 11, 3), g)                                # no forward at all
+    out_x = net.forward(x)
+    net.forward(y)
+    with pytest.raises(RuntimeError, match="another forward of the same network ran in between"):
+        net.backward(out_x, g)
+    with pytest.raises(RuntimeError, match="another forward"):
+        net.backward(out_x[:1], g[:1])                                        # a view of the stale output
+    # the last forward's output, or a view of it, is accepted: B's gradient equals a fresh B pass's
+    out_y = net.forward(y)
+    net.backward(out_y, g)
+    fresh = net.grad.clone()
+    net.forward(x)
+    net.backward(net.forward(y), g)
+    assert torch.equal(net.grad, fresh)
+    net.backward(net.forward(y[:1], nets=1)[0][None], g[:1])          # a view of it (as TwinCritic.q1 returns)
+
+
+def test_td3_actor_backward_after_another_call_raises():
+    agent = TD3(4, 2, 1.0, SMALL, seed=0)
+    s = torch.randn(5, 4, generator=torch.Generator().manual_seed(0))
+    pi = agent.actor(s)
+    agent.select_action(np.zeros(4))                  # action selection between the forward and its backward
+    with pytest.raises(RuntimeError, match="the actor ran again in between"):
+        agent.actor.backward_from_action(pi, torch.ones(5, 2))
+    pi = agent.actor(s)
+    agent.actor.forward(s)                            # a bare forward of the MLP is caught too
+    with pytest.raises(RuntimeError, match="another forward of the same network ran in between"):
+        agent.actor.backward_from_action(pi, torch.ones(5, 2))
+    # target networks are separate objects: their forwards do not disturb the online networks
+    pi = agent.actor(s)
+    agent.actor_target(s)
+    agent.actor.backward_from_action(pi, torch.ones(5, 2))
+
+
+def test_td3_replay_buffer_minibatch_fields_are_the_added_transition():
+    s, a, s2 = np.array([1, 2, 3, 4.]), np.array([-0.5, 0.25]), np.array([5, 6, 7, 8.])
+    buffer = ReplayBuffer(4, 2, 10)
+    buffer.add(s, a, s2, 1.5, True)
+    b = buffer.sample(3, torch.Generator().manual_seed(0))
+    for got, want in [(b.state, s), (b.action, a), (b.next_state, s2), (b.reward, [1.5]), (b.not_done, [0.0]),
+                      (b.state_action, np.concatenate([s, a]))]:
+        np.testing.assert_array_equal(got.numpy(), np.tile(np.asarray(want, np.float32), (3, 1)))
+    buffer.add(s2, -a, s, -0.5, False)
+    np.testing.assert_array_equal(buffer.rewards(), [1.5, -0.5])
+    buffer.set_rewards(np.array([-1.0, 2.0]))
+    np.testing.assert_array_equal(buffer.rewards(), [-1.0, 2.0])
+    np.testing.assert_array_equal(buffer.rows[1].numpy(), np.concatenate([s2, -a, [2.0, 1.0], s]))
+
+
+def test_td3_train_matches_the_autograd_reference():
+    # td3.TD3.train (gradients by hand, flat Adam, one-vector soft updates) against experiments/reference_td3.py
+    # (torch.nn, autograd, torch.optim.Adam) started from the same weights, sharing the replay buffer, with a
+    # copy of the agent's generator: the same minibatches and target noise.  Six iterations at policy_delay 2:
+    # three critic-only steps and three with the delayed actor step and the soft target updates.
+    from experiments.reference_td3 import ReferenceTD3, load_stacked
+    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, discount=0.9, tau=0.05, policy_noise=0.3,
+                    noise_clip=0.4, actor_lr=1e-3, critic_lr=2e-3)   # not the defaults: each is read from cfg
+    agent = TD3(4, 2, 2.0, cfg, seed=0)                               # max_action 2: the noise scales with it
     _fill(agent)
-    clone = lambda net: [p.clone().requires_grad_() for p in net.parameters()]
-    actor, critic = clone(agent.actor), clone(agent.critic)
-    actor_t, critic_t = [p.detach() for p in clone(agent.actor_target)], [p.detach() for p in clone(agent.critic_target)]
-    opt_a, opt_c = torch.optim.Adam(actor, lr=cfg.actor_lr), torch.optim.Adam(critic, lr=cfg.critic_lr)
-    mu = lambda params, s: torch.tanh(_autograd_mlp(params, s[None], 3)[0])
-    Q = lambda params, s, a: _autograd_mlp(params, torch.cat([s, a], 1).expand(2, -1, -1), 3)
-    gen = torch.Generator()
-    gen.set_state(agent.generator.get_state())
-    rows = agent.buffer.rows[:agent.buffer.count]
-    for it in (1, 2):
-        batch = rows[torch.randint(0, agent.buffer.count, (cfg.batch_size,), generator=gen)]
-        s, a, r, nd, s2 = batch[:, :4], batch[:, 4:6], batch[:, 6:7], batch[:, 7:8], batch[:, 8:]
-        noise = (torch.randn(a.shape, generator=gen) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-        with torch.no_grad():
-            a2 = (mu(actor_t, s2) + noise).clamp(-1, 1)
-            y = r + nd * cfg.discount * Q(critic_t, s2, a2).min(dim=0).values
-        critic_loss = ((Q(critic, s, a) - y) ** 2).mean(dim=(1, 2)).sum()
-        opt_c.zero_grad()
-        critic_loss.backward()
-        opt_c.step()
-        out = agent.train()
-        assert out["critic_loss"] == pytest.approx(critic_loss.item(), rel=1e-5)
-        if it == 2:
-            actor_loss = -Q(critic, s, mu(actor, s))[0].mean()
-            opt_a.zero_grad()
-            actor_loss.backward()          # critic grads are computed too but not used: opt_c does not step
-            opt_a.step()
-            with torch.no_grad():
-                for t, o in zip(actor_t + critic_t, actor + critic):
-                    t.lerp_(o, cfg.tau)
-            assert out["actor_loss"] == pytest.approx(actor_loss.item(), rel=1e-5)
-    for mine, ref in [(agent.actor, actor), (agent.critic, critic), (agent.actor_target, actor_t),
-                      (agent.critic_target, critic_t)]:
-        for p, q in zip(mine.parameters(), ref):
-            torch.testing.assert_close(p, q.detach(), rtol=1e-4, atol=1e-6)
+    ref = ReferenceTD3(agent)
+    for it in range(1, 7):
+        mine, theirs = agent.train(), ref.train()
+        assert set(mine) == set(theirs) == ({"critic_loss", "actor_loss"} if it % 2 == 0 else {"critic_loss"})
+        for k in mine:
+            assert mine[k] == pytest.approx(theirs[k], rel=1e-6), (it, k)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        expected = copy.deepcopy(getattr(ref, name))
+        load_stacked(expected, getattr(agent, name))                # the agent's weights in nn.Linear layout
+        for p, q in zip(expected.parameters(), getattr(ref, name).parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7, msg=name)
+        moved = copy.deepcopy(expected)
+        load_stacked(moved, getattr(TD3(4, 2, 2.0, cfg, seed=0), name))  # and they did move from the start
+        assert not all(torch.equal(p, q) for p, q in zip(moved.parameters(), expected.parameters())), name
 
 
 def test_bellman_target_terminated_vs_bootstrapped_first_loss():

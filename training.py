@@ -15,7 +15,7 @@ import torch
 import rewards as rw
 from scenarios import EpisodeSet, concat_episodes, scenario_episodes, training_episodes
 from td3 import TD3, TD3Config
-from uavtrack import EnvConfig, TrackingEnv, check_discount, evaluate, pd_action
+from uavtrack import ACTION_DIM, MAX_ACTION, STATE_DIM, EnvConfig, TrackingEnv, check_discount, evaluate, pd_action
 
 
 TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then moving (Algorithm 1)
@@ -177,7 +177,7 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
     run = run_name(agent_label, training, seed)
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
-    agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
+    agent = TD3(STATE_DIM, ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed)
     env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
     buffer_stage = None                                # the stage the stored rewards were priced for
@@ -276,7 +276,7 @@ def actor_policy(agent: TD3):
 
 def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
     """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of)."""
-    agent = TD3(4, 2, 1.0, dataclasses.replace(td3_cfg, buffer_size=1))
+    agent = TD3(STATE_DIM, ACTION_DIM, MAX_ACTION, dataclasses.replace(td3_cfg, buffer_size=1))
     agent.actor.load_state_dict(actor_state)
     return agent
 

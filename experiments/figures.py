@@ -94,7 +94,7 @@ def curves_by_run(rows: list) -> dict:
 
 def before_after(before: dict, after: dict, prefix: str, path: Path, command: str, labels=("before", "after")) -> Path:
     """Learning curves of the runs named prefix-s*, from two versions of the code, seeds as thin lines
-    and the median over seeds as a thick one (issue 5: a faster TD3 must learn as well)."""
+    and the median over seeds as a thick one (a faster TD3 must learn as well)."""
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for curves, label, color in ((before, labels[0], "0.45"), (after, labels[1], "C0")):
         runs = sorted(r for r in curves if r.startswith(prefix + "-s"))
