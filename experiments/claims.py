@@ -7,18 +7,22 @@ from dataclasses import dataclass
 import rewards as rw
 
 SCENARIOS = ("fixed", "square", "blinking")
+TABLE = {"fixed": 5, "square": 6, "blinking": 7}      # the paper's table of each target
 
 
 @dataclass(frozen=True)
 class Claim:
     """One comparative claim.  kind and args say how it is computed (see `claim_statistics`);
     `source` quotes or cites the sentence or table cell it comes from; `ours` marks a claim that
-    extends the paper (the paper does not make it), kept so the reader sees the symmetric cases."""
+    extends the paper (the paper does not make it), kept so the reader sees the symmetric cases;
+    `stat` is the percentile over each seed's test episodes that the claim compares (the median,
+    unless the paper's evidence is another part of its boxes)."""
     text: str
     source: str
     kind: str
     args: tuple
     ours: bool = False
+    stat: float = 50            # the percentile of each seed's test episodes a cell is (50: the median)
 
 
 def paper_claims() -> list:
@@ -35,9 +39,18 @@ def paper_claims() -> list:
                                 f"Table {table}, MLAE F Error {ax.upper()}: {num} (least of the column); "
                                 "Sec. IV.A.1 / IV.B.1, Sec. V", "best", ("MLAE", "F", sc, ax, agents)))
     claims += [
-        Claim("CE-F has the most error of the F agents on the fixed target",
-              "Sec. IV.A.1: \"The worst performance was observed for Combined-Exponential (CE)\"",
-              "worst", ("CE", "F", "fixed", "mean", agents)),
+        # The paper's evidence is the top of CE's boxes ("close to 350 for Y and 400 for Z", far above
+        # its Table 5 medians 270.6 / 150.6), so the claim compares the upper tail: the 90th percentile
+        # of each seed's test episodes (the maximum itself is one episode, not a statistic to bootstrap).
+        Claim("CE-F has the largest upper errors (90th percentile over test episodes) of the F agents on the "
+              "fixed target",
+              "Sec. IV.A.1: \"The worst performance was observed for Combined-Exponential (CE), which has reached "
+              "an error of close to 350 for Y and 400 for Z\" (Figs. 3-4, box maxima)",
+              "worst", ("CE", "F", "fixed", "mean", agents), stat=90),
+        Claim("exponential weighting does not help the combined reward: C-F beats CE-F on the fixed target",
+              "Sec. IV.A.1: \"incorporating the exponential weighting in the combined rewarding is not useful\"; "
+              "Table 5: C 169.6 / 151.4 vs CE 270.6 / 150.6 (holds or equivalent both bear it out)",
+              "less", (cell("C", "F", "fixed"), cell("CE", "F", "fixed"))),
     ]
     for ax in ("y", "z"):     # the paper's boxes are one trained agent over its test episodes, per axis
         claims.append(Claim(f"achievement agents (CA, CAE, MLA, MLAE) spread narrower than the others on the "
@@ -77,8 +90,22 @@ def paper_claims() -> list:
         Claim("MLAE-F is not the best F agent on the blinking target",
               "Sec. IV.D: \"the superiority of MLAE and MLA was not found for the blinking scenario\"",
               "not_best", ("MLAE", "F", "blinking", "mean", agents)),
-        Claim("MLA-F is not the best F agent on the blinking target", "Sec. IV.D (as above)",
-              "not_best", ("MLA", "F", "blinking", "mean", agents)),
+        Claim("MLA-FM is not the best FM agent on the blinking target",
+              "Sec. IV.D (as above; MLA is the FM agent it names: \"MLA has accomplished the least error for "
+              "FM agent\")", "not_best", ("MLA", "FM", "blinking", "mean", agents)),
+        Claim("CAE-FM has the least error of the FM agents on the blinking target",
+              "Sec. IV.C.1: \"This indicates the superiority of the CAE performance at blinking-targets tracking\" "
+              "(after the FM numbers); Table 7 FM: CAE 60.6 / 62.2, least mean", "best",
+              ("CAE", "FM", "blinking", "mean", agents)),
+        Claim("CAE-F beats CAE-FM on the blinking target (F training better)",
+              "Sec. V: best \"for a combined agent with both exponential and achievement rewarding for fixed "
+              "trained agent in the case of the blinking target ... training on a fixed target is more effective\"; "
+              "Table 7: 51.6 / 67.3 (F) vs 60.6 / 62.2 (FM)",
+              "less", (cell("CAE", "F", "blinking"), cell("CAE", "FM", "blinking"))),
+        Claim("MLAE-F beats MLAE-FM on the square target (F training better)",
+              "Sec. V (as above, for the multistage agent \"in the case of the fixed and square moving target\"); "
+              "Table 6: 43.3 / 54.4 (F) vs 164.2 / 151.1 (FM)",
+              "less", (cell("MLAE", "F", "square"), cell("MLAE", "FM", "square"))),
     ]
     for ax in ("y", "z"):
         claims.append(Claim(f"FM agents spread wider than F agents on the blinking target, {ax.upper()} axis "
@@ -98,16 +125,31 @@ def paper_claims() -> list:
                         "less", (cell("CAE", "F", "fixed"), cell("CA", "F", "fixed"))))
     claims.append(Claim("MLAE-F beats MLA-F on the fixed target", "Sec. IV.A.1 (as above, multistage pair)",
                         "less", (cell("MLAE", "F", "fixed"), cell("MLA", "F", "fixed"))))
-    for sc in SCENARIOS:      # Sec. IV.E names MLA against the combined reward, "from the three sets of scenarios"
-        claims.append(Claim(f"multistage MLA-F beats combined CA-F on the {sc} target",
-                            "Sec. IV.E: \"the multi-level rewarding based training (MLA) ... is more beneficial ... "
-                            "than combining the three variables in one rewarding function\"",
+    # Sec. IV.E names MLA against the combined reward, for no target in particular ("from the three sets
+    # of scenarios" belongs to the sentence before).  On the blinking target the paper itself says the
+    # reverse for the F agents (Table 7: CA-F 64.7 < MLA-F 75.7 in the mean; Sec. IV.D: MLA's superiority
+    # "was not found for the blinking scenario"), so that cell is stated as the table has it.
+    mla_vs_ca = "Sec. IV.E: \"the multi-level rewarding based training (MLA) ... is more beneficial ... than " \
+                "combining the three variables in one rewarding function\""
+    ca_vs_c = "Sec. IV.E: \"achievement rewaeding (CA) is useful for increasing learning effectiveness ... than " \
+              "the simple continuous rewarding function\""
+    for sc in ("fixed", "square"):
+        claims.append(Claim(f"multistage MLA-F beats combined CA-F on the {sc} target", mla_vs_ca,
                             "less", (cell("MLA", "F", sc), cell("CA", "F", sc))))
-    for sc in ("square", "blinking"):   # Sec. IV.E: achievement (CA) > continuous (C); fixed is counted above
-        claims.append(Claim(f"achievement CA-F beats classical C-F on the {sc} target",
-                            "Sec. IV.E: \"achievement rewaeding (CA) is useful for increasing learning effectiveness "
-                            "... than the simple continuous rewarding function\"",
+    claims.append(Claim("combined CA-F beats multistage MLA-F on the blinking target",
+                        "Table 7: CA-F 52.7 / 76.7 vs MLA-F 77.3 / 74.1; Sec. IV.D: \"the superiority of MLAE and MLA "
+                        "was not found for the blinking scenario\"",
+                        "less", (cell("CA", "F", "blinking"), cell("MLA", "F", "blinking"))))
+    for sc in ("square", "blinking"):   # achievement (CA) > continuous (C); CA-F vs C on fixed is counted above
+        claims.append(Claim(f"achievement CA-F beats classical C-F on the {sc} target", ca_vs_c,
                             "less", (cell("CA", "F", sc), cell("C", "F", sc))))
+    for sc in SCENARIOS:      # the same two lessons for the FM agents (Tables 5-7, FM columns)
+        claims.append(Claim(f"multistage MLA-FM beats combined CA-FM on the {sc} target",
+                            mla_vs_ca + f"; Table {TABLE[sc]}, FM columns",
+                            "less", (cell("MLA", "FM", sc), cell("CA", "FM", sc))))
+        claims.append(Claim(f"achievement CA-FM beats classical C-FM on the {sc} target",
+                            ca_vs_c + f"; Table {TABLE[sc]}, FM columns",
+                            "less", (cell("CA", "FM", sc), cell("C", "FM", sc))))
     # Our extensions: the other multistage pairs (the paper names MLA only), and the tuned classical baseline.
     for ml, c in (("ML", "C"), ("MLE", "CE"), ("MLAE", "CAE")):
         for sc in ("fixed", "square"):

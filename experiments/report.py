@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 import rewards as rw
-from experiments.claims import SCENARIOS, paper_claims
-from experiments.verdicts import FAILS, HOLDS, MARGIN, MAX_SEEDS, Cells, holm, judge, noise_views, seeds_to_decide, split_halves
+from experiments.claims import SCENARIOS, TABLE as TABLE_NUMBER, paper_claims
+from experiments.stability import (N_SEED_RESAMPLES, bootstrap_seed_check, decide_probability, fresh_seeds,
+                                   noise_split, noise_views, seed_bootstrap)
+from experiments.verdicts import LEVEL, MARGIN, VERDICTS, Cells, holm, judge
 
-TABLE_NUMBER = {"fixed": 5, "square": 6, "blinking": 7}
 BASELINE_LABELS = ("PD", "PD-tuned")
 
 
@@ -43,100 +44,141 @@ def scenario_table(cells: Cells, scenario: str, agents: list, trainings: list) -
 
 # --------------------------------------------------------------------------- claims
 
-def projection_table(views: dict, n_seeds: int, n_test: int, undecided: list, margin: float = MARGIN,
-                     episode_factor: int = 4) -> str:
-    """`seeds_to_decide` for the inconclusive claims, with the test episodes of now and `episode_factor`
-    times as many, and the count still inconclusive at more seeds."""
-    lines = ["### Seeds that would decide the inconclusive claims", "",
-             "Projection (`verdicts.seeds_to_decide`): the seeds per cell at which the verdict rule would just "
-             "decide a claim if its relative difference d stayed at today's bootstrap median. Its bootstrap "
-             "variance is split into training noise (bootstrap over seeds alone, shrinks as 1/seeds) and "
-             "test-episode noise (bootstrap over episodes alone, does not), and today's replicates are shrunk "
-             "about d accordingly. A planning number and optimistic: if today's d were the truth, a grid of that "
-             "size would decide the claim about half the time, and claims decided today can fall back. \"never\": "
-             "no number of seeds would (the test-episode noise alone is too wide, or d sits at the margin). "
-             "se: the standard error of d from each noise alone, today.", "",
-             f"| claim | d | se (training noise) | se (test episodes) | seeds to decide, {n_test} test episodes | "
-             f"… {episode_factor * n_test} test episodes |", "|---|---|---|---|---|---|"]
-    need = {1: [], episode_factor: []}
-    n_txt = lambda n: "never" if n is None else (f"{n}" if n <= MAX_SEEDS else f"> {MAX_SEEDS}")
-    for c in undecided:
-        pr = {k: seeds_to_decide(views, c, n_seeds, margin, k) for k in need}
-        if pr[1] is None:
-            continue
-        for k in need:
-            need[k].append(pr[k]["seeds"])
-        lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | {100 * pr[1]['d']:+.0f} % | "
-                     f"{100 * pr[1]['se_seeds']:.0f} % | {100 * pr[1]['se_episodes']:.0f} % | "
-                     f"{n_txt(pr[1]['seeds'])} | {n_txt(pr[episode_factor]['seeds'])} |")
-    left = lambda k, m: sum(n is None or n > m for n in need[k])
-    for k, n_ep in ((1, n_test), (episode_factor, episode_factor * n_test)):
-        lines += ["", f"Projected still inconclusive with {n_ep} test episodes: " + ", ".join(
-            f"{left(k, m)} at {m} seeds" for m in (2 * n_seeds, 4 * n_seeds, 10 * n_seeds)) + f" (of the "
-            f"{len(need[k])} inconclusive now; {sum(n is None for n in need[k])} never by seeds alone)."]
-    return "\n".join(lines)
+def pct(x: float, margin: float = MARGIN) -> str:
+    """A relative difference in %, rounded so that it never lands on the other side of 0 or +-margin
+    than its value (more decimals where whole percent would)."""
+    for digits in (0, 1, 2, 3):
+        s = f"{100 * x:+.{digits}f}"
+        v = float(s)
+        if all((v < t) == (100 * x < t) and (v > t) == (100 * x > t) for t in (0, -100 * margin, 100 * margin)):
+            return s + " %"
+    return f"{100 * x:+.4f} %"
 
 
-def claims_table(cells: Cells, n_seeds: int, halves: tuple | None = None, margin: float = MARGIN) -> str:
-    """The claims with P, verdict, the Holm-Bonferroni column and, given `halves` (two Cells), each
-    half's verdict; followed by the counts."""
+def claims_table(cells: Cells, n_seeds: int, margin: float = MARGIN, mc: dict | None = None,
+                 stable: dict | None = None) -> str:
+    """The claims with their verdicts (`verdicts.judge`), Holm across the table, and given `mc`
+    ({claim: verdicts at several bootstrap random seeds}) and `stable` ({claim: share of seed
+    resamples with the same verdict}) those columns; followed by the counts."""
     judged = [(c, judge(cells, c, margin)) for c in paper_claims()]
     skipped = sum(j is None for _, j in judged)
     judged = [(c, j) for c, j in judged if j is not None]
-    decided = [j[2] != "inconclusive" for _, j in judged]
-    survives = holm([j[4] for _, j in judged])                     # every claim is a test in the family
+    decided = [j.verdict != "inconclusive" for _, j in judged]
+    survives = holm([j.p_value for _, j in judged])                # every claim is a test in the family
     lines = ["### The paper's claims", "",
-             "| claim | paper | here | P | rel. diff. [95 %] | verdict | Holm | halves |", "|---|---|---|---|---|---|---|---|"]
-    counts, agree, flips, contradictions = {}, 0, [], 0
-    for (c, (p, rel, v, numbers, _)), dp, ok in zip(judged, decided, survives):
-        counts[v] = counts.get(v, 0) + 1
-        halves_col = ""
-        if halves is not None:
-            hv = [judge(h, c, margin) for h in halves]
-            hv = [x[2] if x else "–" for x in hv]
-            same = hv[0] == hv[1]
-            agree += same
-            if not same:
-                flips.append(c.text)
-                contradictions += {hv[0], hv[1]} == {"holds", "does not hold"}
-            halves_col = f"{hv[0]} / {hv[1]}" + ("" if same else " **(flips)**")
+             "| claim | paper | here | rel. diff. [95 %] | verdict | p | Holm | bootstrap seeds | seed resamples |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    counts, mc_changed = {}, []
+    for (c, j), dp, ok in zip(judged, decided, survives):
+        counts[j.verdict] = counts.get(j.verdict, 0) + 1
         holm_col = ("yes" if ok else "no") if dp else ""
+        mc_col = ""
+        if mc is not None and c.text in mc:
+            seen = mc[c.text]
+            mc_col = "same" if len(set(seen)) == 1 else "**changes**: " + ", ".join(seen)
+            if len(set(seen)) > 1:
+                mc_changed.append(c.text)
+        st_col = f"{100 * stable[c.text]:.0f} %" if stable and c.text in stable else ""
         text = c.text + (" *(ours)*" if c.ours else "")
-        v_txt = v + (" (1 seed)" if n_seeds < 2 else "")
-        lines.append(f"| {text} | {c.source} | {numbers} | {p:.3f} | {100 * rel[0]:+.0f} %, {100 * rel[1]:+.0f} % "
-                     f"| {v_txt} | {holm_col} | {halves_col} |")
+        numbers = j.numbers + (f" ({j.versus})" if j.versus else "")
+        lines.append(f"| {text} | {c.source} | {numbers} | {pct(j.interval[0], margin)}, {pct(j.interval[1], margin)} "
+                     f"| {j.verdict}{' (1 seed)' if n_seeds < 2 else ''} | {j.p_value:.4f} | {holm_col} | {mc_col} "
+                     f"| {st_col} |")
     n = len(judged)
-    summary = ", ".join(f"{counts.get(v, 0)} {v}" for v in ("holds", "does not hold", "equivalent", "inconclusive"))
-    n_decided = sum(decided)
-    n_holm = sum(bool(ok) for ok, dp in zip(survives, decided) if dp)
+    summary = ", ".join(f"{counts.get(v, 0)} {v}" for v in VERDICTS)
+    n_decided, n_holm = sum(decided), sum(bool(ok) for ok, dp in zip(survives, decided) if dp)
     lines += ["", f"{n} claims: {summary} ({sum(not c.ours for c, _ in judged)} of them the paper's, the rest marked "
-              f"*(ours)*). Of the {n_decided} decided (holds / does not hold / equivalent), {n_holm} survive Holm-Bonferroni at "
-              f"family level 0.05 across all {n} claims."]
-    if halves is not None:
-        lines += ["", f"Split-half stability: {agree} of {n} verdicts ({100 * agree / max(n, 1):.0f} %) are the same in "
-                  f"the lower and the upper half of the seeds; {contradictions} of the {len(flips)} flips go from holds "
-                  "to does not hold, the others between a decided verdict and inconclusive (or equivalent)"
-                  + (f". Flips: {'; '.join(flips)}." if flips else ".")]
+              f"*(ours)*). Of the {n_decided} decided (holds / does not hold / equivalent), {n_holm} survive Holm "
+              f"at family level {LEVEL} across all {n} claims."]
+    if mc is not None:
+        n_seeds_mc = max((len(v) for v in mc.values()), default=0)
+        lines += ["", f"Monte-Carlo error: with {cells.n_boot} replicates, {len(mc_changed)} of {len(mc)} verdicts "
+                  f"change across {n_seeds_mc} bootstrap random seeds (same data)"
+                  + (f": {'; '.join(mc_changed)}." if mc_changed else ".")]
+    if stable:
+        rec = lambda vs: [stable[c.text] for c, j in judged if j.verdict in vs and c.text in stable]
+        parts = [f"{v} {100 * np.mean(x):.0f} % (of {len(x)})" for v in VERDICTS if (x := rec((v,)))]
+        lines += ["", f"Seed resamples ({N_SEED_RESAMPLES}: the seeds of every agent and training drawn again with "
+                  "replacement, re-judged): the mean share giving the same verdict, per verdict: " + ", ".join(parts)
+                  + f". Decided verdicts recurring in ≥ 90 % of the resamples: "
+                  f"{sum(s >= 0.9 for s in rec(VERDICTS[:3]))} of {len(rec(VERDICTS[:3]))}."]
     if skipped:
         lines += ["", f"{skipped} more claims need agents that this command did not run "
                   "(`--agent all` runs them all)."]
     return "\n".join(lines)
 
 
+def fresh_seeds_table(result: dict) -> str:
+    """`stability.fresh_seeds` as markdown: the verdicts per claim of all seeds and of the two sets."""
+    n1, n2 = result["seeds"]
+    lines = ["### Fresh seeds", "",
+             f"The verdicts of the first {n1} training seeds alone and of the other {n2} alone (fresh data for the "
+             "first), and of all seeds (`stability.fresh_seeds`).", "",
+             "| claim | all seeds | first seeds | fresh seeds |", "|---|---|---|---|"]
+    for text, v in result["claims"].items():
+        flag = " **(reversed)**" if text in result["reversals"] else ""
+        lines.append(f"| {text} | {v['all']} | {v['first']} | {v['second']}{flag} |")
+    lines += ["", f"Reversals between holds and does not hold: {len(result['reversals'])} (goal 0). Of the "
+              f"{result['decided_first']} verdicts the first seeds decide, the fresh seeds confirm "
+              f"{result['confirmed']}. The first seeds' projection (`stability.decide_probability`) expected "
+              f"{result['predicted_decided_all']:.1f} claims decided at all {n1 + n2} seeds; all seeds decide "
+              f"{result['decided_all']}."]
+    return "\n".join(lines)
+
+
+def projection_table(views: dict, n_seeds: int, n_test: int, claims: list, margin: float = MARGIN,
+                     plan=(20, 40), episode_factor: int = 4) -> str:
+    """`stability.decide_probability` for the undecided claims: the chance each is decided at the
+    seed counts of `plan` (with today's and `episode_factor` times the test episodes), and the
+    expected number decided."""
+    lines = ["### What more seeds would buy", "",
+             "Per undecided claim, the predictive probability that it is decided (`stability.decide_probability`): "
+             "today's relative difference d, its variance split into training noise (bootstrap over seeds alone, "
+             "shrinks as 1/seeds) and test-episode noise (over episodes alone, shrinks only with more test "
+             "episodes), the new seeds' share of the noise drawn afresh, the verdict rule applied to the result. "
+             "Checked against fresh seeds in the section above when there are any.", "",
+             "| claim | d | se (training) | se (test episodes) | "
+             + " | ".join(f"P(decided), {n} seeds" for n in plan) + f" | … {plan[-1]} seeds, {episode_factor * n_test} "
+             "test episodes |", "|---|---|---|---|" + "---|" * (len(plan) + 1)]
+    expected = {n: 0.0 for n in plan}
+    expected_more = 0.0
+    shown = 0
+    for c in claims:
+        s = noise_split(views, c)
+        if s is None:
+            continue
+        probs = [decide_probability(views, c, n_seeds, max(n, n_seeds), 1.0, margin) for n in plan]
+        more = decide_probability(views, c, n_seeds, max(plan[-1], n_seeds), episode_factor, margin)
+        for n, p in zip(plan, probs):
+            expected[n] += p
+        expected_more += more
+        shown += 1
+        lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | {100 * s['d']:+.0f} % | {100 * s['var_s'] ** 0.5:.0f} % "
+                     f"| {100 * s['var_e'] ** 0.5:.0f} % | " + " | ".join(f"{p:.2f}" for p in probs) + f" | {more:.2f} |")
+    lines += ["", f"Of these {shown} undecided claims, expected decided: " + ", ".join(
+        f"{expected[n]:.1f} at {n} seeds" for n in plan) + f" ({n_test} test episodes); {expected_more:.1f} at "
+        f"{plan[-1]} seeds with {episode_factor * n_test} test episodes."]
+    return "\n".join(lines)
+
+
 VERDICT_RULE = (
-    "Verdict rule (`verdicts.py`): a claim \"A < B\" (for \"x is best\": x against the least of the others) "
-    "*holds* if the bootstrap probability P(A < B) ≥ {holds}, *does not hold* if P ≤ {fails}, is *equivalent* "
-    "if the 95 % bootstrap interval of the relative difference (A − B) / min(A, B) lies inside ±{margin:.0f} %, "
-    "else *inconclusive*. The margin, fixed before the grid: ±{margin:.0f} % of the better cell is about the "
-    "test-episode noise of one agent's cell at the default 32 test episodes per scenario, i.e. about the "
-    "smallest difference they resolve for one agent even without training noise, so a smaller margin could "
-    "rarely be met (the 95 % half-width of the paper's PD, a deterministic agent, from resampling its {n_test} "
-    "test episodes: {noise}). *Holm*: whether a decided verdict survives a "
-    "Holm–Bonferroni correction over all claims of the table at family level 0.05, with the bootstrap p-value "
-    "of the verdict: 2·min(P, 1 − P) for holds / does not hold (two-sided, as either can be decided), "
-    "2·max(P(rel ≤ −margin), P(rel ≥ margin)) for equivalent. *halves*: the verdict from the lower and the "
-    "upper half of the seeds alone. Numbers: cell medians in cm. \"(1 seed)\": the probability covers "
-    "test-episode noise only, not training noise.")
+    "Verdict rule (`verdicts.py`), one level throughout: a claim \"A < B\" is judged by the two-sided 95 % "
+    "bootstrap interval of its relative difference (A − B) / min(A, B): it *holds* if the interval lies below 0, "
+    "*does not hold* if above 0 (each a one-sided test at 2.5 %), is *equivalent* if it lies inside ±{margin:.0f} % "
+    "(two one-sided tests, each at 2.5 %), else *inconclusive*. The interval's ends are order statistics of the "
+    "replicates, so the verdict and its printed interval cannot disagree. \"x is best\" is an intersection–union "
+    "test on θ = x against the best of its K rivals: the interval's upper end is the largest of the rivals' 95 % "
+    "upper ends (x beats *each* rival), its lower end the largest of their lower ends at 1 − 0.05/K (some rival "
+    "beats x, Bonferroni over the rivals); equivalent = x within ±{margin:.0f} % of the best of the others. \"x is "
+    "worst\" is the mirror image, \"x is not the best\" the negated interval of \"x is best\". *p*: the "
+    "p-value of the verdict reached (decided iff p ≤ 0.05). *Holm*: whether a decided verdict survives Holm's "
+    "step-down correction over all claims of the table at family level 0.05. The margin, fixed before the grid: "
+    "±{margin:.0f} % of the better cell is about the test-episode noise of one agent's cell at the default 32 "
+    "test episodes per scenario (the 95 % half-width of the paper's PD, a deterministic agent, from resampling "
+    "its {n_test} test episodes: {noise}). *bootstrap seeds*: the verdict again with other bootstrap random "
+    "seeds (Monte-Carlo error). *seed resamples*: the share of seed resamples that repeat the verdict. "
+    "Numbers: cell medians in cm (\"90th percentile\" claims: each seed's 90th percentile over its test "
+    "episodes). \"(1 seed)\": the interval covers test-episode noise only, not training noise.")
 
 
 def episode_noise(cells: Cells, agent: str = "PD") -> str:
@@ -154,8 +196,12 @@ def episode_noise(cells: Cells, agent: str = "PD") -> str:
 
 
 def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_test: int,
-                    command: str, wall_s: float, reused: int = 0, compute: str = "") -> tuple:
-    """The whole tables.md, and the Cells it was computed from."""
+                    command: str, wall_s: float, reused: int = 0, compute: str = "", inputs: str = "",
+                    first_seeds: set | None = None, mc_seeds: int = 5) -> tuple:
+    """The whole tables.md, and the Cells it was computed from.  `inputs`: the provenance line
+    (`provenance.inputs_line`); `first_seeds`: the training seeds whose verdicts are checked on the
+    others (default: the lower half; none below 4 seeds); `mc_seeds`: bootstrap random seeds for the
+    Monte-Carlo check (1: none)."""
     cells = Cells(rows)
     took = ("" if wall_s is None else f"(this command: {wall_s / 60:.1f} min before writing its outputs"
             + (f", reusing {reused} runs finished earlier)" if reused else ")"))
@@ -163,14 +209,20 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
             f"agent, {n_test} test episodes per scenario, the same episodes for every agent; E = RMS of the true "
             "tracking error over the episode, in cm. A cell is the median over seeds of the per-seed median over "
             "test episodes" + (", with a 95 % hierarchical-bootstrap interval (`verdicts.py`)." if n_seeds > 1 else ".")
-            + (f" {compute}" if compute else "") + "\n")
-    parts = [head, VERDICT_RULE.format(holds=HOLDS, fails=FAILS, margin=100 * MARGIN, n_test=n_test,
-                                       noise=episode_noise(cells)) + "\n"]
+            + (f" {compute}" if compute else "") + (f"\n\n{inputs}" if inputs else "") + "\n")
+    parts = [head, VERDICT_RULE.format(margin=100 * MARGIN, n_test=n_test, noise=episode_noise(cells)) + "\n"]
     parts += [scenario_table(cells, s, agents, trainings) + "\n" for s in SCENARIOS]
-    halves = split_halves(rows)
-    parts.append(claims_table(cells, n_seeds, halves and tuple(Cells(h) for h in halves)) + "\n")
+    claims = paper_claims()
+    mc = bootstrap_seed_check(rows, claims, tuple(range(mc_seeds)), first=cells) if mc_seeds > 1 else None
+    stable = seed_bootstrap(cells, claims) if n_seeds > 1 else None
+    parts.append(claims_table(cells, n_seeds, mc=mc, stable=stable) + "\n")
+    rl_seeds = sorted({int(r["seed"]) for r in rows if r["training"] != "-"})
+    if first_seeds is None and len(rl_seeds) >= 4:
+        first_seeds = set(rl_seeds[:len(rl_seeds) // 2])
+    if first_seeds and set(rl_seeds) - set(first_seeds):
+        parts.append(fresh_seeds_table(fresh_seeds(rows, claims, set(first_seeds), cells)) + "\n")
     if n_seeds > 1:
-        undecided = [c for c in paper_claims() if (j := judge(cells, c)) is not None and j[2] == "inconclusive"]
+        undecided = [c for c in claims if (j := judge(cells, c)) is not None and j.verdict == "inconclusive"]
         parts.append(projection_table(noise_views(rows, cells), n_seeds, n_test, undecided) + "\n")
     return "\n".join(parts), cells
 
@@ -225,6 +277,8 @@ def pooled_rows(first: list, second: list) -> list:
 def main(argv=None) -> None:
     import argparse
     import csv
+    from pathlib import Path
+    from experiments import provenance
     p = argparse.ArgumentParser(description="Compare two results.csv cell by cell; or (--pooled) report them as "
                                             "one grid of more seeds; or report one results.csv, optionally a "
                                             "subset of its trainings and seeds (tables.md to stdout).")
@@ -232,26 +286,45 @@ def main(argv=None) -> None:
     p.add_argument("--pooled", action="store_true", help="two grids reported as one of more seeds")
     p.add_argument("--training", nargs="+", choices=("F", "FM"), help="one file: keep these trainings")
     p.add_argument("--seed", nargs="+", type=int, help="one file: keep these training seeds")
+    p.add_argument("--add", nargs="+", default=[], metavar="CSV",
+                   help="one file: more rows of other training seeds on the same test episodes (e.g. runs/*/episodes.csv)")
+    p.add_argument("--fresh-from", type=int, metavar="SEED",
+                   help="seeds >= SEED are the fresh ones checked against the others (default: the upper half)")
+    p.add_argument("--mc-seeds", type=int, default=5, help="bootstrap random seeds of the Monte-Carlo check (default 5)")
     a = p.parse_args(argv)
     if len(a.results) not in (1, 2) or (len(a.results) == 1) == a.pooled:
         p.error("give two files (or --pooled and two files), or one file to report")
-    if len(a.results) == 2 and (a.training or a.seed):
-        p.error("--training and --seed select from one file")
+    if len(a.results) == 2 and (a.training or a.seed or a.add):
+        p.error("--training, --seed and --add go with one file")
     read = lambda f: list(csv.DictReader(open(f, newline="")))
     files = [read(f) for f in a.results]
     if len(files) == 2 and not a.pooled:
         print(versions_table(*files))
         return
-    rows = pooled_rows(*files) if a.pooled else [
-        r for r in files[0] if r["training"] == "-" or ((a.training is None or r["training"] in a.training)
-                                                        and (a.seed is None or int(r["seed"]) in a.seed))]
+    if a.pooled:
+        rows = pooled_rows(*files)
+    else:
+        rows = files[0]
+        have = {(r["agent"], r["training"], r["seed"]) for r in rows if r["training"] != "-"}
+        for f in a.add:
+            extra = [r for r in read(f) if r["training"] != "-"]
+            if {(r["agent"], r["training"], r["seed"]) for r in extra} & have:
+                p.error(f"{f} repeats a run of {a.results[0]}")
+            have |= {(r["agent"], r["training"], r["seed"]) for r in extra}
+            rows = rows + extra
+        rows = [r for r in rows if r["training"] == "-" or ((a.training is None or r["training"] in a.training)
+                                                           and (a.seed is None or int(r["seed"]) in a.seed))]
     runs = sorted({f"{r['agent']}-{r['training']}-s{r['seed']}" for r in rows if r["training"] != "-"})
     if not runs:
         p.error("no runs left after --training / --seed")
     agents, trainings, n_seeds = labels_present(runs)
     n_test = sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows)
     command = "python -m experiments.report " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
-    print(tables_markdown(rows, agents, trainings, n_seeds, n_test, command, None)[0])
+    seeds = {int(r["seed"]) for r in rows if r["training"] != "-"}
+    first = None if a.fresh_from is None else {s for s in seeds if s < a.fresh_from}
+    inputs = provenance.inputs_line(a.results + a.add, Path(a.results[0]).parent)
+    print(tables_markdown(rows, agents, trainings, n_seeds, n_test, command, None, inputs=inputs,
+                          first_seeds=first, mc_seeds=a.mc_seeds)[0])
 
 
 if __name__ == "__main__":

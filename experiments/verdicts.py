@@ -1,49 +1,73 @@
-"""The statistics behind the verdicts (beyond the paper, which reports single runs):
-  * a cell (agent x training x scenario x axis) is the median over training
-    seeds of each seed's median over the test episodes;
-  * its 95 % interval comes from a hierarchical bootstrap: resample the
-    training seeds of the cell, and the test episodes; every agent flies the
-    same test episodes, so the episode resample is shared by all cells (paired
-    comparisons), while seeds are resampled per agent (independent runs);
-  * a claim "A has less error than B" holds when the bootstrap probability
-    P(cell_A < cell_B) is at least 0.95, does not hold when it is at most 0.05,
-    is equivalent when the 95 % interval of the relative difference lies inside
-    +-MARGIN, and is inconclusive otherwise; "A is best among S" compares A with
-    the least of the others the same way.  Claims that name no axis use
-    E = (E_y + E_z) / 2 per episode.  Spread claims compare each seed's
-    interquartile range over its test episodes (the paper's boxes are one agent
-    each), per axis.  With one seed the probability covers test-episode noise
-    only, and the verdict says so;
-  * multiplicity: Holm-Bonferroni over the claims table; stability: every
-    verdict again from each half of the seeds;
-  * what would decide an inconclusive claim: its interval's variance split into
-    training noise (shrinks with seeds) and test-episode noise (does not), and
-    the seeds (at today's and at 4x the test episodes) at which today's
-    difference would be decided.
+"""The statistics behind the verdicts (beyond the paper, which reports single runs).
+
+  * A cell (agent x training x scenario x axis) is the median over training seeds of each
+    seed's median over the test episodes (a claim may ask for another percentile of the test
+    episodes, `Claim.stat`).  Its interval comes from a hierarchical bootstrap: resample the
+    training seeds of the cell, and the test episodes; every agent flies the same test
+    episodes, so the episode resample is shared by all cells (paired comparisons), while
+    seeds are resampled per agent (independent runs).
+  * One level, LEVEL = 0.05, for everything a verdict prints.  A claim reads "A < B" (less
+    error); its statistic is the relative difference rel = (A - B) / min(A, B), and its
+    two-sided 95 % bootstrap interval [lo, hi] decides:
+        holds          hi < 0                 (one-sided test at 2.5 %)
+        does not hold  lo > 0                 (one-sided test at 2.5 %)
+        equivalent     -MARGIN < lo, hi < +MARGIN   (TOST, each one-sided test at 2.5 %)
+        inconclusive   otherwise.
+    The interval's ends are order statistics of the replicates (index LEVEL/2 * N_BOOT), so
+    "hi < 0" is exactly "at most 2.5 % of the replicates have rel >= 0": the verdict, its
+    interval and its p-value (two-sided, decided iff p <= LEVEL) can never disagree.
+  * "x is best among S" is an intersection-union test, read off one interval for
+    theta = the relative difference between x and the best of its K rivals (max over the
+    rivals r of rel(x, r)):  upper end  max_r hi_r  with each hi_r at 95 %  (x beats EACH rival);
+    lower end  max_r lo_r  with each lo_r at 1 - LEVEL / K  (some rival beats x, Bonferroni over
+    the K rivals).  Each end is a one-sided 97.5 % bound for theta, so the rule above applies
+    unchanged: holds = x beats every rival; does not hold = some rival beats x; equivalent =
+    x is within +-MARGIN of the best of the others.  "x is worst" is the same with the
+    comparisons reversed, "x is not the best" the negated interval of "x is best".
+  * Multiplicity: Holm across the whole claims table, with the p-values of the verdicts reached.
 """
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 
 from experiments.claims import Claim
 
-N_BOOT = 4000                  # replicates: P resolves 1/4000, below Holm's smallest threshold (0.05 / ~45)
-HOLDS, FAILS = 0.95, 0.05
+LEVEL = 0.05                   # every verdict, interval and p-value: two-sided 95 %, each side at 2.5 %
+N_BOOT = 4000                  # replicates (a multiple of 40, so LEVEL / 2 * N_BOOT is a whole replicate)
 MARGIN = 0.10                  # equivalence margin, relative to the better cell (justified in tables.md)
+VERDICTS = ("holds", "does not hold", "equivalent", "inconclusive")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What one claim's data say.  `interval` is (lo, hi) of the claim's relative difference
+    (A - B) / min(A, B) for "A < B" (theta for best / worst), at `level`; `p` the bootstrap share
+    of replicates on the claimed side (for best / worst the least over the rivals); `p_value` the
+    p-value of the verdict reached (decided iff p_value <= LEVEL; inconclusive: the least of the
+    candidates), the number Holm corrects."""
+    verdict: str
+    interval: tuple
+    p: float
+    p_value: float
+    numbers: str
+    versus: str = ""           # best / worst: the rival behind each end of the interval
 
 
 class Cells:
     """Per-episode errors of every table cell, and their bootstrap replicates."""
 
-    def __init__(self, rows: list, seed: int = 0, resample: tuple = ("seeds", "episodes")):
-        """`resample` names what the bootstrap resamples; one of the two alone splits an
-        interval into its training-noise and test-episode-noise parts (`seeds_to_decide`)."""
+    def __init__(self, rows: list, seed: int = 0, resample: tuple = ("seeds", "episodes"), n_boot: int = N_BOOT):
+        """`resample` names what the bootstrap resamples; one of the two alone splits an interval
+        into its training-noise and test-episode-noise parts (`stability.project`)."""
         if not resample or set(resample) - {"seeds", "episodes"}:
             raise ValueError(f"resample must name 'seeds' and/or 'episodes', not {resample!r}")
-        self.resample = tuple(resample)
-        data = {}
+        if n_boot % 40:
+            raise ValueError(f"n_boot must be a multiple of 40 (LEVEL / 2 of it a whole replicate), not {n_boot}")
+        self.resample, self.seed, self.n_boot = tuple(resample), seed, n_boot
+        data, seeds_of = {}, {}
         for r in rows:
             e = {"y": float(r["E_y"]), "z": float(r["E_z"])}
             e["mean"] = 0.5 * (e["y"] + e["z"])
@@ -54,8 +78,8 @@ class Cells:
                     data.setdefault(key, {}).setdefault(int(r["seed"]), []).append(v)
         # (seeds, episodes) arrays; every seed of a cell has the same test episodes
         self.data = {k: np.array([v[s] for s in sorted(v)]) for k, v in data.items()}
-        self.seed = seed
-        self._boot = {}
+        self._full_data = self.data              # what `per_seed` reads, also in a `with_seeds` view
+        self._per_seed, self._boot, self._columns, self._counts = {}, {}, {}, {}
 
     def _rng(self, *parts: str) -> np.random.Generator:
         """A generator fixed by its purpose, so results do not depend on the order of calls."""
@@ -64,187 +88,230 @@ class Cells:
     def __contains__(self, key) -> bool:
         return key in self.data
 
-    def point(self, key) -> float:
-        return float(np.median(np.median(self.data[key], axis=1)))
+    def point(self, key, q: float = 50) -> float:
+        """The cell: median over seeds of each seed's q-th percentile over its test episodes."""
+        return float(np.median(np.percentile(self.data[key], q, axis=1)))
 
-    def resampled(self, key) -> np.ndarray:
-        """Bootstrap resamples of a cell's errors, (N_BOOT, seeds, episodes): seeds per
-        (agent, training, scenario), episodes shared by every cell of the scenario."""
-        agent, training, scenario, _ = key
-        d = self.data[key]
+    def per_seed(self, key, q: float = 50) -> np.ndarray:
+        """Each seed's q-th percentile over the resampled test episodes, (n_boot, seeds)."""
+        if (key, q) not in self._per_seed:
+            self._per_seed.update({(key, qq): v for qq, v in zip((q,), self._percentiles(key, (q,)))})
+        return self._per_seed[(key, q)]
+
+    def _percentiles(self, key, qs: tuple) -> list:
+        """`per_seed` for several percentiles in one pass.  The episode resample is one multiset of
+        counts per replicate and scenario, shared by every cell; a resampled percentile is an order
+        statistic (numpy's linear interpolation between two), read from the seed's sorted errors and
+        the cumulative counts, so the resample is never materialised.  Only a window of ranks around
+        the wanted ones is summed (+-5 binomial sds of the count below a rank); the rare replicate
+        whose order statistic falls outside it is recomputed over all ranks."""
+        d = self._full_data[key]
         k, n = d.shape
-        seeds = self._rng("seeds", agent, training, scenario).integers(k, size=(N_BOOT, k)) \
-            if "seeds" in self.resample else np.broadcast_to(np.arange(k), (N_BOOT, k))
-        eps = self._rng("episodes", scenario).integers(n, size=(N_BOOT, n)) \
-            if "episodes" in self.resample else np.broadcast_to(np.arange(n), (N_BOOT, n))
-        return d[seeds[..., None], eps[:, None, :]]
+        if "episodes" not in self.resample:
+            return [np.broadcast_to(np.percentile(d, q, axis=1), (self.n_boot, k)) for q in qs]
+        counts = self._episode_counts(key[2], n)                                   # (n, n_boot)
+        order = np.argsort(d, axis=1)
+        ranked = np.take_along_axis(d, order, axis=1)                              # (k, n)
+        pos = [q / 100 * (n - 1) for q in qs]
+        half = int(np.ceil(5 * np.sqrt(n / 4))) + 1
+        lo_rank, hi_rank = max(0, int(min(pos)) - half), min(n, int(np.ceil(max(pos))) + half + 1)
+        # (k, window, n_boot): replicates last, so the cumulative sum runs over contiguous rows
+        cum = counts[order[:, lo_rank:hi_rank]]
+        for i in range(1, cum.shape[1]):          # a cumulative sum, in place: numpy's is ~10x slower here
+            cum[:, i] += cum[:, i - 1]
+        if lo_rank > 0:      # counts below the window, (k, n_boot): one matrix product
+            below = ((np.argsort(order, axis=1) < lo_rank).astype(np.float32) @ counts.astype(np.float32))
+            cum += below.astype(np.int16)[:, None, :]
+        else:
+            below = np.zeros((k, self.n_boot), np.int16)
+        rows = np.arange(k)[:, None]
 
-    def boot(self, key) -> np.ndarray:
-        """Bootstrap replicates of the cell statistic, (N_BOOT,)."""
-        if key not in self._boot:
-            self._boot[key] = np.median(np.median(self.resampled(key), axis=2), axis=1)
-        return self._boot[key]
+        def order_stat(j: int) -> np.ndarray:
+            idx = lo_rank + (cum <= j).sum(axis=1, dtype=np.int16)                                # (k, n_boot)
+            bad = (below > j) | (cum[:, -1] <= j)                                   # outside the window
+            if bad.any():
+                b = np.unique(np.nonzero(bad)[1])
+                idx[:, b] = (np.cumsum(counts[order][:, :, b], axis=1, dtype=np.int16) <= j).sum(axis=1)
+            return ranked[rows, np.minimum(idx, n - 1)].T                           # (n_boot, k)
+
+        out = []
+        for p in pos:
+            j = int(np.floor(p))
+            v = order_stat(j)
+            out.append(v + (p - j) * (order_stat(j + 1) - v) if p > j else v)
+        return out
+
+    def _episode_counts(self, scenario: str, n: int) -> np.ndarray:
+        """How often each test episode is drawn in each replicate, (n, n_boot), shared by the scenario's cells."""
+        if scenario not in self._counts:
+            self._counts[scenario] = np.ascontiguousarray(self._rng("episodes", scenario).multinomial(
+                n, np.full(n, 1 / n), size=self.n_boot).astype(np.int16).T)
+        return self._counts[scenario]
+
+    def _seed_pick(self, key, k: int) -> np.ndarray:
+        """Which seeds each replicate takes, (n_boot, k): per (agent, training, scenario)."""
+        if "seeds" not in self.resample:
+            return np.broadcast_to(np.arange(k), (self.n_boot, k))
+        return self._rng("seeds", *key[:3]).integers(k, size=(self.n_boot, k))
+
+    def boot(self, key, q: float = 50) -> np.ndarray:
+        """Bootstrap replicates of the cell statistic, (n_boot,)."""
+        if (key, q) not in self._boot:
+            m = self.per_seed(key, q)
+            cols = self._columns.get(key[:2])
+            if cols is not None:                                  # an outer resample of the seeds
+                m = m[:, cols]
+            self._boot[(key, q)] = np.median(np.take_along_axis(m, self._seed_pick(key, m.shape[1]), axis=1), axis=1)
+        return self._boot[(key, q)]
+
+    def with_seeds(self, columns: dict) -> "Cells":
+        """The same cells with the seeds of each (agent, training) replaced by `columns[(agent,
+        training)]` (indices into its seeds, repeats allowed): a seed-bootstrap world that
+        shares this object's episode resamples, so re-judging it costs no new episode medians."""
+        view = object.__new__(Cells)
+        view.__dict__.update(self.__dict__)
+        view._boot, view._columns = {}, {**self._columns, **columns}
+        view.data = {k: (d[columns[k[:2]]] if k[:2] in columns else d) for k, d in self.data.items()}
+        return view
 
     def spread(self, key) -> float:
         """Median over seeds of each seed's interquartile range over its test episodes (a paper box per seed)."""
         return float(np.median(np.subtract(*np.percentile(self.data[key], [75, 25], axis=1))))
 
     def boot_spread(self, key) -> np.ndarray:
-        """Bootstrap replicates of `spread`, (N_BOOT,)."""
-        iqr = np.subtract(*np.percentile(self.resampled(key), [75, 25], axis=2))      # (N_BOOT, seeds)
-        return np.median(iqr, axis=1)
+        """Bootstrap replicates of `spread`, (n_boot,)."""
+        if (key, 25) not in self._per_seed or (key, 75) not in self._per_seed:
+            self._per_seed[(key, 25)], self._per_seed[(key, 75)] = self._percentiles(key, (25, 75))
+        iqr = self._per_seed[(key, 75)] - self._per_seed[(key, 25)]
+        cols = self._columns.get(key[:2])
+        if cols is not None:
+            iqr = iqr[:, cols]
+        return np.median(np.take_along_axis(iqr, self._seed_pick(key, iqr.shape[1]), axis=1), axis=1)
 
     def between_seed_spread(self, key) -> float:
         """Interquartile range across seeds of the per-seed medians: training instability, its own quantity."""
         return float(np.subtract(*np.percentile(np.median(self.data[key], axis=1), [75, 25])))
 
-    def interval(self, key) -> tuple:
+    def interval(self, key) -> tuple | None:
         """95 % interval across seeds, or None for a single seed (no spread across seeds to show)."""
         if self.data[key].shape[0] < 2:
             return None
-        lo, hi = np.percentile(self.boot(key), [2.5, 97.5])
+        lo, hi = np.percentile(self.boot(key), [100 * LEVEL / 2, 100 * (1 - LEVEL / 2)])
         return float(lo), float(hi)
 
 
-# --------------------------------------------------------------------------- claims
+# --------------------------------------------------------------------------- the comparisons of a claim
 
-def claim_statistics(cells: Cells, claim: Claim):
-    """(A, B, numbers) for a claim read as "A < B": bootstrap replicates of the two sides, so that
-    P = P(A < B) is the probability the claim is true and (A - B) / min(A, B) its relative
-    difference; None when runs are missing.  For "x is best", A = x and B = the least of the
-    others; "x is worst": A = the most of the others, B = x; spreads compare per-seed IQRs."""
-    kind, args = claim.kind, claim.args
+def rel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Relative difference (a - b) / min(a, b) of paired replicates: < 0 when a has less error."""
+    return (a - b) / np.maximum(np.minimum(a, b), 1e-9)
+
+
+def comparisons(cells: Cells, claim: Claim):
+    """(kind, {rival: rel replicates}, numbers) of a claim, or None when runs are missing.
+    Pairwise kinds give one comparison "A < B" under the name ""; best / worst / not_best give
+    one per rival, rel(x, rival) for best and not_best, rel(rival, x) for worst."""
+    kind, args, q = claim.kind, claim.args, claim.stat
     if kind in ("best", "worst", "not_best"):
         x, t, scenario, axis, group = args
-        keys = [(g, t, scenario, axis) for g in group]
-        if any(k not in cells for k in keys):
+        keys = {g: (g, t, scenario, axis) for g in group}
+        if any(k not in cells for k in keys.values()):
             return None
-        me = cells.boot(keys[group.index(x)])
-        others = np.stack([cells.boot(k) for k in keys if k[0] != x])
-        ranked = sorted(keys, key=cells.point)
+        me = cells.boot(keys[x], q)
+        rivals = {g: rel(cells.boot(k, q), me) if kind == "worst" else rel(me, cells.boot(k, q))
+                  for g, k in keys.items() if g != x}
+        ranked = sorted(group, key=lambda g: cells.point(keys[g], q))
         pick = ranked[-1] if kind == "worst" else ranked[0]
-        numbers = f"{x}: {cells.point((x, t, scenario, axis)):.2f}; {'worst' if kind == 'worst' else 'best'} " \
-                  f"here: {pick[0]} {cells.point(pick):.2f}"
-        if kind == "worst":
-            return others.max(axis=0), me, numbers
-        if kind == "not_best":           # "x is not the best": the best of the others beats x
-            return others.min(axis=0), me, numbers
-        return me, others.min(axis=0), numbers
+        numbers = f"{x}: {cells.point(keys[x], q):.2f}; {'worst' if kind == 'worst' else 'best'} " \
+                  f"here: {pick} {cells.point(keys[pick], q):.2f}"
+        return kind, rivals, numbers
     a, b = args
     if kind == "less":
         if a not in cells or b not in cells:
             return None
-        return cells.boot(a), cells.boot(b), f"{cells.point(a):.2f} vs {cells.point(b):.2f}"
+        return kind, {"": rel(cells.boot(a, q), cells.boot(b, q))}, f"{cells.point(a, q):.2f} vs {cells.point(b, q):.2f}"
     if any(k not in cells for k in a + b):
         return None
     if kind == "group_less":
-        mean = lambda ks: np.mean([cells.boot(k) for k in ks], axis=0)
-        return mean(a), mean(b), f"mean {np.mean([cells.point(k) for k in a]):.2f} vs " \
-                                 f"{np.mean([cells.point(k) for k in b]):.2f}"
+        mean = lambda ks: np.mean([cells.boot(k, q) for k in ks], axis=0)
+        return kind, {"": rel(mean(a), mean(b))}, f"mean {np.mean([cells.point(k, q) for k in a]):.2f} vs " \
+                                                   f"{np.mean([cells.point(k, q) for k in b]):.2f}"
     if kind == "narrower":
         spread = lambda ks: np.mean([cells.boot_spread(k) for k in ks], axis=0)
         point = lambda ks: np.mean([cells.spread(k) for k in ks])
         between = lambda ks: np.mean([cells.between_seed_spread(k) for k in ks])
-        return spread(a), spread(b), (f"per-seed IQR {point(a):.2f} vs {point(b):.2f}; between-seed IQR of "
-                                      f"seed medians {between(a):.2f} vs {between(b):.2f} (not the claim)")
+        return kind, {"": rel(spread(a), spread(b))}, (
+            f"per-seed IQR {point(a):.2f} vs {point(b):.2f}; between-seed IQR of seed medians "
+            f"{between(a):.2f} vs {between(b):.2f} (not the claim)")
     raise ValueError(kind)
 
 
-def verdict(p: float, rel_interval: tuple | None = None, margin: float = 0.10) -> str:
-    """holds (P >= 0.95), does not hold (P <= 0.05), equivalent (the 95 % interval of the relative
-    difference inside +-margin), else inconclusive."""
-    if p >= HOLDS:
+def tails(r: np.ndarray, margin: float) -> dict:
+    """Shares of replicates at or beyond 0 and +-margin (the one-sided bootstrap p-values)."""
+    return {"ge0": float(np.mean(r >= 0)), "le0": float(np.mean(r <= 0)),
+            "ge_m": float(np.mean(r >= margin)), "le_m": float(np.mean(r <= -margin))}
+
+
+def order_stat(r: np.ndarray, alpha_side: float, upper: bool) -> float:
+    """The replicate at one-sided level alpha_side from the top (upper) or the bottom: its side of
+    a threshold t says whether at most floor(alpha_side * n) replicates lie at or beyond t."""
+    j = int(np.floor(alpha_side * len(r) + 1e-9))
+    s = np.partition(r, (j, len(r) - 1 - j))
+    return float(s[len(r) - 1 - j] if upper else s[j])
+
+
+def verdict(interval: tuple, margin: float = MARGIN) -> str:
+    """The rule: holds iff the interval lies below 0, does not hold iff above 0, equivalent iff
+    inside +-margin, else inconclusive (ordering first: an interval below 0 inside the margin holds)."""
+    lo, hi = interval
+    if hi < 0:
         return "holds"
-    if p <= FAILS:
+    if lo > 0:
         return "does not hold"
-    if rel_interval is not None and -margin < rel_interval[0] and rel_interval[1] < margin:
+    if -margin < lo and hi < margin:
         return "equivalent"
     return "inconclusive"
 
 
-def judge(cells: Cells, claim: Claim, margin: float = MARGIN):
-    """(P, relative-difference interval, verdict, numbers, p-value of the verdict) of a claim, or None
-    when runs are missing.  P counts ties as half (identical cells give P = 0.5).  The p-value is
-    two-sided for holds / does not hold, 2 min(P, 1 - P), since either can be decided; for
-    equivalence it is 2 max(P(rel <= -margin), P(rel >= margin)) (two one-sided tests), so each
-    verdict is a test at level 0.05; an inconclusive claim carries the smaller of the two."""
-    got = claim_statistics(cells, claim)
+def judge(cells: Cells, claim: Claim, margin: float = MARGIN) -> Verdict | None:
+    """The Verdict of a claim, or None when runs are missing (see the module docstring for the rule).
+    Pairwise: the 95 % interval of rel; p-values 2 min(P(rel >= 0), P(rel <= 0)) for an ordering,
+    2 max(P(rel <= -m), P(rel >= m)) for equivalence.  Best / worst (intersection-union):
+    holds 2 max_r P(rel_r >= 0); does not hold 2 K min_r P(rel_r <= 0) (Bonferroni over the K
+    rivals); equivalent 2 max(max_r P(rel_r >= m), K min_r P(rel_r <= -m)); not_best mirrors best."""
+    got = comparisons(cells, claim)
     if got is None:
         return None
-    a, b, numbers = got
-    p = float(np.mean(a < b) + 0.5 * np.mean(a == b))
-    rel = (a - b) / np.maximum(np.minimum(a, b), 1e-9)
-    lo, hi = np.percentile(rel, [2.5, 97.5])
-    v = verdict(p, (lo, hi), margin)
-    p_order = 2 * min(p, 1 - p)
-    p_equiv = 2 * max(np.mean(rel <= -margin), np.mean(rel >= margin))
-    p_value = {"holds": p_order, "does not hold": p_order, "equivalent": p_equiv}.get(v, min(p_order, p_equiv))
-    return p, (float(lo), float(hi)), v, numbers, float(min(p_value, 1.0))
+    kind, rivals, numbers = got
+    side = LEVEL / 2
+    t = {g: tails(r, margin) for g, r in rivals.items()}
+    if kind in ("less", "group_less", "narrower"):
+        (r,), (tt,) = rivals.values(), t.values()
+        iv = (order_stat(r, side, False), order_stat(r, side, True))
+        p_claim = float(np.mean(r < 0) + 0.5 * np.mean(r == 0))
+        p_holds, p_fails, p_equiv = 2 * tt["ge0"], 2 * tt["le0"], 2 * max(tt["le_m"], tt["ge_m"])
+        versus = ""
+    else:
+        k = len(rivals)
+        his = {g: order_stat(r, side, True) for g, r in rivals.items()}          # each at 95 %
+        los = {g: order_stat(r, side / k, False) for g, r in rivals.items()}     # each at 1 - LEVEL / K
+        g_hi, g_lo = max(his, key=his.get), max(los, key=los.get)
+        iv = (los[g_lo], his[g_hi])
+        p_claim = min(float(np.mean(r < 0)) for r in rivals.values())
+        p_holds = 2 * max(x["ge0"] for x in t.values())
+        p_fails = 2 * k * min(x["le0"] for x in t.values())
+        p_equiv = 2 * max(max(x["ge_m"] for x in t.values()), k * min(x["le_m"] for x in t.values()))
+        versus = f"lower end vs {g_lo}, upper end vs {g_hi}"
+        if kind == "not_best":                    # "some rival beats x": the negated interval of "x is best"
+            iv, p_holds, p_fails = (-iv[1], -iv[0]), p_fails, p_holds
+            p_claim = 1 - min(float(np.mean(r <= 0)) for r in rivals.values())
+            versus = f"lower end vs {g_hi}, upper end vs {g_lo}"
+    v = verdict(iv, margin)
+    p_value = {"holds": p_holds, "does not hold": p_fails, "equivalent": p_equiv}.get(v, min(p_holds, p_fails, p_equiv))
+    return Verdict(v, iv, p_claim, float(min(p_value, 1.0)), numbers, versus)
 
 
-def relative_difference(cells: Cells, claim: Claim) -> np.ndarray | None:
-    """Bootstrap replicates of a claim's relative difference (A - B) / min(A, B)."""
-    got = claim_statistics(cells, claim)
-    if got is None:
-        return None
-    a, b, _ = got
-    return (a - b) / np.maximum(np.minimum(a, b), 1e-9)
-
-
-MAX_SEEDS = 1000                # the projection searches seed counts up to this
-
-
-def noise_views(rows: list, cells: Cells | None = None) -> dict:
-    """The rows bootstrapped three ways: both noises, seeds alone, test episodes alone."""
-    return {"both": cells or Cells(rows), "seeds": Cells(rows, resample=("seeds",)),
-            "episodes": Cells(rows, resample=("episodes",))}
-
-
-def seeds_to_decide(views: dict, claim: Claim, n_seeds: int, margin: float = MARGIN,
-                    episode_factor: float = 1.0) -> dict | None:
-    """The seeds per cell at which `claim` would just be decided if its relative difference d
-    (the bootstrap median) stayed where it is: a planning number, not a promise (if today's d
-    were the truth, a grid of that size would decide the claim about half the time).
-
-    The bootstrap variance of d is split by bootstrapping the seeds alone (training noise,
-    shrinks as 1 / seeds) and the test episodes alone (does not shrink with seeds):
-    var(n') = var_seeds * n / n' + var_episodes / k for n' seeds and k times the test episodes
-    (`episode_factor`).  The projected replicates are today's, shrunk about d by
-    sqrt(var(n') / var(n)), so they keep the skew of today's (e.g. of "x is best", a difference
-    against the least of the others), and the verdict rule itself is applied to them; at n' = n and
-    k = 1 they are today's replicates, so an inconclusive claim always projects to more seeds than
-    it has.  Returns the least n' <= MAX_SEEDS that decides it, MAX_SEEDS + 1 if more are needed,
-    None if no number of seeds would (the test-episode part alone is too wide)."""
-    full = relative_difference(views["both"], claim)
-    if full is None:
-        return None
-    parts = [relative_difference(views[what], claim) for what in ("seeds", "episodes")]
-    d = float(np.median(full))
-    var_s, var_e = (float(np.var(p)) for p in parts)
-    out = {"d": d, "se_seeds": var_s ** 0.5, "se_episodes": (var_e / episode_factor) ** 0.5, "seeds": None}
-    if var_s + var_e == 0:
-        return out
-
-    def decided(n_new: float) -> bool:
-        shrink = np.sqrt((var_s * n_seeds / n_new + var_e / episode_factor) / (var_s + var_e))
-        rel = d + (full - d) * shrink
-        p = float(np.mean(rel < 0) + 0.5 * np.mean(rel == 0))
-        return verdict(p, tuple(np.percentile(rel, [2.5, 97.5])), margin) != "inconclusive"
-
-    if not decided(np.inf):
-        return out
-    if not decided(MAX_SEEDS):
-        return {**out, "seeds": MAX_SEEDS + 1}
-    lo, hi = 0, MAX_SEEDS                      # decided(hi); not decided(lo) (0 seeds: no information)
-    while hi - lo > 1:                         # the shrink falls with n', so decided() is monotone
-        mid = (lo + hi) // 2
-        lo, hi = (lo, mid) if decided(mid) else (mid, hi)
-    return {**out, "seeds": hi}
-
-
-# --------------------------------------------------------------------------- multiplicity and stability
-
-def holm(pvalues: list, alpha: float = 0.05) -> list:
+def holm(pvalues: list, alpha: float = LEVEL) -> list:
     """Holm-Bonferroni step-down: which of the p-values (None = no test) are rejected at family level alpha."""
     tested = sorted((p, i) for i, p in enumerate(pvalues) if p is not None)
     m, keep, out = len(tested), True, [None] * len(pvalues)
@@ -252,14 +319,3 @@ def holm(pvalues: list, alpha: float = 0.05) -> list:
         keep = keep and p <= alpha / (m - k)
         out[i] = keep
     return out
-
-
-def split_halves(rows: list) -> tuple | None:
-    """The RL rows split by training seed into the lower and the upper half (baselines in both), or None
-    with fewer than 4 seeds."""
-    seeds = sorted({int(r["seed"]) for r in rows if r["training"] != "-"})
-    if len(seeds) < 4:
-        return None
-    low = set(seeds[:len(seeds) // 2])
-    pick = lambda lower: [r for r in rows if r["training"] == "-" or (int(r["seed"]) in low) == lower]
-    return pick(True), pick(False)
