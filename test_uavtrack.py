@@ -1456,51 +1456,157 @@ def test_report_error_reduction_rate_and_cell_medians():
     assert "| Error reduction rate (best RL vs PD) | 60 % | 60 % | 60 % | 60 % |" in md
 
 
-def test_report_claim_verdicts_follow_the_data():
+def test_claims_verdicts_follow_the_data():
     errors = {a: 20.0 for a in rw.AGENTS}
     errors.update(MLAE=5.0, CE=40.0, PD=60.0, **{"PD-tuned": 20.0})
-    _, cells = report.tables_markdown(synthetic_rows(errors), list(rw.AGENTS), ["F", "FM"], 3, 20, "c", 1.0)
-    by_text = {c.text: verdicts.judge(cells, c)[2] for c in claims.paper_claims()}
+    _, cells = report.tables_markdown(synthetic_rows(errors), list(rw.AGENTS), ["F", "FM"], 3, 20, "c", 1.0,
+                                      mc_seeds=1)
+    by_text = {c.text: verdicts.judge(cells, c).verdict for c in claims.paper_claims()}
     assert by_text["MLAE-F has the least Y error of the F agents on the fixed target"] == "holds"
-    assert by_text["CE-F has the most error of the F agents on the fixed target"] == "holds"
+    assert by_text["CE-F has the largest upper errors (90th percentile over test episodes) of the F agents on the "
+                   "fixed target"] == "holds"
     assert by_text["PD has the most error on the square target (vs every F agent)"] == "holds"
     assert by_text["MLA has the least error of the FM agents on the fixed target"] == "does not hold"
     assert by_text["MLAE-F is not the best F agent on the blinking target"] == "does not hold"
+    assert by_text["MLA-FM is not the best FM agent on the blinking target"] == "holds"       # MLAE-FM is better
     assert by_text["CA-F beats C on the fixed target"] == "equivalent"         # equal by construction
     assert by_text["MLAE-F beats the tuned PD on the fixed target"] == "holds"
 
 
-def test_report_claims_counted_once_and_cited():
+def test_claims_counted_once_cited_and_as_the_paper_states_them():
     all_claims = claims.paper_claims()
     texts = [c.text for c in all_claims]
     assert len(texts) == len(set(texts))
     assert sum("CA-F beats C" in t or "CA-F beats classical C-F on the fixed" in t for t in texts) == 1
     assert all(c.source.startswith("—") == c.ours for c in all_claims)      # every paper claim cites its source
     multistage = [c for c in all_claims if c.text.startswith("multistage")]
-    assert {c.text.split()[1] for c in multistage if not c.ours} == {"MLA-F"}     # Sec. IV.E names MLA only
+    assert {c.text.split()[1] for c in multistage if not c.ours} == {"MLA-F", "MLA-FM"}   # Sec. IV.E names MLA only
+    by_text = {c.text: c for c in all_claims}
+    # Sec. IV.D's "not the best on blinking" names MLAE (the best F agent) and MLA (the best FM agent)
+    assert {(c.args[0], c.args[1]) for c in all_claims if c.kind == "not_best"} == {("MLAE", "F"), ("MLA", "FM")}
+    # Table 7 has CA-F ahead of MLA-F on blinking (64.7 vs 75.7): stated that way round
+    assert "multistage MLA-F beats combined CA-F on the blinking target" not in by_text
+    assert by_text["combined CA-F beats multistage MLA-F on the blinking target"].args[0][0] == "CA"
+    for sc in ("fixed", "square", "blinking"):                                # Sec. IV.E's pairs for FM too
+        assert f"multistage MLA-FM beats combined CA-FM on the {sc} target" in by_text
+        assert f"achievement CA-FM beats classical C-FM on the {sc} target" in by_text
+    worst_ce = next(c for c in all_claims if c.kind == "worst" and c.args[:2] == ("CE", "F"))
+    assert worst_ce.stat == 90 and "box maxima" in worst_ce.source           # the paper's evidence: box tops
+    assert any(c.args == (("C", "F", "fixed", "mean"), ("CE", "F", "fixed", "mean")) for c in all_claims)
+    assert any(c.args[:2] == ("CAE", "FM") and c.kind == "best" and c.args[3] == "mean" for c in all_claims)
 
 
-def test_report_equivalent_only_inside_the_margin_and_inconclusive_otherwise():
+def less_claim(a, b):
+    return claims.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
+
+
+def test_verdicts_equivalent_only_inside_the_margin_and_inconclusive_otherwise():
     cells = verdicts.Cells(synthetic_rows({"CA": 10.0, "C": 10.2, "CE": 10.0}, n_episodes=32, seeds=range(6)))
-    less = lambda a, b: claims.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
-    p, rel, v, _, p_value = verdicts.judge(cells, less("C", "CE"))   # 2 % apart, well resolved: a real difference
-    assert v == "does not hold" and rel[0] > 0
-    assert p_value == 2 * min(p, 1 - p) < 0.05
-    same = verdicts.judge(cells, less("CA", "CE"))                          # same mean, other episode noise
-    assert same[2] == "equivalent" and same[4] < 0.05
+    v = verdicts.judge(cells, less_claim("C", "CE"))          # 2 % apart, well resolved: a real difference
+    assert v.verdict == "does not hold" and v.interval[0] > 0
+    assert v.p_value <= 0.05 and v.p_value == v.p_values[1]
+    same = verdicts.judge(cells, less_claim("CA", "CE"))                      # same mean, other episode noise
+    assert same.verdict == "equivalent" and same.p_value <= 0.05
     rows = synthetic_rows({"CA": 10.0}, n_episodes=32, seeds=range(6))
     twin = verdicts.Cells(rows + [{**r, "agent": "CE"} for r in rows])      # identical cells: ties count half
-    p, rel, v = verdicts.judge(twin, less("CA", "CE"))[:3]
-    assert abs(p - 0.5) < 0.05 and v == "equivalent" and rel[0] < 0 < rel[1]
+    v = verdicts.judge(twin, less_claim("CA", "CE"))
+    assert abs(v.p - 0.5) < 0.05 and v.verdict == "equivalent" and v.interval[0] <= 0 <= v.interval[1]
     one_seed = synthetic_rows({"CA": 10.0}, n_episodes=32, seeds=(0,))                 # no seed resampling:
     twin = verdicts.Cells(one_seed + [{**r, "agent": "CE"} for r in one_seed])           # every replicate ties
-    assert verdicts.judge(twin, less("CA", "CE"))[:3] == (0.5, (0.0, 0.0), "equivalent")
-    assert verdicts.judge(cells, less("CA", "CE"), margin=0.001)[2] == "inconclusive"
-    assert verdicts.verdict(0.5, (-0.05, 0.08)) == "equivalent" and verdicts.verdict(0.5, (-0.05, 0.12)) == "inconclusive"
-    assert verdicts.verdict(0.97, (0.01, 0.02)) == "holds"
+    v = verdicts.judge(twin, less_claim("CA", "CE"))
+    assert (v.p, v.interval, v.verdict) == (0.5, (0.0, 0.0), "equivalent")
+    assert verdicts.judge(cells, less_claim("CA", "CE"), margin=0.001).verdict == "inconclusive"
+    assert verdicts.verdict((-0.05, 0.08)) == "equivalent" and verdicts.verdict((-0.05, 0.12)) == "inconclusive"
+    assert verdicts.verdict((-0.02, -0.01)) == "holds" and verdicts.verdict((0.01, 0.5)) == "does not hold"
 
 
-def test_report_holm_rejects_in_step_down_order():
+def test_verdicts_one_level_holds_only_when_the_95_interval_excludes_zero():
+    # Replicates of rel placed by hand: 4000, of which 100 (2.5 %) are >= 0 -> holds, 101 -> not.
+    for n_ge0, expected in ((100, "holds"), (101, "inconclusive")):
+        r = np.concatenate([np.full(4000 - n_ge0, -0.5), np.full(n_ge0, 0.3)])
+        lo, hi = verdicts.order_stat(r, 0.025, False), verdicts.order_stat(r, 0.025, True)
+        assert verdicts.verdict((lo, hi)) == expected
+        assert (2 * np.mean(r >= 0) <= 0.05) == (expected == "holds")            # its p-value, same level
+
+
+def test_verdicts_resampled_percentiles_equal_a_materialised_resample():
+    rng = np.random.default_rng(3)
+    rows = [{"agent": "A", "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+             "E_y": v, "E_z": v + 1} for s in range(3) for i, v in enumerate(rng.exponential(3, 128))]
+    cells = verdicts.Cells(rows, n_boot=200)
+    key = ("A", "F", "fixed", "y")
+    counts = cells._episode_counts("fixed", 128).T                          # (replicates, episodes)
+    for q in (50, 25, 90):
+        by_hand = np.array([[np.percentile(np.repeat(cells.data[key][s], counts[b]), q) for s in range(3)]
+                            for b in range(200)])
+        assert np.array_equal(cells.per_seed(key, q), by_hand)
+
+
+def tie_rows(rng, n_agents=4, n_seeds=5, n_episodes=16):
+    """Agents drawn from one distribution: seed effects and episode noise, the test episodes shared."""
+    episode = rng.gamma(4, 1, n_episodes)                         # each test episode's difficulty, all agents
+    rows = []
+    for a in range(n_agents):
+        for s in range(n_seeds):
+            e = episode * np.exp(0.2 * rng.standard_normal()) + 0.5 * rng.standard_normal(n_episodes) ** 2
+            rows += [{"agent": f"X{a}", "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+                      "E_y": v, "E_z": v} for i, v in enumerate(e)]
+    return rows
+
+
+def test_verdicts_best_of_a_true_tie_errs_at_most_at_the_level():
+    # A true four-way tie: "X0 is best" must neither hold nor fail more often than the level allows.
+    rng = np.random.default_rng(11)
+    agents = tuple(f"X{a}" for a in range(4))
+    best = claims.Claim("X0 best", "s", "best", ("X0", "F", "fixed", "mean", agents))
+    not_best = claims.Claim("X0 not best", "s", "not_best", ("X0", "F", "fixed", "mean", agents))
+    n_rep, wrong, wrong_not = 300, 0, 0
+    for i in range(n_rep):
+        cells = verdicts.Cells(tie_rows(rng), seed=i, n_boot=400)
+        v = verdicts.judge(cells, best)
+        wrong += v.verdict in ("holds", "does not hold")
+        w = verdicts.judge(cells, not_best)
+        wrong_not += w.verdict in ("holds", "does not hold")
+        assert (w.verdict, v.verdict) in {("holds", "does not hold"), ("does not hold", "holds")} or \
+            w.verdict == v.verdict                                  # "not the best" mirrors "best"
+    slack = 2.5 * (0.05 * 0.95 / n_rep) ** 0.5                      # Monte-Carlo slack of the simulation
+    assert wrong / n_rep <= 0.05 + slack and wrong_not / n_rep <= 0.05 + slack
+
+
+def test_verdicts_best_holds_when_x_beats_each_rival_and_fails_when_one_beats_x():
+    rows = synthetic_rows({"A": 5.0, "B": 8.0, "C": 9.0}, n_episodes=32, seeds=range(5))
+    cells = verdicts.Cells(rows)
+    group = ("A", "B", "C")
+    claim = lambda x, kind="best": claims.Claim("c", "s", kind, (x, "F", "fixed", "mean", group))
+    assert verdicts.judge(cells, claim("A")).verdict == "holds"
+    v = verdicts.judge(cells, claim("B"))
+    assert v.verdict == "does not hold" and "vs A" in v.versus
+    # theta = B against the best of the others (A at 5): (8 - 5) / 5 = +60 %, inside the interval
+    assert v.interval[0] < 0.6 < v.interval[1]
+    assert verdicts.judge(cells, claim("C", "worst")).verdict == "holds"
+    assert verdicts.judge(cells, claim("B", "not_best")).verdict == "holds"
+
+
+def test_report_no_verdict_contradicts_its_printed_interval():
+    errors = {a: 10.0 + i for i, a in enumerate(rw.AGENTS)}
+    errors.update(PD=14.0, **{"PD-tuned": 10.5})
+    md, _ = report.tables_markdown(synthetic_rows(errors, n_episodes=24, seeds=range(4)), list(rw.AGENTS),
+                                   ["F", "FM"], 4, 24, "c", 1.0, mc_seeds=1)
+    table = md[md.index("### The paper's claims"):].split("\n\n")[1].splitlines()[2:]
+    seen = set()
+    for line in table:
+        cols = [c.strip() for c in line.strip("|").split("|")]
+        lo, hi = (float(x.replace("%", "")) for x in cols[3].split(","))
+        v = cols[4]
+        seen.add(v)
+        assert {"holds": hi < 0, "does not hold": lo > 0, "equivalent": -10 < lo and hi < 10,
+                "inconclusive": lo <= 0 <= hi and not (-10 < lo and hi < 10)}[v], line
+        assert (float(cols[5]) <= 0.05) == (v != "inconclusive"), line             # its p-value, same level
+    assert {"holds", "does not hold"} <= seen
+    assert report.pct(-0.004) == "-0.4 %" and report.pct(0.0996) == "+9.96 %" and report.pct(0.25) == "+25 %"
+
+
+def test_verdicts_holm_rejects_in_step_down_order():
     # m = 4: thresholds 0.0125, 0.0167, 0.025, 0.05 for the sorted p-values
     assert verdicts.holm([0.01, 0.04, 0.015, None, 0.2]) == [True, False, True, None, False]
     assert verdicts.holm([0.02, 0.001]) == [True, True]          # 0.001 <= 0.025, then 0.02 <= 0.05
@@ -1521,32 +1627,43 @@ def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_ep
     return rows
 
 
-def test_report_projection_splits_the_noises_and_its_seed_count_decides():
+def test_stability_projection_splits_the_noises_and_predicts_a_larger_grid():
+    from experiments import stability
     claim = claims.Claim("A beats B", "s", "less", (("A", "F", "fixed", "mean"), ("B", "F", "fixed", "mean")))
     key = ("A", "F", "fixed", "y")
-    views = verdicts.noise_views(quantile_grid(4))
+    views = stability.noise_views(quantile_grid(4))
     assert np.ptp(views["seeds"].boot(key)) > 5 * np.ptp(views["episodes"].boot(key)) > 0
-    assert np.ptp(verdicts.noise_views(quantile_grid(4, seed_sd=0))["seeds"].boot(key)) == 0
-    assert verdicts.judge(views["both"], claim)[2] == "inconclusive"          # 20 % apart, 4 seeds of sd 2 cm
-    n = verdicts.seeds_to_decide(views, claim, 4)["seeds"]
-    assert 4 < n <= 20              # an inconclusive claim always projects beyond the seeds it has
-    # a planning number (even odds at n if d is the truth): twice n decides, a third of n does not
-    assert verdicts.judge(verdicts.Cells(quantile_grid(2 * n)), claim)[2] == "holds"
-    assert verdicts.judge(verdicts.Cells(quantile_grid(max(n // 3, 2))), claim)[2] == "inconclusive"
-    # "x is best" compares x with the least of the others, a skewed difference: still beyond 4 seeds
-    best = claims.Claim("A best", "s", "best", ("A", "F", "fixed", "mean", ("A", "B", "C")))
-    skewed = verdicts.noise_views(quantile_grid(4, means=(10.0, 10.3, 10.6), seed_sd=0.5))
-    assert verdicts.judge(skewed["both"], best)[2] == "inconclusive"
-    assert verdicts.seeds_to_decide(skewed, best, 4)["seeds"] > 4
-    # Test-episode noise alone in the way: no number of seeds decides, more test episodes do.
-    noisy = verdicts.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
-    assert verdicts.seeds_to_decide(noisy, claim, 4)["seeds"] is None
-    assert verdicts.seeds_to_decide(noisy, claim, 4, episode_factor=16)["seeds"] == 1
+    assert np.ptp(stability.noise_views(quantile_grid(4, seed_sd=0))["seeds"].boot(key)) == 0
+    assert verdicts.judge(views["both"], claim).verdict == "inconclusive"     # 20 % apart, 4 seeds of sd 2 cm
+    p = [stability.decide_probability(views, claim, 4, n) for n in (4, 8, 40, 400)]
+    assert p[0] < 0.05 and p[0] < p[1] < p[2] < p[3]            # today: undecided; more seeds: more likely
+    assert p[3] > 0.8 and verdicts.judge(verdicts.Cells(quantile_grid(40)), claim).verdict == "holds"
+    # Test-episode noise alone in the way: seeds do not help, more test episodes do.
+    noisy = stability.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
+    assert stability.decide_probability(noisy, claim, 4, 400) < 0.05
+    assert stability.decide_probability(noisy, claim, 4, 4, episode_factor=16) > 0.3
     with pytest.raises(ValueError):
         verdicts.Cells([], resample=("runs",))
 
 
-def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
+def test_stability_fresh_seeds_count_reversals_and_confirmations():
+    from experiments import stability
+    # A beats B on seeds 0-3, B beats A on seeds 4-7 (a reversal on fresh seeds); C = D throughout.
+    rows = []
+    for s in range(8):
+        for agent, e in (("A", 5.0 if s < 4 else 9.0), ("B", 7.0), ("C", 6.0), ("D", 6.0)):
+            rows += [{"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+                      "E_y": e + 0.01 * i, "E_z": e + 0.01 * i} for i in range(16)]
+    cs = [less_claim("A", "B"), claims.Claim("C<D", "s", "less", (("C", "F", "fixed", "mean"), ("D", "F", "fixed", "mean")))]
+    got = stability.fresh_seeds(rows, cs, set(range(4)))
+    assert got["claims"]["t"]["first"] == "holds" and got["claims"]["t"]["second"] == "does not hold"
+    assert got["reversals"] == ["t"] and got["decided_first"] == 2 and got["confirmed"] == 1     # C = D confirmed
+    assert got["seeds"] == (4, 4)
+    same = stability.seed_bootstrap(verdicts.Cells(rows), cs, n_resamples=10)
+    assert same["C<D"] == 1.0                                     # identical agents: equivalent in every resample
+
+
+def test_verdicts_spread_is_per_seed_not_pooled():
     # Agent W: each seed's episodes tight (spread 0.2) but the seeds far apart; agent N: every seed spread 2.
     rows = []
     for agent, seed_offsets, width in (("W", (0, 10, 20, 30), 0.2), ("N", (0, 0, 0, 0), 2.0)):
@@ -1562,9 +1679,7 @@ def test_report_spread_is_per_seed_not_pooled_and_halves_split_the_seeds():
     pooled_iqr = lambda k: np.subtract(*np.percentile(cells.data[k], [75, 25]))
     assert pooled_iqr(w) > pooled_iqr(n)                               # pooling would say the opposite
     claim = claims.Claim("W narrower", "s", "narrower", ([w], [n]))
-    assert verdicts.judge(cells, claim)[2] == "holds"
-    low, high = verdicts.split_halves(rows)
-    assert {r["seed"] for r in low} == {0, 1} and {r["seed"] for r in high} == {2, 3}
+    assert verdicts.judge(cells, claim).verdict == "holds"
 
 
 def test_report_cli_reports_a_subset_of_trainings_and_seeds(tmp_path, capsys):

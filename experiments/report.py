@@ -75,7 +75,7 @@ def claims_table(cells: Cells, n_seeds: int, margin: float = MARGIN, mc: dict | 
         mc_col = ""
         if mc is not None and c.text in mc:
             seen = mc[c.text]
-            mc_col = "same" if len(set(seen)) == 1 else "**changes**: " + ", ".join(seen)
+            mc_col = ("same" if len(seen) > 1 else "far") if len(set(seen)) == 1 else "**changes**: " + ", ".join(seen)
             if len(set(seen)) > 1:
                 mc_changed.append(c.text)
         st_col = f"{100 * stable[c.text]:.0f} %" if stable and c.text in stable else ""
@@ -92,8 +92,11 @@ def claims_table(cells: Cells, n_seeds: int, margin: float = MARGIN, mc: dict | 
               f"at family level {LEVEL} across all {n} claims."]
     if mc is not None:
         n_seeds_mc = max((len(v) for v in mc.values()), default=0)
+        n_near = sum(len(v) > 1 for v in mc.values())
         lines += ["", f"Monte-Carlo error: with {cells.n_boot} replicates, {len(mc_changed)} of {len(mc)} verdicts "
-                  f"change across {n_seeds_mc} bootstrap random seeds (same data)"
+                  f"change across {n_seeds_mc} bootstrap random seeds (same data). Re-judged: the {n_near} claims with "
+                  "a test's p-value within 5 Monte-Carlo standard errors of 0.05; the others (\"far\") cannot "
+                  "plausibly change"
                   + (f": {'; '.join(mc_changed)}." if mc_changed else ".")]
     if stable:
         rec = lambda vs: [stable[c.text] for c, j in judged if j.verdict in vs and c.text in stable]

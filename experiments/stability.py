@@ -29,7 +29,8 @@ from experiments.claims import Claim
 from experiments.verdicts import LEVEL, MARGIN, Cells, comparisons, judge
 
 ORDERED = ("holds", "does not hold")
-N_SEED_RESAMPLES = 100
+N_SEED_RESAMPLES = 50
+N_BOOT_RESAMPLED = 1000         # replicates per seed resample (its verdict's own Monte-Carlo error is small beside the seeds')
 
 
 def verdicts_of(cells: Cells, claims: list, margin: float = MARGIN) -> dict:
@@ -43,12 +44,16 @@ def verdicts_of(cells: Cells, claims: list, margin: float = MARGIN) -> dict:
 
 
 def bootstrap_seed_check(rows: list, claims: list, seeds=(0, 1, 2, 3, 4), first: Cells | None = None) -> dict:
-    """{claim text: [verdict at each bootstrap random seed]} (`first`: the Cells of seeds[0], reused)."""
-    out = {}
-    for i, s in enumerate(seeds):
-        cells = first if (i == 0 and first is not None) else Cells(rows, seed=s)
-        for text, v in verdicts_of(cells, claims).items():
-            out.setdefault(text, []).append(v.verdict)
+    """{claim text: [verdict at each bootstrap random seed]} (`first`: the Cells of seeds[0], reused).
+    Only a claim with a test's p-value within 5 Monte-Carlo standard errors of the level is
+    re-judged (`Verdict.near_level`); the others keep their verdict, listed once."""
+    first = first or Cells(rows, seed=seeds[0])
+    base = verdicts_of(first, claims)
+    near = [c for c in claims if c.text in base and base[c.text].near_level()]
+    out = {t: [v.verdict] for t, v in base.items()}
+    for s in seeds[1:]:
+        for text, v in verdicts_of(Cells(rows, seed=s, n_boot=first.n_boot), near).items():
+            out[text].append(v.verdict)
     return out
 
 
@@ -99,7 +104,8 @@ def seed_bootstrap(cells: Cells, claims: list, n_resamples: int = N_SEED_RESAMPL
     rng = np.random.default_rng(seed)
     same = {t: 0 for t in base}
     for _ in range(n_resamples):
-        view = cells.with_seeds({g: rng.integers(k, size=k) for g, k in sorted(groups.items())})
+        view = cells.with_seeds({g: rng.integers(k, size=k) for g, k in sorted(groups.items())},
+                                min(N_BOOT_RESAMPLED, cells.n_boot))
         for t, v in verdicts_of(view, [c for c in claims if c.text in base]).items():
             same[t] += v.verdict == base[t].verdict
     return {t: s / n_resamples for t, s in same.items()}

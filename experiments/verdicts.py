@@ -54,6 +54,37 @@ class Verdict:
     p_value: float
     numbers: str
     versus: str = ""           # best / worst: the rival behind each end of the interval
+    p_values: tuple = ()       # (holds, does not hold, equivalent): each test's p-value
+
+    def near_level(self, band: float = 5.0) -> bool:
+        """Whether a test's p-value lies within `band` Monte-Carlo standard errors of LEVEL (at the
+        replicates used): only then can another bootstrap random seed plausibly change the verdict."""
+        se = 2 * (LEVEL / 2 * (1 - LEVEL / 2) / self.n_boot * self.rivals) ** 0.5     # Bonferroni terms: x sqrt(K)
+        return any(abs(p - LEVEL) < band * se for p in self.p_values)
+
+    n_boot: int = N_BOOT
+    rivals: int = 1
+
+
+class _FirstRows(dict):
+    """A view of a Cells' per-seed cache that hands out only the first n replicates."""
+
+    def __init__(self, cells: "Cells", n: int):
+        super().__init__()
+        self._cells, self._n = cells, n
+
+    def __contains__(self, kq) -> bool:
+        return True
+
+    def __getitem__(self, kq):
+        key, q = kq
+        return self._cells.per_seed(key, q)[:self._n] if q not in (25, 75) else self._spread_part(key, q)
+
+    def _spread_part(self, key, q):
+        full = self._cells._per_seed
+        if (key, q) not in full:
+            full[(key, 25)], full[(key, 75)] = self._cells._percentiles(key, (25, 75))
+        return full[(key, q)][:self._n]
 
 
 class Cells:
@@ -79,7 +110,8 @@ class Cells:
         # (seeds, episodes) arrays; every seed of a cell has the same test episodes
         self.data = {k: np.array([v[s] for s in sorted(v)]) for k, v in data.items()}
         self._full_data = self.data              # what `per_seed` reads, also in a `with_seeds` view
-        self._per_seed, self._boot, self._columns, self._counts = {}, {}, {}, {}
+        self._per_seed, self._boot, self._columns, self._counts, self._picks = {}, {}, {}, {}, {}
+        self._n_all = n_boot                     # replicates computed (a view may use the first n_boot)
 
     def _rng(self, *parts: str) -> np.random.Generator:
         """A generator fixed by its purpose, so results do not depend on the order of calls."""
@@ -95,7 +127,7 @@ class Cells:
     def per_seed(self, key, q: float = 50) -> np.ndarray:
         """Each seed's q-th percentile over the resampled test episodes, (n_boot, seeds)."""
         if (key, q) not in self._per_seed:
-            self._per_seed.update({(key, qq): v for qq, v in zip((q,), self._percentiles(key, (q,)))})
+            self._per_seed[(key, q)] = self._percentiles(key, (q,))[0]
         return self._per_seed[(key, q)]
 
     def _percentiles(self, key, qs: tuple) -> list:
@@ -152,7 +184,9 @@ class Cells:
         """Which seeds each replicate takes, (n_boot, k): per (agent, training, scenario)."""
         if "seeds" not in self.resample:
             return np.broadcast_to(np.arange(k), (self.n_boot, k))
-        return self._rng("seeds", *key[:3]).integers(k, size=(self.n_boot, k))
+        if (key[:3], k) not in self._picks:
+            self._picks[(key[:3], k)] = self._rng("seeds", *key[:3]).integers(k, size=(self._n_all, k))[:self.n_boot]
+        return self._picks[(key[:3], k)]
 
     def boot(self, key, q: float = 50) -> np.ndarray:
         """Bootstrap replicates of the cell statistic, (n_boot,)."""
@@ -164,13 +198,19 @@ class Cells:
             self._boot[(key, q)] = np.median(np.take_along_axis(m, self._seed_pick(key, m.shape[1]), axis=1), axis=1)
         return self._boot[(key, q)]
 
-    def with_seeds(self, columns: dict) -> "Cells":
+    def with_seeds(self, columns: dict, n_boot: int | None = None) -> "Cells":
         """The same cells with the seeds of each (agent, training) replaced by `columns[(agent,
         training)]` (indices into its seeds, repeats allowed): a seed-bootstrap world that
-        shares this object's episode resamples, so re-judging it costs no new episode medians."""
+        shares this object's episode resamples, so re-judging it costs no new episode medians;
+        `n_boot`: use only the first n_boot replicates (a multiple of 40)."""
         view = object.__new__(Cells)
         view.__dict__.update(self.__dict__)
         view._boot, view._columns = {}, {**self._columns, **columns}
+        if n_boot is not None and n_boot != self.n_boot:
+            if n_boot % 40 or n_boot > self.n_boot:
+                raise ValueError(f"n_boot must be a multiple of 40 up to {self.n_boot}, not {n_boot}")
+            view.n_boot, view._picks = n_boot, {}
+            view._per_seed = _FirstRows(self, n_boot)
         view.data = {k: (d[columns[k[:2]]] if k[:2] in columns else d) for k, d in self.data.items()}
         return view
 
@@ -308,7 +348,9 @@ def judge(cells: Cells, claim: Claim, margin: float = MARGIN) -> Verdict | None:
             versus = f"lower end vs {g_hi}, upper end vs {g_lo}"
     v = verdict(iv, margin)
     p_value = {"holds": p_holds, "does not hold": p_fails, "equivalent": p_equiv}.get(v, min(p_holds, p_fails, p_equiv))
-    return Verdict(v, iv, p_claim, float(min(p_value, 1.0)), numbers, versus)
+    return Verdict(v, iv, p_claim, float(min(p_value, 1.0)), numbers, versus,
+                   tuple(float(min(x, 1.0)) for x in (p_holds, p_fails, p_equiv)), len(next(iter(rivals.values()))),
+                   len(rivals))
 
 
 def holm(pvalues: list, alpha: float = LEVEL) -> list:
