@@ -1459,8 +1459,7 @@ def test_report_error_reduction_rate_and_cell_medians():
 def test_claims_verdicts_follow_the_data():
     errors = {a: 20.0 for a in rw.AGENTS}
     errors.update(MLAE=5.0, CE=40.0, PD=60.0, **{"PD-tuned": 20.0})
-    _, cells = report.tables_markdown(synthetic_rows(errors), list(rw.AGENTS), ["F", "FM"], 3, 20, "c", 1.0,
-                                      mc_seeds=1)
+    cells = verdicts.Cells(synthetic_rows(errors))
     by_text = {c.text: verdicts.judge(cells, c).verdict for c in claims.paper_claims()}
     assert by_text["MLAE-F has the least Y error of the F agents on the fixed target"] == "holds"
     assert by_text["CE-F has the largest upper errors (90th percentile over test episodes) of the F agents on the "
@@ -1590,9 +1589,8 @@ def test_verdicts_best_holds_when_x_beats_each_rival_and_fails_when_one_beats_x(
 def test_report_no_verdict_contradicts_its_printed_interval():
     errors = {a: 10.0 + i for i, a in enumerate(rw.AGENTS)}
     errors.update(PD=14.0, **{"PD-tuned": 10.5})
-    md, _ = report.tables_markdown(synthetic_rows(errors, n_episodes=24, seeds=range(4)), list(rw.AGENTS),
-                                   ["F", "FM"], 4, 24, "c", 1.0, mc_seeds=1)
-    table = md[md.index("### The paper's claims"):].split("\n\n")[1].splitlines()[2:]
+    md = report.claims_table(verdicts.Cells(synthetic_rows(errors, n_episodes=24, seeds=range(4))), 4)
+    table = md.split("\n\n")[1].splitlines()[2:]
     seen = set()
     for line in table:
         cols = [c.strip() for c in line.strip("|").split("|")]
