@@ -24,6 +24,8 @@ class RewardConfig:
     reward_scale: float = 0.01        # decision: uniform scale for all agents (TD3 stability, see README)
     stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)             # decision: Algorithm 2 stage lengths
     cumulative_stages: bool = True    # SPEC: stage k rewards terms 1..k; False -> only term k
+    exit_price_factor: float = 1.0    # sensitivity: multiplies the exit return (1 = as the README's decision);
+                                      # 1 / penalty scale holds the exit price at the baseline's ratio to success
 
     def __post_init__(self):
         if list(self.frame_half_widths_m) != sorted(self.frame_half_widths_m, reverse=True):

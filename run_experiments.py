@@ -338,10 +338,14 @@ def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
     """Everything that decides what a run produces besides its agent, training and seed (JSON-normal)."""
     base = rw.RewardConfig()
     reward_cfg = replace(base, reward_scale=a.reward_scale, w_p=base.w_p * a.penalty_scale,
-                         w0_v=base.w0_v * a.penalty_scale, w0_a=base.w0_a * a.penalty_scale)
+                         w0_v=base.w0_v * a.penalty_scale, w0_a=base.w0_a * a.penalty_scale,
+                         exit_price_factor=a.exit_price_factor)
     env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon)
     tc = replace(tc, relabel_buffer=not a.stale_buffer)
-    return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg),
+    reward_dict = asdict(reward_cfg)
+    if reward_dict["exit_price_factor"] == 1.0:     # the default is left out: runs made before the field stay reusable
+        del reward_dict["exit_price_factor"]
+    return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": reward_dict,
                                   "env_cfg": asdict(env_cfg), "bf16": a.bf16}))
 
 
@@ -360,6 +364,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="uniform reward scale for every agent (default: %(default)s; see README)")
     p.add_argument("--penalty-scale", type=float, default=1.0,
                    help="multiply the penalty weights w_p, w_v, w_a (sensitivity study; default: %(default)s)")
+    p.add_argument("--exit-price-factor", type=float, default=1.0,
+                   help="multiply the exit return (e.g. 0.01 with --penalty-scale 100: the exit price at the "
+                        "baseline's ratio to the success value; default: 1)")
     p.add_argument("--stale-buffer", action="store_true",
                    help="do not relabel multistage rewards in the replay buffer (sensitivity study)")
     p.add_argument("--exit-horizon", type=int,
@@ -393,7 +400,8 @@ def check_args(a: argparse.Namespace) -> None:
         repeated = [v for i, v in enumerate(values) if v in values[:i]]
         if repeated:     # a run named twice would put its test episodes twice into every statistic
             raise UsageError(f"--{flag} {repeated[0]} is given twice: name each value once")
-    for flag in ("seeds", "steps", "test_episodes", "jobs", "reward_scale", "penalty_scale", "exit_horizon"):
+    for flag in ("seeds", "steps", "test_episodes", "jobs", "reward_scale", "penalty_scale", "exit_horizon",
+                 "exit_price_factor"):
         v = getattr(a, flag)
         if v is not None and v <= 0:
             raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")

@@ -1732,6 +1732,89 @@ def test_sensitivity_arm_replaces_only_the_cells_it_trained():
     assert gains.kp[1:] == (4.0, 4.0) and gains.kd[1:] == (2.0, 2.0) and sensitivity.pd_gains(*sensitivity.GUESS) == ut.PDGains()
 
 
+def test_sensitivity_exit_price_factor_scales_only_the_exit_and_its_default_keeps_old_runs_reusable():
+    # x100 penalties with the exit price held at the baseline's ratio to success: factor 1/100
+    rc = dataclasses.replace(rw.RewardConfig(), w_p=100.0, w0_v=50.0, w0_a=25.0, exit_price_factor=0.01)
+    env = make_env([0, 0.95, 1.0], agent="CA", reward_cfg=rc)
+    env.reset(seed=0)
+    for _ in range(20):
+        s, r, terminated, truncated, info = env.step(np.array([[1.0, 0.0]]))
+        if terminated[0]:
+            break
+    assert info["area_exceeded"][0]
+    # worst step reward -(100 + 50 + 25) = -175, for ever at gamma 0.99: -17 500, times 0.01 (factor), times 0.01 (scale)
+    np.testing.assert_allclose(r[0], -175 / 0.01 * 0.01 * 0.01, rtol=1e-6)
+    a = rx.parse_args(["--agent", "CA"])
+    assert "exit_price_factor" not in rx.run_settings(a, trn.TrainConfig())["reward_cfg"]
+    b = rx.parse_args(["--agent", "CA", "--penalty-scale", "100", "--exit-price-factor", "0.01"])
+    assert rx.run_settings(b, trn.TrainConfig())["reward_cfg"]["exit_price_factor"] == 0.01
+
+
+def design_arm(folder: Path, effects: dict, seeds=range(5)):
+    """A results.csv of F runs with E = effects[agent] (small episode noise) for every agent given."""
+    rows = [{**r, "E_y_meas": 0, "E_z_meas": 0, "exited": 0}
+            for r in synthetic_rows(effects, n_episodes=16, seeds=seeds) if r["training"] != "FM"]
+    folder.mkdir(parents=True)
+    with open(folder / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_sensitivity_design_effects_and_difference_in_differences(tmp_path):
+    from experiments import sensitivity as sn
+    ach, cls = sn.ACHIEVEMENT, sn.CLASSICAL
+    # baseline: achievement 4 cm, classical 8 cm (effect 4 / 8 - 1 = -50 %); x100: achievement 10, classical 5
+    # (+100 %); scale 1: achievement 2.5 (against the x100 classical runs, 5: -50 %).
+    design_arm(tmp_path / "baseline", {**{a: 4.0 for a in ach}, **{a: 8.0 for a in cls}, "PD": 9.0})
+    design_arm(tmp_path / "weights_x100", {**{a: 10.0 for a in ach}, **{a: 5.0 for a in cls}, "PD": 9.0})
+    rows, present = sn.design_rows(tmp_path)
+    assert present == [(0.01, 1), (0.01, 100)]                          # the scale-1 cell is missing
+    design_arm(tmp_path / "scale_1", {a: 2.5 for a in ach})
+    rows, present = sn.design_rows(tmp_path)
+    assert present == list(sn.DESIGN)
+    assert sum(r["agent"].endswith("@weights_x100") and r["agent"].startswith("C@") for r in rows) == 5 * 3 * 16
+    e = sn.design_effects(rows, present)
+    got = lambda cell: e["cells"][(cell, "fixed")]
+    assert abs(got((0.01, 1))["d"] + 0.5) < 0.02 and got((0.01, 1))["verdict"] == "holds"
+    assert abs(got((0.01, 100))["d"] - 1.0) < 0.05 and got((0.01, 100))["verdict"] == "does not hold"
+    assert abs(got((1, 1))["d"] + 0.5) < 0.02
+    # ratio x1 -> x100 at scale 0.01: (1 + 1.0) / (1 - 0.5) - 1 = +300 %; x100 -> x1 (classical fixed): 2.5 / 10 - 1
+    did = {n: v for (n, sc), v in e["did"].items() if sc == "fixed"}
+    assert abs(did["bonus/penalty ratio x1 -> x100 at scale 0.01"]["d"] - 3.0) < 0.2
+    assert abs(did["bonus/penalty ratio x100 -> x1, classical runs the same (scale x penalty = 1)"]["d"] + 0.75) < 0.02
+    own = e["own_scale"]["fixed"]                # achievement best at scale 1 (2.5), classical at product 1 (5)
+    assert own["achievement_cell"] == (1, 1) and own["classical_cell"] == (1, 1) and abs(own["d"] + 0.5) < 0.02
+    md = "\n".join(sn.render_design(e, present))
+    assert "fixed: (0.01, ×1) achievement beats classical; (0.01, ×100) classical beats achievement" in md
+
+
+def test_provenance_committed_summaries_match_their_committed_inputs():
+    from experiments import provenance
+    root = Path(__file__).parent / "results"
+    must = [root / "sensitivity" / "summary.md", root / "budget" / "summary.md"]
+    for summary in must:
+        assert provenance.recorded_inputs(summary.read_text()), f"{summary} records no inputs"
+    for summary in must + sorted(root.glob("*/tables.md")):
+        stale = provenance.stale_inputs(summary)
+        assert not stale, f"{summary} no longer matches its inputs ({'; '.join(stale)}): regenerate it"
+
+
+def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
+    from experiments import provenance
+    (tmp_path / "a.csv").write_text("x\n1\n")
+    (tmp_path / "out").mkdir()
+    line = provenance.inputs_line([tmp_path / "a.csv"], tmp_path / "out")
+    # sha256 of b"x\n1\n", worked out with hashlib here
+    import hashlib
+    assert f"`../a.csv` {hashlib.sha256(b'x' + bytes([10]) + b'1' + bytes([10])).hexdigest()}" in line
+    (tmp_path / "out" / "summary.md").write_text("# s\n\n" + line + "\n")
+    assert provenance.stale_inputs(tmp_path / "out" / "summary.md") == []
+    (tmp_path / "a.csv").write_text("x\n2\n")
+    assert provenance.stale_inputs(tmp_path / "out" / "summary.md") == ["../a.csv: changed"]
+    assert provenance.stale_inputs(tmp_path / "a.csv") is None
+
+
 def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
     from experiments import budget
     best = {20_000: 10.0, 25_000: 6.0, 30_000: 5.1, 40_000: 5.0, 50_000: 4.95, 60_000: 4.9}

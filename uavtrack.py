@@ -202,6 +202,7 @@ class TrackingEnv:
         g, r = self.cfg.discount, rw.stage_reward(terms, self.agent, stage, self.reward_cfg)
         k = self.cfg.exit_horizon_steps
         exit_return = self._r_worst / (1 - g) if k is None else self._r_worst * (1 - g ** k) / (1 - g)
+        exit_return = self.reward_cfg.exit_price_factor * exit_return
         r = np.where(success, r + g * self._r_best / (1 - g), r)
         r = np.where(area_exceeded, exit_return, r)
         return (self.reward_cfg.reward_scale * r).astype(np.float32)

@@ -77,7 +77,9 @@ def compare_short_runs(long_rows: list, short_rows: list) -> list:
     return lines
 
 
-def summary(curve_rows: list, command: str, short_rows: list | None = None) -> tuple:
+def summary(curve_rows: list, command: str, short_rows: list | None = None, inputs: str = "") -> tuple:
+    """(summary.md, the chosen budget or None) of a budget study's curves.csv rows; `inputs`: the
+    provenance line (`provenance.inputs_line`)."""
     runs = best_so_far(curve_rows)
     cells = sorted({run.rsplit("-", 1)[0] for run in runs}, key=lambda c: (c.split("-")[0].startswith("ML"), c))
     longest = max(int(s.max()) for s, _ in runs.values())
@@ -88,7 +90,8 @@ def summary(curve_rows: list, command: str, short_rows: list | None = None) -> t
              "up to each budget B (what agent selection keeps), its relative improvement over the last quarter "
              f"of B (0.75 B → B), and what training on to {longest} steps would still gain (B → {longest}). "
              "Multistage agents' rows below their own budget are not what a run of that budget would give "
-             f"(their stages scale with the budget). Converged: < {100 * CONVERGED:.0f} %.\n",
+             f"(their stages scale with the budget). Converged: < {100 * CONVERGED:.0f} %."
+             + (f"\n\n{inputs}" if inputs else "") + "\n",
              "| budget | " + " | ".join(f"{c} best | last quarter | → {longest}" for c in cells) + " |",
              "|---|" + "---|---|---|" * len(cells)]
     for b in budgets:
@@ -121,6 +124,7 @@ def summary(curve_rows: list, command: str, short_rows: list | None = None) -> t
 
 
 def figure(curve_rows: list, path: Path, command: str) -> None:
+    """figures/budget_curves.png: each run's validation error per evaluation and its best so far."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -162,7 +166,9 @@ def main(argv=None) -> int:
     rows = list(csv.DictReader(open(out / "curves.csv", newline="")))
     command = "python -m experiments.budget" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
     short = list(csv.DictReader(open(a.compare, newline=""))) if a.compare else None
-    md, _ = summary(rows, command, short)
+    from experiments import provenance
+    inputs = provenance.inputs_line([out / "curves.csv"] + ([Path(a.compare)] if a.compare else []), out)
+    md, _ = summary(rows, command, short, inputs)
     (out / "figures").mkdir(exist_ok=True)
     figure(rows, out / "figures" / "budget_curves.png", command)
     (out / "summary.md").write_text(md)

@@ -8,6 +8,8 @@ README, "Sensitivity"), with its results.csv, tables.md, curves.csv and figures:
   exit_10_steps  the classical agents with leaving the area priced as 10 steps of the worst reward
                  instead of for ever (the classical-reward conditioning question)
   pd_gains       the paper's PD replaced by a sweep of gains (omega_n, zeta): evaluation only, made here
+  scale_1        the achievement agents at reward scale 1 (penalty x1): with the baseline and weights_x100
+                 the 2 x 2 design of reward scale x penalty scale (`DESIGN`, `design_effects`)
 An arm's grid is the baseline's with the cells the arm trained replaced by the arm's own runs, so
 its verdicts differ from the baseline's only through the arm's change.
 
@@ -26,8 +28,9 @@ import rewards as rw
 import run_experiments as rx
 import training as trn
 import uavtrack as ut
-from experiments.claims import Claim, paper_claims
-from experiments.verdicts import Cells, judge
+from experiments import provenance
+from experiments.claims import SCENARIOS, Claim, paper_claims
+from experiments.verdicts import LEVEL, MARGIN, Cells, judge, order_stat, verdict as rule
 
 ARMS = {  # folder: (column title, what changed)
     "weights_x100": ("weights ×100", "w_p, w_v, w_a ×100"),
@@ -68,14 +71,148 @@ def claim_cells(claim: Claim) -> set:
 
 
 def verdicts(rows: list, claims: list) -> dict:
-    """{claim text: (verdict, P)} for the claims whose cells are all present."""
+    """{claim text: Verdict} for the claims whose cells are all present."""
     cells = Cells(rows)
     out = {}
     for c in claims:
         j = judge(cells, c)
         if j is not None:
-            out[c.text] = (j[2], j[0])
+            out[c.text] = j
     return out
+
+
+# --------------------------------------------------------------------------- the 2 x 2 design
+
+ACHIEVEMENT, CLASSICAL = ("CA", "CAE", "MLA", "MLAE"), ("C", "CE", "ML", "MLE")
+# (reward scale, penalty scale) -> the arm whose runs fill the cell, per family.  The classical reward
+# has penalties only, so its runs depend on scale x penalty alone: its (1, x1) cell is its (0.01, x100) runs.
+DESIGN = {
+    (0.01, 1): {"achievement": "baseline", "classical": "baseline"},
+    (0.01, 100): {"achievement": "weights_x100", "classical": "weights_x100"},
+    (1, 1): {"achievement": "scale_1", "classical": "weights_x100"},
+}
+
+
+def design_rows(root: Path) -> tuple:
+    """The F rows of every cell of DESIGN present under `root`, relabelled agent@arm (one label per
+    run, so a run shared by two cells is resampled once), the baseline's PD rows, and the cells present."""
+    rows, present, have = [], [], {}
+    for cell, arms in DESIGN.items():
+        paths = {fam: root / arm / "results.csv" for fam, arm in arms.items()}
+        if not all(p.exists() for p in paths.values()):
+            continue
+        present.append(cell)
+        for fam, arm in arms.items():
+            agents = ACHIEVEMENT if fam == "achievement" else CLASSICAL
+            if (arm, fam) in have:
+                continue
+            have[(arm, fam)] = True
+            rows += [{**r, "agent": f"{r['agent']}@{arm}"} for r in rx.read_csv(paths[fam])
+                     if r["training"] == "F" and r["agent"] in agents]
+    return rows, present
+
+
+def family_boot(cells: Cells, arm: str, agents: tuple, scenario: str):
+    """Bootstrap replicates of log of the family mean of the agents' cells, and its point value."""
+    keys = [(f"{a}@{arm}", "F", scenario, "mean") for a in agents]
+    if any(k not in cells for k in keys):
+        return None
+    return (np.log(np.mean([cells.boot(k) for k in keys], axis=0)),
+            float(np.log(np.mean([cells.point(k) for k in keys]))))
+
+
+def _summarise(boot: np.ndarray, point: float) -> dict:
+    """Point, 95 % interval (order statistics, as the verdicts) and the verdict of a log-ratio, as ratios - 1."""
+    lo, hi = order_stat(boot, LEVEL / 2, False), order_stat(boot, LEVEL / 2, True)
+    to_rel = lambda x: float(np.expm1(x))
+    return {"d": to_rel(point), "interval": (to_rel(lo), to_rel(hi)),
+            "verdict": rule((to_rel(lo), to_rel(hi)), MARGIN)}
+
+
+def design_effects(rows: list, present: list) -> dict:
+    """The achievement-vs-classical effect per design cell and scenario (family mean of the four
+    achievement agents' cells over the four classical ones, as a ratio - 1: < 0 = achievement
+    better), the differences-in-differences across the cells, and each family at its own better
+    scale (penalty x1), all from one hierarchical bootstrap (test episodes shared by every arm)."""
+    cells = Cells(rows)
+    out = {"cells": {}, "did": {}, "own_scale": {}}
+    fam = lambda cell, f: family_boot(cells, DESIGN[cell][f], ACHIEVEMENT if f == "achievement" else CLASSICAL, sc)
+    for sc in SCENARIOS:
+        eff = {}
+        for cell in present:
+            a, c = fam(cell, "achievement"), fam(cell, "classical")
+            if a is None or c is None:
+                continue
+            eff[cell] = (a[0] - c[0], a[1] - c[1])
+            out["cells"][(cell, sc)] = _summarise(*eff[cell])
+        pairs = {"bonus/penalty ratio x1 -> x100 at scale 0.01": ((0.01, 1), (0.01, 100)),
+                 "bonus/penalty ratio x100 -> x1, classical runs the same (scale x penalty = 1)": ((0.01, 100), (1, 1)),
+                 "reward scale 0.01 -> 1 at ratio x1": ((0.01, 1), (1, 1))}
+        for name, (u, v) in pairs.items():
+            if u in eff and v in eff:
+                out["did"][(name, sc)] = _summarise(eff[v][0] - eff[u][0], eff[v][1] - eff[u][1])
+        # each family at its better scale (penalty x1, the paper's ratio): the scale whose family mean is lower
+        own = {}
+        for f in ("achievement", "classical"):
+            options = [(cell, fam(cell, f)) for cell in present if cell[1] == 1 or f == "classical"]
+            options = [(cell, b) for cell, b in options if b is not None]
+            if options:
+                own[f] = min(options, key=lambda cb: cb[1][1])
+        if len(own) == 2:
+            (ca, a), (cc, c) = own["achievement"], own["classical"]
+            out["own_scale"][sc] = {**_summarise(a[0] - c[0], a[1] - c[1]), "achievement_cell": ca,
+                                    "classical_cell": (cc[0] * cc[1], 1)}
+    return out
+
+
+def render_design(effects: dict, present: list) -> list:
+    """Markdown lines of the 2 x 2 design and its headline, generated from `design_effects`."""
+    pc = lambda x: f"{100 * x:+.0f} %"
+    fmt = lambda e: f"{pc(e['d'])} [{pc(e['interval'][0])}, {pc(e['interval'][1])}] {e['verdict']}"
+    lines = ["", "### Reward scale x penalty scale (2 x 2)", "",
+             "Achievement agents (CA, CAE, MLA, MLAE) against classical agents (C, CE, ML, MLE), F training: the "
+             "family mean of the four agents' cells, as achievement / classical − 1 (< 0: achievement better), "
+             "with its 95 % bootstrap interval and the verdict of \"achievement beats classical\" by the rule of "
+             "`tables.md`. Cells: (reward scale, penalty scale); the classical reward has penalties only, so its "
+             "runs depend on scale × penalty alone and its (1, ×1) cell is its (0.01, ×100) runs (`DESIGN`). "
+             "Missing cells: " + (", ".join(f"{c}" for c in DESIGN if c not in present) or "none") + ".", "",
+             "| cell (scale, penalty) | arms (achievement / classical) | " + " | ".join(SCENARIOS) + " |",
+             "|---|---|" + "---|" * len(SCENARIOS)]
+    for cell in present:
+        arms = f"{DESIGN[cell]['achievement']} / {DESIGN[cell]['classical']}"
+        lines.append(f"| {cell[0]}, ×{cell[1]} | {arms} | " + " | ".join(
+            fmt(effects["cells"][(cell, sc)]) if (cell, sc) in effects["cells"] else "–" for sc in SCENARIOS) + " |")
+    names = sorted({n for n, _ in effects["did"]}, key=list(dict.fromkeys(n for n, _ in effects["did"])).index)
+    if names:
+        lines += ["", "Differences-in-differences (the effect's ratio between two cells − 1; < 0: the achievement "
+                  "advantage grows; \"holds\" = it grows, \"does not hold\" = it shrinks):", "",
+                  "| change | " + " | ".join(SCENARIOS) + " |", "|---|" + "---|" * len(SCENARIOS)]
+        for n in names:
+            lines.append(f"| {n} | " + " | ".join(fmt(effects["did"][(n, sc)]) if (n, sc) in effects["did"] else "–"
+                                                  for sc in SCENARIOS) + " |")
+    if effects["own_scale"]:
+        lines += ["", "Each family at its own better reward scale (penalty ×1; the scale with the lower family mean, "
+                  "chosen on these data, so slightly in each family's favour):", "",
+                  "| scenario | achievement cell | classical (scale × penalty) | effect |", "|---|---|---|---|"]
+        for sc, e in effects["own_scale"].items():
+            lines.append(f"| {sc} | {e['achievement_cell']} | {e['classical_cell'][0]:g} | {fmt(e)} |")
+    lines += ["", "**Headline** (generated from the rows above): " + headline(effects)]
+    return lines
+
+
+def headline(effects: dict) -> str:
+    """One sentence per question of the design, in the words of the verdicts."""
+    say = {"holds": "achievement beats classical", "does not hold": "classical beats achievement",
+           "equivalent": "the families are equivalent", "inconclusive": "undecided"}
+    parts = []
+    for sc in SCENARIOS:
+        cells = [(c, e) for (c, s), e in effects["cells"].items() if s == sc]
+        if cells:
+            parts.append(f"{sc}: " + "; ".join(f"({c[0]}, ×{c[1]}) {say[e['verdict']]}" for c, e in cells))
+        own = effects["own_scale"].get(sc)
+        if own:
+            parts[-1] += f"; each at its better scale {say[own['verdict']]} ({100 * own['d']:+.0f} %)"
+    return ". ".join(parts) + "." if parts else "no cell of the design is present."
 
 
 def pd_sweep(n_test: int) -> dict:
@@ -131,12 +268,11 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
     figures.save(fig, path, command)
 
 
-def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
-    base = rx.read_csv(root / "baseline" / "results.csv")
-    rx.check_unique_episodes(base, root / "baseline" / "results.csv")
-    claims = paper_claims()
-    columns = {"main grid": verdicts(rx.read_csv(main_grid / "results.csv"), claims) if main_grid.exists() else {},
-               "baseline": verdicts(base, claims)}
+def arm_columns(root: Path, main_grid: Path, base: list, claims: list) -> tuple:
+    """({column title: {claim text: Verdict}}, {arm title: texts of the claims it touches}): the main
+    grid, the baseline, and each arm of ARMS present (the baseline with the arm's cells replaced)."""
+    columns = {"main grid": verdicts(rx.read_csv(main_grid / "results.csv"), claims)
+               if (main_grid / "results.csv").exists() else {}, "baseline": verdicts(base, claims)}
     affected = {}
     for arm, (title, _) in ARMS.items():
         path = root / arm / "results.csv"
@@ -146,54 +282,101 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
         trained = {(r["agent"], r["training"]) for r in arm_rows if r["training"] != "-"}
         affected[title] = {c.text for c in claims if claim_cells(c) & trained}
         columns[title] = verdicts(with_cells_of(base, arm_rows), claims)
+    return columns, affected
 
-    # The PD-gains arm: every claim that reads the paper's PD, under each gain set of the sweep.
+
+def pd_study(root: Path, base: list, claims: list, n_test: int, command: str) -> dict:
+    """The PD-gains arm: flies the sweep, writes pd_gains/results.csv and figures/pd_gains.png, and
+    returns the verdicts of every claim that reads the paper's PD under each gain set, the sweep's
+    errors, the baseline's best F agent per scenario and the sweep's gain set equal to PD-tuned."""
     sweep = pd_sweep(n_test)
     pd_dir = root / "pd_gains"
     pd_dir.mkdir(parents=True, exist_ok=True)
     rx.write_csv(pd_dir / "results.csv", [{**r, "agent": f"PD(omega={w},zeta={z})"} for (w, z), rows in sweep.items()
                                           for r in rows], rx.RESULT_FIELDS)
     pd_claims = [c for c in claims if ("PD", "F") in claim_cells(c)]
-    pd_verdicts = {g: verdicts(with_pd(base, rows), pd_claims) for g, rows in sweep.items()}
     point = lambda rows, s: float(np.median([0.5 * (float(r["E_y"]) + float(r["E_z"])) for r in rows
                                              if r["scenario"] == s]))
-    sweep_errors = {g: {s: point(rows, s) for s in report.SCENARIOS} for g, rows in sweep.items()}
-
     cells = Cells(base)
     agents = [a for a in rw.AGENTS if any(r["agent"] == a and r["training"] == "F" for r in base)]
-    rl_best = {s: min(((a, cells.point((a, "F", s, "mean"))) for a in agents), key=lambda x: x[1])
-               for s in report.SCENARIOS}
     tuned_rows = [r for r in base if r["agent"] == "PD-tuned"]
-    tuned = next((g for g, rows in sweep.items() if [r["E_y"] for r in rows] == [r["E_y"] for r in tuned_rows]), None)
+    out = {"n": len(sweep), "claims": pd_claims,
+           "verdicts": {g: verdicts(with_pd(base, rows), pd_claims) for g, rows in sweep.items()},
+           "errors": {g: {s: point(rows, s) for s in report.SCENARIOS} for g, rows in sweep.items()},
+           "rl_best": {s: min(((a, cells.point((a, "F", s, "mean"))) for a in agents), key=lambda x: x[1])
+                       for s in report.SCENARIOS},
+           "tuned": next((g for g, rows in sweep.items() if [r["E_y"] for r in rows] == [r["E_y"] for r in tuned_rows]),
+                         None),
+           "tuned_E": {s: cells.point(("PD-tuned", "F", s, "mean")) for s in report.SCENARIOS},
+           "agents": agents}
     (root / "figures").mkdir(exist_ok=True)
-    pd_figure(sweep_errors, tuned, rl_best, root / "figures" / "pd_gains.png", command)
+    pd_figure(out["errors"], out["tuned"], out["rl_best"], root / "figures" / "pd_gains.png", command)
+    return out
 
+
+def instability(root: Path, agents: list) -> dict:
+    """Per arm with curves: {agent-F: validation swing} and the F cells' fixed-target medians."""
+    arm_dirs = ["baseline"] + [a for a in ARMS if (root / a / "curves.csv").exists()]
+    out = {}
+    for a in arm_dirs:
+        cells = Cells(rx.read_csv(root / a / "results.csv"))
+        out[a] = {"swing": swing(rx.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps),
+                  "fixed": {ag: cells.point((ag, "F", "fixed", "mean")) for ag in agents
+                            if (ag, "F", "fixed", "mean") in cells}}
+    return out
+
+
+def summary_inputs(root: Path, main_grid: Path) -> list:
+    """The files the summary is computed from (their hashes go in its inputs line)."""
+    paths = [main_grid / "results.csv"] + [root / a / f for a in ["baseline", *ARMS, "scale_1"]
+                                           for f in ("results.csv", "curves.csv")]
+    return [p for p in paths if p.exists()]
+
+
+def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
+    """results/sensitivity/summary.md: computes (arm verdicts, the PD study, the 2 x 2 design, the
+    validation instability), then renders."""
+    base = rx.read_csv(root / "baseline" / "results.csv")
+    rx.check_unique_episodes(base, root / "baseline" / "results.csv")
+    claims = paper_claims()
+    columns, affected = arm_columns(root, main_grid, base, claims)
+    pd = pd_study(root, base, claims, n_test, command)
+    design, present = design_rows(root)
+    effects = design_effects(design, present) if present else None
+    inst = instability(root, pd["agents"])
+    inputs = provenance.inputs_line(summary_inputs(root, main_grid), root)
+    return render_summary(command, root, claims, columns, affected, pd, effects, present, inst, inputs)
+
+
+def render_summary(command: str, root: Path, claims: list, columns: dict, affected: dict, pd: dict,
+                   effects: dict | None, present: list, inst: dict, inputs: str) -> str:
+    """The markdown of `summary` from its computed parts."""
     titles = list(columns) + ["PD gains"]
     lines = [f"# Sensitivity of the verdicts to the lost choices\n\nProduced by `{command}` from "
              f"`{root}/*/results.csv`; verdicts by the rule at the top of any `tables.md` (`verdicts.py`). "
-             "*main grid*: the committed `results/paper/` (made by older code: see the README); *baseline*: the "
-             "current code with the README's decisions; each other arm: the baseline with the cells it trained "
-             "replaced by its own runs (\"·\": the claim reads none of them). **Bold**: differs from the baseline. "
-             f"*PD gains*: the verdict under each of the {len(sweep)} gain sets of the sweep "
+             "*main grid*: the committed `results/paper/`; *baseline*: the current code with the README's "
+             "decisions; each other arm: the baseline with the cells it trained replaced by its own runs "
+             "(\"·\": the claim reads none of them). **Bold**: differs from the baseline. "
+             f"*PD gains*: the verdict under each of the {pd['n']} gain sets of the sweep "
              f"(ω_n ∈ {{{', '.join(map(str, OMEGAS))}}} rad/s × ζ ∈ {{{', '.join(map(str, ZETAS))}}}), "
-             "the paper's PD replaced by each in turn.\n",
+             f"the paper's PD replaced by each in turn.\n\n{inputs}\n",
              "| claim | " + " | ".join(titles) + " |", "|---|" + "---|" * len(titles)]
     changed = {t: 0 for t in titles}
     for c in claims:
         row = []
-        base_v = columns["baseline"].get(c.text, ("–",))[0]
-        for t in list(columns):
+        base_v = columns["baseline"][c.text].verdict if c.text in columns["baseline"] else "–"
+        for t in columns:
             v = columns[t].get(c.text)
             if v is None:
                 row.append("–")
             elif t in affected and c.text not in affected[t]:
                 row.append("·")
             else:
-                differs = t != "baseline" and base_v != "–" and v[0] != base_v
+                differs = t != "baseline" and base_v != "–" and v.verdict != base_v
                 changed[t] += differs and t in affected
-                row.append(f"**{v[0]}**" if differs else v[0])
-        if c in pd_claims:
-            got = [pd_verdicts[g][c.text][0] for g in sweep if c.text in pd_verdicts[g]]
+                row.append(f"**{v.verdict}**" if differs else v.verdict)
+        if c in pd["claims"]:
+            got = [pd["verdicts"][g][c.text].verdict for g in pd["verdicts"] if c.text in pd["verdicts"][g]]
             counts = {v: got.count(v) for v in dict.fromkeys(got)}
             row.append(", ".join(f"{v} {n}/{len(got)}" for v, n in counts.items()))
             changed["PD gains"] += any(v != base_v for v in got)
@@ -202,39 +385,37 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
         lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | " + " | ".join(row) + " |")
     lines += ["", "Verdicts that differ from the baseline, per arm (among the claims the arm touches): " +
               ", ".join(f"{t} {changed[t]}" for t in titles[2:]) + "."]
+    if effects is not None:
+        lines += render_design(effects, present)
 
     # The paper's headline number against the PD's gains.
-    rates = {s: [100 * (e[s] - rl_best[s][1]) / e[s] for e in sweep_errors.values()] for s in report.SCENARIOS}
+    errors, rl_best = pd["errors"], pd["rl_best"]
+    rates = {s: [100 * (e[s] - rl_best[s][1]) / e[s] for e in errors.values()] for s in report.SCENARIOS}
     lines += ["", "### The paper's PD against its gains", "",
               f"`pd_gains/results.csv` has the PD's test rows for each gain set; `figures/pd_gains.png` plots them. "
               "Error reduction rate of the baseline's best F agent against the PD (the paper reports up to 86 %):", "",
               "| scenario | best F agent (cm) | PD, our guess (cm) | rate vs our guess | PD over the sweep (cm) | "
               "rate over the sweep | PD-tuned (cm) |", "|---|---|---|---|---|---|---|"]
     for s in report.SCENARIOS:
-        errs = [e[s] for e in sweep_errors.values()]
-        tuned_e = cells.point(("PD-tuned", "F", s, "mean"))
-        lines.append(f"| {s} | {rl_best[s][0]} {rl_best[s][1]:.2f} | {sweep_errors[GUESS][s]:.2f} | "
-                     f"{100 * (sweep_errors[GUESS][s] - rl_best[s][1]) / sweep_errors[GUESS][s]:.0f} % | "
-                     f"{min(errs):.2f} – {max(errs):.2f} | {min(rates[s]):.0f} % – {max(rates[s]):.0f} % | {tuned_e:.2f} |")
+        errs = [e[s] for e in errors.values()]
+        lines.append(f"| {s} | {rl_best[s][0]} {rl_best[s][1]:.2f} | {errors[GUESS][s]:.2f} | "
+                     f"{100 * (errors[GUESS][s] - rl_best[s][1]) / errors[GUESS][s]:.0f} % | "
+                     f"{min(errs):.2f} – {max(errs):.2f} | {min(rates[s]):.0f} % – {max(rates[s]):.0f} % | "
+                     f"{pd['tuned_E'][s]:.2f} |")
 
     # The classical-reward conditioning question: how much validation swings, per arm.
     lines += ["", "### Validation instability", "",
               "Median over seeds of each run's median |log(E_k+1 / E_k)| between consecutive validations in the TD3 "
               "phase (0.69 = a factor of 2 from one evaluation to the next), and the F cell's test median on the "
               "fixed target (cm):", ""]
-    arm_dirs = ["baseline"] + [a for a in ARMS if (root / a / "curves.csv").exists()]
-    head = ["baseline"] + [ARMS[a][0] for a in arm_dirs[1:]]
+    head = ["baseline"] + [ARMS[a][0] for a in list(inst)[1:]]
     lines += ["| agent | " + " | ".join(f"{h}: swing | {h}: fixed E" for h in head) + " |",
               "|---|" + "---|---|" * len(head)]
-    swings = {a: swing(rx.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps) for a in arm_dirs}
-    arm_cells = {a: Cells(rx.read_csv(root / a / "results.csv")) for a in arm_dirs}
-    for agent in agents:
+    for agent in pd["agents"]:
         row = []
-        for a in arm_dirs:
-            key = (agent, "F", "fixed", "mean")
-            sw = swings[a].get(f"{agent}-F")
-            row += [f"{sw:.2f}" if sw is not None else "–",
-                    f"{arm_cells[a].point(key):.2f}" if key in arm_cells[a] else "–"]
+        for a, got in inst.items():
+            sw, e = got["swing"].get(f"{agent}-F"), got["fixed"].get(agent)
+            row += [f"{sw:.2f}" if sw is not None else "–", f"{e:.2f}" if e is not None else "–"]
         lines.append(f"| {agent}-F | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
