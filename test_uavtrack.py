@@ -1781,8 +1781,8 @@ def test_sensitivity_design_effects_and_difference_in_differences(tmp_path):
     assert abs(got((1, 1))["d"] + 0.5) < 0.02
     # ratio x1 -> x100 at scale 0.01: (1 + 1.0) / (1 - 0.5) - 1 = +300 %; x100 -> x1 (classical fixed): 2.5 / 10 - 1
     did = {n: v for (n, sc), v in e["did"].items() if sc == "fixed"}
-    assert abs(did["bonus/penalty ratio x1 -> x100 at scale 0.01"]["d"] - 3.0) < 0.2
-    assert abs(did["bonus/penalty ratio x100 -> x1, classical runs the same (scale x penalty = 1)"]["d"] + 0.75) < 0.02
+    assert abs(did["penalty x1 -> x100 at scale 0.01 (bonus/penalty ratio / 100)"]["d"] - 3.0) < 0.2
+    assert abs(did["(0.01, x100) -> (1, x1): bonus/penalty ratio x 100, the classical runs the same"]["d"] + 0.75) < 0.02
     own = e["own_scale"]["fixed"]                # achievement best at scale 1 (2.5), classical at product 1 (5)
     assert own["achievement_cell"] == (1, 1) and own["classical_cell"] == (1, 1) and abs(own["d"] + 0.5) < 0.02
     md = "\n".join(sn.render_design(e, present))

@@ -145,8 +145,8 @@ def design_effects(rows: list, present: list) -> dict:
                 continue
             eff[cell] = (a[0] - c[0], a[1] - c[1])
             out["cells"][(cell, sc)] = _summarise(*eff[cell])
-        pairs = {"bonus/penalty ratio x1 -> x100 at scale 0.01": ((0.01, 1), (0.01, 100)),
-                 "bonus/penalty ratio x100 -> x1, classical runs the same (scale x penalty = 1)": ((0.01, 100), (1, 1)),
+        pairs = {"penalty x1 -> x100 at scale 0.01 (bonus/penalty ratio / 100)": ((0.01, 1), (0.01, 100)),
+                 "(0.01, x100) -> (1, x1): bonus/penalty ratio x 100, the classical runs the same": ((0.01, 100), (1, 1)),
                  "reward scale 0.01 -> 1 at ratio x1": ((0.01, 1), (1, 1))}
         for name, (u, v) in pairs.items():
             if u in eff and v in eff:
