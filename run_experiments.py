@@ -303,8 +303,10 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     check_unique_episodes(rows, out / "results.csv")
     write_csv(out / "results.csv", rows, RESULT_FIELDS)
     agents, trainings, n_seeds = report.labels_present(runs)
+    from experiments import provenance
     md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused,
-                                       compute=training_compute(out, runs))
+                                       compute=training_compute(out, runs),
+                                       inputs=provenance.inputs_line([out / "results.csv"], out))
     atomic_write(out / "tables.md", lambda tmp: Path(tmp).write_text(md))
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
