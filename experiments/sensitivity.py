@@ -8,6 +8,8 @@ README, "Sensitivity"), with its results.csv, tables.md, curves.csv and figures:
   exit_10_steps  the classical agents with leaving the area priced as 10 steps of the worst reward
                  instead of for ever (the classical-reward conditioning question)
   pd_gains       the paper's PD replaced by a sweep of gains (omega_n, zeta): evaluation only, made here
+  scale_1        the achievement agents at reward scale 1 (penalty x1): with the baseline and weights_x100
+                 the 2 x 2 design of reward scale x penalty scale (`DESIGN`, `design_effects`)
 An arm's grid is the baseline's with the cells the arm trained replaced by the arm's own runs, so
 its verdicts differ from the baseline's only through the arm's change.
 
@@ -22,12 +24,14 @@ from pathlib import Path
 import numpy as np
 
 from experiments import report, store
+from experiments.design import design_effects, design_rows, headline, render_design
 import rewards as rw
 import paper_tests
 import training as trn
 import uavtrack as ut
-from experiments.claims import Claim, paper_claims
 from scenarios import SCENARIOS
+from experiments import provenance
+from experiments.claims import Claim, paper_claims
 from experiments.verdicts import Cells, judge
 
 ARMS = {  # folder: (column title, what changed)
@@ -69,13 +73,13 @@ def claim_cells(claim: Claim) -> set:
 
 
 def verdicts(rows: list, claims: list) -> dict:
-    """{claim text: (verdict, P)} for the claims whose cells are all present."""
+    """{claim text: Verdict} for the claims whose cells are all present."""
     cells = Cells(rows)
     out = {}
     for c in claims:
         j = judge(cells, c)
         if j is not None:
-            out[c.text] = (j[2], j[0])
+            out[c.text] = j
     return out
 
 
@@ -132,12 +136,11 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
     figures.save(fig, path, command)
 
 
-def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
-    base = store.read_csv(root / "baseline" / "results.csv")
-    store.check_unique_episodes(base, root / "baseline" / "results.csv")
-    claims = paper_claims()
-    columns = {"main grid": verdicts(store.read_csv(main_grid / "results.csv"), claims) if main_grid.exists() else {},
-               "baseline": verdicts(base, claims)}
+def arm_columns(root: Path, main_grid: Path, base: list, claims: list) -> tuple:
+    """({column title: {claim text: Verdict}}, {arm title: texts of the claims it touches}): the main
+    grid, the baseline, and each arm of ARMS present (the baseline with the arm's cells replaced)."""
+    columns = {"main grid": verdicts(store.read_csv(main_grid / "results.csv"), claims)
+               if (main_grid / "results.csv").exists() else {}, "baseline": verdicts(base, claims)}
     affected = {}
     for arm, (title, _) in ARMS.items():
         path = root / arm / "results.csv"
@@ -147,54 +150,101 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
         trained = {(r["agent"], r["training"]) for r in arm_rows if r["training"] != "-"}
         affected[title] = {c.text for c in claims if claim_cells(c) & trained}
         columns[title] = verdicts(with_cells_of(base, arm_rows), claims)
+    return columns, affected
 
-    # The PD-gains arm: every claim that reads the paper's PD, under each gain set of the sweep.
+
+def pd_study(root: Path, base: list, claims: list, n_test: int, command: str) -> dict:
+    """The PD-gains arm: flies the sweep, writes pd_gains/results.csv and figures/pd_gains.png, and
+    returns the verdicts of every claim that reads the paper's PD under each gain set, the sweep's
+    errors, the baseline's best F agent per scenario and the sweep's gain set equal to PD-tuned."""
     sweep = pd_sweep(n_test)
     pd_dir = root / "pd_gains"
     pd_dir.mkdir(parents=True, exist_ok=True)
     store.write_csv(pd_dir / "results.csv", [{**r, "agent": f"PD(omega={w},zeta={z})"} for (w, z), rows in sweep.items()
                                           for r in rows], store.RESULT_FIELDS)
     pd_claims = [c for c in claims if ("PD", "F") in claim_cells(c)]
-    pd_verdicts = {g: verdicts(with_pd(base, rows), pd_claims) for g, rows in sweep.items()}
     point = lambda rows, s: float(np.median([0.5 * (float(r["E_y"]) + float(r["E_z"])) for r in rows
                                              if r["scenario"] == s]))
-    sweep_errors = {g: {s: point(rows, s) for s in SCENARIOS} for g, rows in sweep.items()}
-
     cells = Cells(base)
     agents = [a for a in rw.AGENTS if any(r["agent"] == a and r["training"] == "F" for r in base)]
-    rl_best = {s: min(((a, cells.point((a, "F", s, "mean"))) for a in agents), key=lambda x: x[1])
-               for s in SCENARIOS}
     tuned_rows = [r for r in base if r["agent"] == "PD-tuned"]
-    tuned = next((g for g, rows in sweep.items() if [r["E_y"] for r in rows] == [r["E_y"] for r in tuned_rows]), None)
+    out = {"n": len(sweep), "claims": pd_claims,
+           "verdicts": {g: verdicts(with_pd(base, rows), pd_claims) for g, rows in sweep.items()},
+           "errors": {g: {s: point(rows, s) for s in SCENARIOS} for g, rows in sweep.items()},
+           "rl_best": {s: min(((a, cells.point((a, "F", s, "mean"))) for a in agents), key=lambda x: x[1])
+                       for s in SCENARIOS},
+           "tuned": next((g for g, rows in sweep.items() if [r["E_y"] for r in rows] == [r["E_y"] for r in tuned_rows]),
+                         None),
+           "tuned_E": {s: cells.point(("PD-tuned", "F", s, "mean")) for s in SCENARIOS},
+           "agents": agents}
     (root / "figures").mkdir(exist_ok=True)
-    pd_figure(sweep_errors, tuned, rl_best, root / "figures" / "pd_gains.png", command)
+    pd_figure(out["errors"], out["tuned"], out["rl_best"], root / "figures" / "pd_gains.png", command)
+    return out
 
+
+def instability(root: Path, agents: list) -> dict:
+    """Per arm with curves: {agent-F: validation swing} and the F cells' fixed-target medians."""
+    arm_dirs = ["baseline"] + [a for a in ARMS if (root / a / "curves.csv").exists()]
+    out = {}
+    for a in arm_dirs:
+        cells = Cells(store.read_csv(root / a / "results.csv"))
+        out[a] = {"swing": swing(store.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps),
+                  "fixed": {ag: cells.point((ag, "F", "fixed", "mean")) for ag in agents
+                            if (ag, "F", "fixed", "mean") in cells}}
+    return out
+
+
+def summary_inputs(root: Path, main_grid: Path) -> list:
+    """The files the summary is computed from (their hashes go in its inputs line)."""
+    paths = [main_grid / "results.csv"] + [root / a / f for a in ["baseline", *ARMS, "scale_1"]
+                                           for f in ("results.csv", "curves.csv")]
+    return [p for p in paths if p.exists()]
+
+
+def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
+    """results/sensitivity/summary.md: computes (arm verdicts, the PD study, the 2 x 2 design, the
+    validation instability), then renders."""
+    base = store.read_csv(root / "baseline" / "results.csv")
+    store.check_unique_episodes(base, root / "baseline" / "results.csv")
+    claims = paper_claims()
+    columns, affected = arm_columns(root, main_grid, base, claims)
+    pd = pd_study(root, base, claims, n_test, command)
+    design, present = design_rows(root)
+    effects = design_effects(design, present) if present else None
+    inst = instability(root, pd["agents"])
+    inputs = provenance.inputs_line(summary_inputs(root, main_grid), root)
+    return render_summary(command, root, claims, columns, affected, pd, effects, present, inst, inputs)
+
+
+def render_summary(command: str, root: Path, claims: list, columns: dict, affected: dict, pd: dict,
+                   effects: dict | None, present: list, inst: dict, inputs: str) -> str:
+    """The markdown of `summary` from its computed parts."""
     titles = list(columns) + ["PD gains"]
     lines = [f"# Sensitivity of the verdicts to the lost choices\n\nProduced by `{command}` from "
              f"`{root}/*/results.csv`; verdicts by the rule at the top of any `tables.md` (`verdicts.py`). "
-             "*main grid*: the committed `results/paper/` (made by older code: see the README); *baseline*: the "
-             "current code with the README's decisions; each other arm: the baseline with the cells it trained "
-             "replaced by its own runs (\"·\": the claim reads none of them). **Bold**: differs from the baseline. "
-             f"*PD gains*: the verdict under each of the {len(sweep)} gain sets of the sweep "
+             "*main grid*: the committed `results/paper/`; *baseline*: the current code with the README's "
+             "decisions; each other arm: the baseline with the cells it trained replaced by its own runs "
+             "(\"·\": the claim reads none of them). **Bold**: differs from the baseline. "
+             f"*PD gains*: the verdict under each of the {pd['n']} gain sets of the sweep "
              f"(ω_n ∈ {{{', '.join(map(str, OMEGAS))}}} rad/s × ζ ∈ {{{', '.join(map(str, ZETAS))}}}), "
-             "the paper's PD replaced by each in turn.\n",
+             f"the paper's PD replaced by each in turn.\n\n{inputs}\n",
              "| claim | " + " | ".join(titles) + " |", "|---|" + "---|" * len(titles)]
     changed = {t: 0 for t in titles}
     for c in claims:
         row = []
-        base_v = columns["baseline"].get(c.text, ("–",))[0]
-        for t in list(columns):
+        base_v = columns["baseline"][c.text].verdict if c.text in columns["baseline"] else "–"
+        for t in columns:
             v = columns[t].get(c.text)
             if v is None:
                 row.append("–")
             elif t in affected and c.text not in affected[t]:
                 row.append("·")
             else:
-                differs = t != "baseline" and base_v != "–" and v[0] != base_v
+                differs = t != "baseline" and base_v != "–" and v.verdict != base_v
                 changed[t] += differs and t in affected
-                row.append(f"**{v[0]}**" if differs else v[0])
-        if c in pd_claims:
-            got = [pd_verdicts[g][c.text][0] for g in sweep if c.text in pd_verdicts[g]]
+                row.append(f"**{v.verdict}**" if differs else v.verdict)
+        if c in pd["claims"]:
+            got = [pd["verdicts"][g][c.text].verdict for g in pd["verdicts"] if c.text in pd["verdicts"][g]]
             counts = {v: got.count(v) for v in dict.fromkeys(got)}
             row.append(", ".join(f"{v} {n}/{len(got)}" for v, n in counts.items()))
             changed["PD gains"] += any(v != base_v for v in got)
@@ -203,39 +253,37 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
         lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | " + " | ".join(row) + " |")
     lines += ["", "Verdicts that differ from the baseline, per arm (among the claims the arm touches): " +
               ", ".join(f"{t} {changed[t]}" for t in titles[2:]) + "."]
+    if effects is not None:
+        lines += render_design(effects, present)
 
     # The paper's headline number against the PD's gains.
-    rates = {s: [100 * (e[s] - rl_best[s][1]) / e[s] for e in sweep_errors.values()] for s in SCENARIOS}
+    errors, rl_best = pd["errors"], pd["rl_best"]
+    rates = {s: [100 * (e[s] - rl_best[s][1]) / e[s] for e in errors.values()] for s in SCENARIOS}
     lines += ["", "### The paper's PD against its gains", "",
               f"`pd_gains/results.csv` has the PD's test rows for each gain set; `figures/pd_gains.png` plots them. "
               "Error reduction rate of the baseline's best F agent against the PD (the paper reports up to 86 %):", "",
               "| scenario | best F agent (cm) | PD, our guess (cm) | rate vs our guess | PD over the sweep (cm) | "
               "rate over the sweep | PD-tuned (cm) |", "|---|---|---|---|---|---|---|"]
     for s in SCENARIOS:
-        errs = [e[s] for e in sweep_errors.values()]
-        tuned_e = cells.point(("PD-tuned", "F", s, "mean"))
-        lines.append(f"| {s} | {rl_best[s][0]} {rl_best[s][1]:.2f} | {sweep_errors[GUESS][s]:.2f} | "
-                     f"{100 * (sweep_errors[GUESS][s] - rl_best[s][1]) / sweep_errors[GUESS][s]:.0f} % | "
-                     f"{min(errs):.2f} – {max(errs):.2f} | {min(rates[s]):.0f} % – {max(rates[s]):.0f} % | {tuned_e:.2f} |")
+        errs = [e[s] for e in errors.values()]
+        lines.append(f"| {s} | {rl_best[s][0]} {rl_best[s][1]:.2f} | {errors[GUESS][s]:.2f} | "
+                     f"{100 * (errors[GUESS][s] - rl_best[s][1]) / errors[GUESS][s]:.0f} % | "
+                     f"{min(errs):.2f} – {max(errs):.2f} | {min(rates[s]):.0f} % – {max(rates[s]):.0f} % | "
+                     f"{pd['tuned_E'][s]:.2f} |")
 
     # The classical-reward conditioning question: how much validation swings, per arm.
     lines += ["", "### Validation instability", "",
               "Median over seeds of each run's median |log(E_k+1 / E_k)| between consecutive validations in the TD3 "
               "phase (0.69 = a factor of 2 from one evaluation to the next), and the F cell's test median on the "
               "fixed target (cm):", ""]
-    arm_dirs = ["baseline"] + [a for a in ARMS if (root / a / "curves.csv").exists()]
-    head = ["baseline"] + [ARMS[a][0] for a in arm_dirs[1:]]
+    head = ["baseline"] + [ARMS[a][0] for a in list(inst)[1:]]
     lines += ["| agent | " + " | ".join(f"{h}: swing | {h}: fixed E" for h in head) + " |",
               "|---|" + "---|---|" * len(head)]
-    swings = {a: swing(store.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps) for a in arm_dirs}
-    arm_cells = {a: Cells(store.read_csv(root / a / "results.csv")) for a in arm_dirs}
-    for agent in agents:
+    for agent in pd["agents"]:
         row = []
-        for a in arm_dirs:
-            key = (agent, "F", "fixed", "mean")
-            sw = swings[a].get(f"{agent}-F")
-            row += [f"{sw:.2f}" if sw is not None else "–",
-                    f"{arm_cells[a].point(key):.2f}" if key in arm_cells[a] else "–"]
+        for a, got in inst.items():
+            sw, e = got["swing"].get(f"{agent}-F"), got["fixed"].get(agent)
+            row += [f"{sw:.2f}" if sw is not None else "–", f"{e:.2f}" if e is not None else "–"]
         lines.append(f"| {agent}-F | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
