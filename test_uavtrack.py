@@ -3,18 +3,18 @@
 Every expected value below comes from somewhere other than the code under
 test: numbers worked out by hand (shown in the comments), closed-form
 responses (first-order lags, free fall, pinhole geometry, Markov-chain
-statistics), or an explicit second computation written out here.  No test
-re-computes a value by calling the same function it checks.
+statistics), simulations of a known truth (a true tie for the verdicts), or an
+explicit second computation written out here (autograd for the hand-written
+gradients).  No test re-computes a value by calling the same function it checks.
 
-One file, as the layout fixes it (`pytest test_uavtrack.py`), in sections that
-follow the modules: quad_dynamics; tag_camera; rewards; td3 and nets (units,
-hand-written gradients against autograd); TD3 learns a small task; targets,
-environment and Algorithm 3; the command line end to end (and the benchmark's
-smoke run); reliability (determinism, resume, bad input, numerical faults);
-the estimator; report (tables, claims, version comparison).
+One file, as the layout fixes it, in sections that follow the modules in the
+order of their layers (the world, the learner, training, the public faces, the
+experiments package, the command line, and last the layers of the import graph
+themselves); each test is named test_<module>_<behaviour>.  Shared helpers and
+the one tiny training configuration (TINY) are at the top.
 """
-from __future__ import annotations
 
+from __future__ import annotations
 import copy
 import csv
 import json
@@ -28,14 +28,12 @@ import sys
 import time
 from pathlib import Path
 from statistics import NormalDist
-
 import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings, strategies as st
-
 import quad_dynamics as qd
-import tag_camera as tc
+import tag_camera as camera
 from experiments import claims, design, store
 from experiments import report
 from experiments import verdicts
@@ -45,19 +43,70 @@ import training as trn
 import uavtrack as ut
 import td3 as td3_module
 from td3 import TD3, TD3Config
+import run_experiments as rx
+import warnings
+import gymnasium
+from gymnasium.utils.env_checker import check_env
+import paper_tests
+import run_experiments
+import uavtrack_gym as ug
+from td3 import ReplayBuffer
+
+# =============================================================================
+# shared helpers and configurations
+# =============================================================================
 
 HERE = Path(__file__).resolve().parent
 
+
 torch.set_num_threads(1)
 
+
 G = 9.81  # m/s^2, written out independently of qd.GRAVITY_MPS2
+
+
+def make_env(drone_start, moving=False, agent="MLAE", max_steps=200, **kw):
+    cfg = ut.EnvConfig()
+    start = np.atleast_2d(np.asarray(drone_start, float))
+    eps = sc.fixed_episodes(start, cfg)
+    eps.moving = moving
+    env = ut.TrackingEnv(len(start), eps, rw.AGENTS[agent], max_steps=max_steps, **kw)
+    return env
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, str(HERE / "run_experiments.py"), *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)
+
+
+TINY = trn.TrainConfig(total_steps=400, pd_explr_stps=150, validate_every=200, n_validation=4)
+
+
+def synthetic_rows(errors: dict, n_episodes=20, seeds=(0, 1, 2)):
+    """Rows of results.csv with E_y = E_z = the given value (+ small per-episode spread) per agent."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for agent, e in errors.items():
+        trainings = ("-",) if agent in ("PD", "PD-tuned") else ("F", "FM")
+        for t in trainings:
+            for s in ((0,) if t == "-" else seeds):
+                for sc in ("fixed", "square", "blinking"):
+                    for i in range(n_episodes):
+                        v = e + 0.1 * rng.standard_normal()
+                        rows.append({"agent": agent, "training": t, "seed": s, "scenario": sc,
+                                     "episode": i, "E_y": v, "E_z": v})
+    return rows
+
+
+def less_claim(a, b):
+    return claims.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
 
 
 # =============================================================================
 # quad_dynamics
 # =============================================================================
 
-def test_hover_equilibrium_stays_put_for_5s():
+def test_quad_dynamics_hover_equilibrium_stays_put_for_5s():
     pos0 = np.array([[0.3, -1.2, 2.5], [0.0, 0.0, 1.0]])
     s = qd.QuadState.hover(pos0)
     cfg = qd.QuadConfig()
@@ -71,7 +120,7 @@ def test_hover_equilibrium_stays_put_for_5s():
     np.testing.assert_allclose(s.thrust, G, rtol=0, atol=1e-9)   # hover thrust = g
 
 
-def test_step_does_not_modify_input_state():
+def test_quad_dynamics_step_does_not_modify_input_state():
     s = qd.QuadState.hover([[0.0, 0.0, 1.0]])
     before = copy.deepcopy(s)
     qd.step(s, np.array([[1.0, -1.0, 0.5]]), np.array([0.3]), 0.5, qd.QuadConfig())
@@ -79,7 +128,7 @@ def test_step_does_not_modify_input_state():
         np.testing.assert_array_equal(getattr(s, f), getattr(before, f))
 
 
-def test_unrolled_substeps_equal_the_substep_loop():
+def test_quad_dynamics_unrolled_substeps_equal_the_substep_loop():
     # qd.step computes its K substeps in closed form; here they are written as the plain loop:
     # exact first-order lags per substep, then semi-implicit Euler (velocity first, then position).
     cfg = qd.QuadConfig()
@@ -109,7 +158,7 @@ def test_unrolled_substeps_equal_the_substep_loop():
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
-def test_attitude_first_order_step_response():
+def test_quad_dynamics_attitude_first_order_step_response():
     cfg = qd.QuadConfig()
     assert cfg.tau_attitude_s == 0.15 and cfg.physics_dt_s == 0.01
     a_x, a_y = 0.8, 1.0
@@ -130,7 +179,7 @@ def test_attitude_first_order_step_response():
     assert s2.pitch[0] == pytest.approx((1.0 - math.exp(-2.0)) * pitch_sp, rel=1e-6)
 
 
-def test_thrust_and_yaw_rate_first_order_lags():
+def test_quad_dynamics_thrust_and_yaw_rate_first_order_lags():
     cfg = qd.QuadConfig()
     assert cfg.tau_thrust_s == 0.05 and cfg.tau_yaw_rate_s == 0.05
     s = qd.QuadState.hover([[0.0, 0.0, 1.0]])
@@ -151,7 +200,7 @@ def test_thrust_and_yaw_rate_first_order_lags():
     assert s1.roll[0] == 0.0 and s1.pitch[0] == 0.0
 
 
-def test_free_fall_semi_implicit_euler():
+def test_quad_dynamics_free_fall_semi_implicit_euler():
     # thrust_max 0: whatever the IK asks, no thrust; no drag.
     cfg = qd.QuadConfig(drag_coeff_kgps=0.0, thrust_max_mps2=0.0)
     z0 = 100.0
@@ -178,14 +227,14 @@ def test_free_fall_semi_implicit_euler():
     np.testing.assert_allclose(s.vel[0, :2], 0.0, atol=1e-12)
 
 
-def test_ik_never_commands_downward_thrust():
+def test_quad_dynamics_ik_never_commands_downward_thrust():
     # accel z = -5 g asks for f_z = -4 g: the IK clamps to a tiny positive thrust, level.
     thrust, roll, pitch = qd.inverse_kinematics(np.array([[0.0, 0.0, -5 * G]]), qd.QuadConfig())
     assert 0.0 <= thrust[0] <= 1e-5
     assert roll[0] == 0.0 and pitch[0] == 0.0
 
 
-def test_tilt_limit_on_huge_horizontal_command():
+def test_quad_dynamics_tilt_limit_on_huge_horizontal_command():
     cfg = qd.QuadConfig()
     cmds = np.array([[100.0, 0.0, 0.0], [0.0, -100.0, 0.0], [300.0, 400.0, 0.0], [-50.0, 50.0, 0.0]])
     thrust, roll, pitch = qd.inverse_kinematics(cmds, cfg)
@@ -201,7 +250,7 @@ def test_tilt_limit_on_huge_horizontal_command():
     np.testing.assert_allclose(thrust, 10.824137, atol=1e-6)
 
 
-def test_thrust_limit_on_huge_upward_command():
+def test_quad_dynamics_thrust_limit_on_huge_upward_command():
     cfg = qd.QuadConfig()
     thrust, roll, pitch = qd.inverse_kinematics(np.array([[0.0, 0.0, 100.0], [20.0, 0.0, 100.0]]), cfg)
     np.testing.assert_array_equal(thrust, [cfg.thrust_max_mps2, cfg.thrust_max_mps2])
@@ -210,7 +259,7 @@ def test_thrust_limit_on_huge_upward_command():
     assert pitch[1] == pytest.approx(math.atan2(20.0, 109.81))   # 10.3 deg: below the tilt limit, kept
 
 
-def test_heading_frame_command_accelerates_along_heading():
+def test_quad_dynamics_heading_frame_command_accelerates_along_heading():
     # No drag.  A 1 m/s^2 command in the heading frame, held 3 s.  Once the lags have settled the
     # thrust vector is (1, 0, g) in the heading frame, so the horizontal acceleration is 1 along the
     # commanded heading axis.  The pitch lag (tau 0.15 s) costs about tau of the ramp:
@@ -232,7 +281,7 @@ def test_heading_frame_command_accelerates_along_heading():
         assert s.yaw[0] == pytest.approx(yaw, abs=1e-12)
 
 
-def test_one_vehicle_equals_row_of_1000_vehicle_batch():
+def test_quad_dynamics_one_vehicle_equals_row_of_1000_vehicle_batch():
     rng = np.random.default_rng(42)
     n = 1000
     cfg = qd.QuadConfig()
@@ -261,17 +310,32 @@ def test_one_vehicle_equals_row_of_1000_vehicle_batch():
 F_PX = 381.3611496          # 320 / tan(40 deg) = 320 / 0.8390996 px
 
 
-def _vis(tag, drone=(0.0, 0.0, 0.0), roll=0.0, pitch=0.0, yaw=0.0, cfg=tc.CameraConfig()):
-    return bool(tc.tag_visible(np.array([drone], float), np.array([roll]), np.array([pitch]),
+def _vis(tag, drone=(0.0, 0.0, 0.0), roll=0.0, pitch=0.0, yaw=0.0, cfg=camera.CameraConfig()):
+    return bool(camera.tag_visible(np.array([drone], float), np.array([roll]), np.array([pitch]),
                                np.array([yaw]), np.array([tag], float), cfg)[0])
 
 
-def test_focal_length_by_hand():
-    assert tc.CameraConfig().focal_px == pytest.approx(F_PX, rel=1e-9)
+def _run_detector(cfg, n, steps, dist=1.5, seed=0, yaw=0.0):
+    rng = np.random.default_rng(seed)
+    det = camera.TagDetector(n, cfg, rng)
+    drone = np.zeros((n, 3))
+    tag = np.tile([dist * math.cos(yaw), dist * math.sin(yaw), 0.0], (n, 1))
+    z, yaw_arr = np.zeros(n), np.full(n, yaw)
+    assert camera.tag_visible(drone, z, z, yaw_arr, tag, cfg).all()     # always geometrically visible
+    det.reset(np.arange(n), np.tile([dist, 0.0, 0.0], (n, 1)))
+    meas = np.empty((steps, n, 3))
+    hit = np.empty((steps, n), bool)
+    for t in range(steps):
+        meas[t], hit[t] = det.measure(drone, z, z, yaw_arr, tag)
+    return meas, hit
 
 
-def test_pinhole_projection_by_hand():
-    uv = tc.project(np.array([[1.5, 0.3, 0.2], [2.0, -0.5, -0.4]]), tc.CameraConfig())
+def test_tag_camera_focal_length_by_hand():
+    assert camera.CameraConfig().focal_px == pytest.approx(F_PX, rel=1e-9)
+
+
+def test_tag_camera_pinhole_projection_by_hand():
+    uv = camera.project(np.array([[1.5, 0.3, 0.2], [2.0, -0.5, -0.4]]), camera.CameraConfig())
     # u = 320 - 381.36115 * 0.3/1.5 = 320 - 76.27223 = 243.72777
     # v = 240 - 381.36115 * 0.2/1.5 = 240 - 50.84815 = 189.15185
     np.testing.assert_allclose(uv[0], [243.72777, 189.15185], atol=1e-4)
@@ -279,12 +343,12 @@ def test_pinhole_projection_by_hand():
     np.testing.assert_allclose(uv[1], [415.34029, 316.27223], atol=1e-4)
 
 
-def test_tag_visible_straight_ahead():
+def test_tag_camera_tag_visible_straight_ahead():
     # level drone at origin, tag 1.5 m ahead: apparent side 381.36*0.16/1.5 = 40.7 px
     assert _vis((1.5, 0.0, 0.0))
 
 
-def test_tag_outside_horizontal_fov_not_visible():
+def test_tag_camera_tag_outside_horizontal_fov_not_visible():
     # half hfov 40 deg.  y = 1.0: far corner at atan(1.08/1.5) = 35.8 deg -> u = 320-274.6 = 45 px: visible.
     assert _vis((1.5, 1.0, 0.0))
     assert _vis((1.5, -1.0, 0.0))
@@ -293,7 +357,7 @@ def test_tag_outside_horizontal_fov_not_visible():
     assert not _vis((1.5, -1.5, 0.0))
 
 
-def test_tag_outside_vertical_fov_not_visible():
+def test_tag_camera_tag_outside_vertical_fov_not_visible():
     # level drone, tag 1.5 m ahead at height z: its top corners at z + 0.08 project to
     # v = 240 - 381.36115 (z + 0.08) / 1.5, inside the image while v >= 0, i.e. z <= 240 * 1.5 / 381.36115 - 0.08
     # = 0.94399 - 0.08 = 0.86399 m; the bottom edge is the mirror image (v <= 480 while z >= -0.86399 m).
@@ -305,8 +369,8 @@ def test_tag_outside_vertical_fov_not_visible():
     assert not _vis((1.5, 0.0, 0.80), pitch=np.deg2rad(5.0))
 
 
-def test_tag_range_limits():
-    cfg = tc.CameraConfig(min_tag_px=1.0)          # isolate range from apparent size
+def test_tag_camera_tag_range_limits():
+    cfg = camera.CameraConfig(min_tag_px=1.0)          # isolate range from apparent size
     assert _vis((5.9, 0.0, 0.0), cfg=cfg)
     assert not _vis((6.1, 0.0, 0.0), cfg=cfg)      # range_max 6 m
     # 0.25 m ahead: corners at 381.36*0.08/0.25 = 122 px from centre (inside the image), but < range_min 0.3 m
@@ -314,15 +378,15 @@ def test_tag_range_limits():
     assert _vis((0.35, 0.0, 0.0), cfg=cfg)
 
 
-def test_tag_too_small_in_image_not_visible():
+def test_tag_camera_tag_too_small_in_image_not_visible():
     # at 1.5 m the 0.16 m tag spans 381.36115 * 0.16 / 1.5 = 40.68 px
-    assert _vis((1.5, 0.0, 0.0), cfg=tc.CameraConfig(min_tag_px=40.0))
-    assert not _vis((1.5, 0.0, 0.0), cfg=tc.CameraConfig(min_tag_px=41.0))
+    assert _vis((1.5, 0.0, 0.0), cfg=camera.CameraConfig(min_tag_px=40.0))
+    assert not _vis((1.5, 0.0, 0.0), cfg=camera.CameraConfig(min_tag_px=41.0))
     # a 0.02 m tag spans 5.08 px < 10 px default
-    assert not _vis((1.5, 0.0, 0.0), cfg=tc.CameraConfig(tag_side_m=0.02))
+    assert not _vis((1.5, 0.0, 0.0), cfg=camera.CameraConfig(tag_side_m=0.02))
 
 
-def test_tag_behind_camera_not_visible_and_yaw_turns_camera():
+def test_tag_camera_tag_behind_camera_not_visible_and_yaw_turns_camera():
     assert not _vis((-1.5, 0.0, 0.0))
     # tag at (1.0, 1.2, 0): bearing atan2(1.2, 1.0) = 50.2 deg > 40 deg half-FOV at yaw 0 ...
     assert not _vis((1.0, 1.2, 0.0))
@@ -333,7 +397,7 @@ def test_tag_behind_camera_not_visible_and_yaw_turns_camera():
     assert not _vis((0.0, 1.5, 0.0), yaw=math.pi / 2)
 
 
-def test_pitch_moves_tag_out_of_image():
+def test_tag_camera_pitch_moves_tag_out_of_image():
     tag = (1.5, 0.0, 0.6)
     # level: top corner z = 0.68 -> v = 240 - 381.36*0.68/1.5 = 67 px: visible
     assert _vis(tag)
@@ -345,7 +409,7 @@ def test_pitch_moves_tag_out_of_image():
     assert _vis(tag, pitch=np.deg2rad(-15.0))
 
 
-def test_roll_moves_off_centre_tag_out_of_image():
+def test_tag_camera_roll_moves_off_centre_tag_out_of_image():
     tag = (1.5, 0.7, 0.5)          # up and to the left; corners y in [0.62, 0.78], z in [0.42, 0.58]
     # level: worst corners u = 320 - 381.36*0.78/1.5 = 121.7, v = 240 - 381.36*0.58/1.5 = 92.5: visible
     assert _vis(tag)
@@ -357,32 +421,17 @@ def test_roll_moves_off_centre_tag_out_of_image():
     assert _vis(tag, roll=np.deg2rad(45.0))
 
 
-def test_tag_visible_is_vectorised():
+def test_tag_camera_tag_visible_is_vectorised():
     tags = np.array([[1.5, 0, 0], [1.5, 1.5, 0], [-1.5, 0, 0], [1.5, 0.7, 0.5]], float)
     z = np.zeros(4)
     roll = np.array([0.0, 0.0, 0.0, np.deg2rad(-45.0)])
-    vis = tc.tag_visible(np.zeros((4, 3)), roll, z, z, tags, tc.CameraConfig())
+    vis = camera.tag_visible(np.zeros((4, 3)), roll, z, z, tags, camera.CameraConfig())
     np.testing.assert_array_equal(vis, [True, False, False, False])
 
 
-def _run_detector(cfg, n, steps, dist=1.5, seed=0, yaw=0.0):
-    rng = np.random.default_rng(seed)
-    det = tc.TagDetector(n, cfg, rng)
-    drone = np.zeros((n, 3))
-    tag = np.tile([dist * math.cos(yaw), dist * math.sin(yaw), 0.0], (n, 1))
-    z, yaw_arr = np.zeros(n), np.full(n, yaw)
-    assert tc.tag_visible(drone, z, z, yaw_arr, tag, cfg).all()     # always geometrically visible
-    det.reset(np.arange(n), np.tile([dist, 0.0, 0.0], (n, 1)))
-    meas = np.empty((steps, n, 3))
-    hit = np.empty((steps, n), bool)
-    for t in range(steps):
-        meas[t], hit[t] = det.measure(drone, z, z, yaw_arr, tag)
-    return meas, hit
-
-
 @pytest.mark.parametrize("rate,burst", [(0.10, 3.0), (0.25, 5.0)])
-def test_detector_dropout_rate_and_burst_length(rate, burst):
-    cfg = tc.CameraConfig(dropout_rate=rate, dropout_mean_burst=burst)
+def test_tag_camera_detector_dropout_rate_and_burst_length(rate, burst):
+    cfg = camera.CameraConfig(dropout_rate=rate, dropout_mean_burst=burst)
     n, steps, burn = 2000, 300, 30
     _, hit = _run_detector(cfg, n, steps)
     miss = ~hit[burn:]                       # drop the start-up transient (chain starts Good)
@@ -401,8 +450,8 @@ def test_detector_dropout_rate_and_burst_length(rate, burst):
     assert np.mean(lengths[complete] == 1) == pytest.approx(1.0 / burst, rel=0.06)
 
 
-def test_detector_holds_last_measurement_on_miss():
-    cfg = tc.CameraConfig(dropout_rate=0.3, dropout_mean_burst=2.0)
+def test_tag_camera_detector_holds_last_measurement_on_miss():
+    cfg = camera.CameraConfig(dropout_rate=0.3, dropout_mean_burst=2.0)
     meas, hit = _run_detector(cfg, 50, 200, seed=3)
     prev = np.concatenate([np.tile([[[1.5, 0.0, 0.0]]], (1, 50, 1)), meas[:-1]])  # reset value first
     assert (~hit).sum() > 1000 and hit.sum() > 1000
@@ -410,8 +459,8 @@ def test_detector_holds_last_measurement_on_miss():
     assert np.all(np.any(meas[hit] != prev[hit], axis=1))       # fresh noisy fix on a hit
 
 
-def test_detector_noise_grows_with_distance():
-    cfg = tc.CameraConfig(dropout_rate=0.0)                   # never drops
+def test_tag_camera_detector_noise_grows_with_distance():
+    cfg = camera.CameraConfig(dropout_rate=0.0)                   # never drops
     for dist, sigma in [(1.5, 0.002 + 0.002 * 1.5), (4.0, 0.002 + 0.002 * 4.0)]:   # 0.005, 0.010 m
         meas, hit = _run_detector(cfg, 2000, 40, dist=dist, seed=5)
         assert hit.all()
@@ -420,10 +469,10 @@ def test_detector_noise_grows_with_distance():
         np.testing.assert_allclose(err.reshape(-1, 3).std(axis=0), sigma, rtol=0.03)
 
 
-def test_detector_measurement_is_in_heading_frame():
+def test_tag_camera_detector_measurement_is_in_heading_frame():
     # drone yawed 0.6 rad (34.4 deg) looking at a tag 2 m away along that bearing, at world
     # (2 cos 0.6, 2 sin 0.6, 0) = (1.6507, 1.1293, 0): heading-frame relative position (2, 0, 0)
-    cfg = tc.CameraConfig(dropout_rate=0.0)
+    cfg = camera.CameraConfig(dropout_rate=0.0)
     meas, hit = _run_detector(cfg, 500, 4, dist=2.0, seed=7, yaw=0.6)
     assert hit.all()
     np.testing.assert_allclose(meas.reshape(-1, 3).mean(axis=0), [2.0, 0.0, 0.0], atol=1e-3)
@@ -439,16 +488,22 @@ RCFG = rw.RewardConfig(w_p=1.0, w0_v=0.5, w0_a=0.25, max_rel_pos_m=(1.0, 1.0),
                        max_rel_vel_mps=1.0, max_rel_acc_mps2=2.0,
                        frame_half_widths_m=(0.4, 0.2, 0.1, 0.05, 0.025),
                        frame_bonuses=(20.0, 40.0, 60.0, 80.0, 100.0))
+
+
 P = np.array([[0.5, 0.5]])     # r_p = 0.5 / 2 = 0.25
+
+
 V = np.array([[0.6, 0.8]])     # |v| = 1, r_v = 1 / 2 = 0.5
+
+
 A = np.array([[1.2, 1.6]])     # |a| = 2, r_a = 4 / 8 = 0.5
 
 
-def test_normalisers():
+def test_rewards_normalisers():
     assert (RCFG.R_p, RCFG.R_v, RCFG.R_a) == (2.0, 2.0, 8.0)
 
 
-def test_normalised_terms_eq2_to_4_and_clipping():
+def test_rewards_normalised_terms_eq2_to_4_and_clipping():
     r_p, r_v, r_a = rw.normalised_terms(P, V, A, RCFG)
     np.testing.assert_allclose([r_p[0], r_v[0], r_a[0]], [0.25, 0.5, 0.5], rtol=1e-12)
     # beyond the maxima: (2, 0) -> 4/2 = 2 -> 1; (0, 3) vel -> 9/2 -> 1; (0, 4) acc -> 16/8 = 2 -> 1
@@ -460,13 +515,13 @@ def test_normalised_terms_eq2_to_4_and_clipping():
     np.testing.assert_array_equal(r_a, [1.0, 1.0])
 
 
-def test_eq1_classical_reward_C():
+def test_rewards_eq1_classical_reward_C():
     # r = -(1 * 0.25 + 0.5 * 0.5 + 0.25 * 0.5) = -(0.25 + 0.25 + 0.125) = -0.625
     r = rw.reward(P, V, A, rw.AGENTS["C"], 1, RCFG)
     assert r[0] == pytest.approx(-0.625, rel=1e-12)
 
 
-def test_eq5_6_exponential_weights_E():
+def test_rewards_eq5_6_exponential_weights_E():
     w_v, w_a = rw.weights(V, A, True, RCFG)
     # w_v = 0.5 e^{-|v|} = 0.5 e^{-1} = 0.18393972 ; w_a = 0.25 e^{-|a|} = 0.25 e^{-2} = 0.03383382
     assert w_v[0] == pytest.approx(0.18393972, rel=1e-7)
@@ -496,11 +551,11 @@ def test_eq5_6_exponential_weights_E():
     (0.41, 0.0, 0.0),         # outside all frames
     (0.3, 0.5, 0.0),
 ])
-def test_eq7_achievement_bonus(y, z, bonus):
+def test_rewards_eq7_achievement_bonus(y, z, bonus):
     assert rw.achievement_bonus(np.array([[y, z]]), RCFG)[0] == bonus
 
 
-def test_eq7_bonus_added_for_A_agents():
+def test_rewards_eq7_bonus_added_for_A_agents():
     p = np.array([[0.04, 0.04]])                    # r_p = 0.0032/2 = 0.0016, bonus 80
     v = np.zeros((1, 2))
     a = np.zeros((1, 2))
@@ -511,7 +566,7 @@ def test_eq7_bonus_added_for_A_agents():
     np.testing.assert_array_equal(rw.achievement_bonus(pts, RCFG), [100.0, 20.0, 0.0])
 
 
-def test_table4_labels():
+def test_rewards_table4_labels():
     expected = {  # label: (multistage, achievement, exponential)
         "C": (False, False, False), "CE": (False, False, True),
         "CA": (False, True, False), "CAE": (False, True, True),
@@ -527,11 +582,11 @@ def test_table4_labels():
 
 @pytest.mark.parametrize("progress,stage", [(0.0, 1), (0.2, 1), (0.33, 1), (1 / 3, 2), (0.34, 2), (0.5, 2),
                                             (0.66, 2), (2 / 3, 3), (0.67, 3), (0.9, 3), (1.0, 3)])
-def test_stage_at_boundaries(progress, stage):
+def test_rewards_stage_at_boundaries(progress, stage):
     assert rw.stage_at(progress, trn.TrainConfig().stage_fractions) == stage
 
 
-def test_stage_mask_cumulative_and_alternative():
+def test_rewards_stage_mask_cumulative_and_alternative():
     cum = rw.RewardConfig(cumulative_stages=True)
     assert rw.stage_mask(1, cum) == (True, False, False)
     assert rw.stage_mask(2, cum) == (True, True, False)
@@ -546,7 +601,7 @@ def test_stage_mask_cumulative_and_alternative():
         rw.stage_mask(4, cum)
 
 
-def test_multistage_agent_uses_only_its_stage_terms():
+def test_rewards_multistage_agent_uses_only_its_stage_terms():
     ml = rw.AGENTS["ML"]
     # terms: p 1*0.25, v 0.5*0.5 = 0.25, a 0.25*0.5 = 0.125
     assert rw.reward(P, V, A, ml, 1, RCFG)[0] == pytest.approx(-0.25, rel=1e-12)
@@ -563,12 +618,12 @@ def test_multistage_agent_uses_only_its_stage_terms():
     assert rw.reward(P, V, A, rw.AGENTS["MLE"], 2, RCFG)[0] == pytest.approx(-0.34196986, rel=1e-7)
 
 
-def test_combined_agent_ignores_stage():
+def test_rewards_combined_agent_ignores_stage():
     for stage in (1, 2, 3):
         assert rw.reward(P, V, A, rw.AGENTS["C"], stage, RCFG)[0] == pytest.approx(-0.625, rel=1e-12)
 
 
-def test_reward_bounds():
+def test_rewards_reward_bounds():
     # worst = -(1 + 0.5 + 0.25) = -1.75 for every agent; best = 100 (max bonus) for A agents, else 0
     for label, agent in rw.AGENTS.items():
         worst, best = rw.reward_bounds(agent, RCFG)
@@ -596,87 +651,207 @@ def test_reward_bounds():
 
 
 # =============================================================================
-# td3 and nets (units and gradients; learning is tested in the next section)
+# scenarios
 # =============================================================================
 
-SMALL = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
+def test_scenarios_square_target_path_hand_computed():
+    # Side 1 m at 0.2 m/s from (y, z) = (-0.5, -0.5), clockwise as seen from the UAV (y points left):
+    # t = 0 s at (-0.5, -0.5), t = 2.5 s half-way along the bottom edge (0, -0.5),
+    # t = 5 s at (0.5, -0.5), t = 7.5 s at (0.5, 0), t = 20 s back at the start.
+    cfg = ut.EnvConfig()
+    tg = sc.make_targets(sc.SQUARE, sc.nominal_center(cfg, 1), side_m=1.0, speed_mps=0.2)
+    for t, (y, z) in [(0, (-0.5, -0.5)), (2.5, (0, -0.5)), (5, (0.5, -0.5)), (7.5, (0.5, 0)), (20, (-0.5, -0.5))]:
+        np.testing.assert_allclose(tg.position(t)[0], [1.5, y, 1.0 + z], atol=1e-9)
 
 
-def _fill(agent, n=1000, seed=0, terminated_frac=0.1):
-    rng = np.random.default_rng(seed)
-    agent.buffer.add(rng.normal(size=(n, 4)), rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 4)),
-                     rng.normal(size=n), rng.random(n) < terminated_frac)
+def test_scenarios_blinking_target_jumps_each_period():
+    cfg = ut.EnvConfig()
+    jumps = np.array([[[0.0, 0.0], [0.3, -0.2], [-0.1, 0.1]]])
+    tg = sc.make_targets(sc.BLINKING, sc.nominal_center(cfg, 1), jumps=jumps)
+    np.testing.assert_allclose(tg.position(2.9)[0], [1.5, 0.0, 1.0])
+    np.testing.assert_allclose(tg.position(3.0)[0], [1.5, 0.3, 0.8])
+    np.testing.assert_allclose(tg.position(6.5)[0], [1.5, -0.1, 1.1])
 
 
-def _params(module):
-    return [p.detach().clone() for p in module.parameters()]
+def test_scenarios_rp_starts_are_the_papers_nine_positions():
+    rp = sc.rp_starts()
+    assert rp.shape == (9, 3)
+    assert {tuple(p) for p in rp} == {(0, y, z) for y in (0.15, 0.5, -0.5) for z in (0.5, 1.15, 1.5)}
 
 
-def _changed(before, module):
-    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters()))
+# =============================================================================
+# uavtrack
+# =============================================================================
+
+def test_uavtrack_env_gymnasium_contract():
+    env = make_env([[0, 0.3, 0.8], [0, -0.2, 1.2]])
+    s, info = env.reset(seed=0)
+    assert s.shape == (2, 4) and s.dtype == np.float32 and info["O"].shape == (2, 9)
+    # the state vector is (y_rel, z_rel, vy_rel, vz_rel): the first start sees the tag 0.3 m to
+    # its right (y_rel = -0.3) and 0.2 m above (z_rel = +0.2)
+    np.testing.assert_allclose(s[0, :2], np.array([-0.3, 0.2]), atol=1e-6)
+    s, r, terminated, truncated, info = env.step(np.zeros((2, 2)))
+    assert r.shape == terminated.shape == truncated.shape == (2,)
+    assert terminated.dtype == bool and truncated.dtype == bool
 
 
-def test_delayed_actor_updates_every_policy_delay_calls():
-    agent = TD3(4, 2, cfg=TD3Config(hidden=32, batch_size=64, buffer_size=10_000, policy_delay=3), seed=0)
-    _fill(agent)
-    for call in range(1, 10):
-        a0, c0 = _params(agent.actor), _params(agent.critic)
-        at0, ct0 = _params(agent.actor_target), _params(agent.critic_target)
-        out = agent.train()
-        due = call % 3 == 0
-        assert _changed(c0, agent.critic), call                 # critic: every call
-        assert _changed(a0, agent.actor) == due, call           # actor: calls 3, 6, 9
-        assert _changed(at0, agent.actor_target) == due, call   # targets move with the actor
-        assert _changed(ct0, agent.critic_target) == due, call
-        assert ("actor_loss" in out) == due
+def test_uavtrack_endings_area_exit_is_terminal_and_pays_worst_return():
+    env = make_env([0, 0.95, 1.0], agent="C")            # 5 cm inside the y bound of 1 m
+    env.reset(seed=0)
+    for _ in range(20):
+        s, r, terminated, truncated, info = env.step(np.array([[1.0, 0.0]]))   # fly away from the tag
+        if terminated[0]:
+            break
+    assert terminated[0] and not truncated[0] and info["area_exceeded"][0]
+    g, rc = env.cfg.discount, env.reward_cfg
+    worst = -(rc.w_p + rc.w0_v + rc.w0_a)
+    np.testing.assert_allclose(r[0], rc.reward_scale * worst / (1 - g), rtol=1e-6)
 
 
-def test_soft_target_update_moves_by_exactly_tau():
-    tau = 0.3
-    agent = TD3(4, 2, cfg=TD3Config(hidden=32, batch_size=64, buffer_size=10_000, tau=tau), seed=1)
-    _fill(agent)
-    # targets start as exact copies
-    for t, o in [(agent.actor_target, agent.actor), (agent.critic_target, agent.critic)]:
-        for pt, po in zip(t.parameters(), o.parameters()):
-            assert torch.equal(pt, po)
-    agent.train()                                   # call 1: critic only
-    at_old, ct_old = _params(agent.actor_target), _params(agent.critic_target)
-    agent.train()                                   # call 2: actor + targets
-    for old, target, online in [(at_old, agent.actor_target, agent.actor),
-                                (ct_old, agent.critic_target, agent.critic)]:
-        moved = False
-        for o, pt, po in zip(old, target.parameters(), online.parameters()):
-            expected = (1 - tau) * o + tau * po.detach()
-            torch.testing.assert_close(pt, expected, rtol=0, atol=1e-6)
-            moved |= bool((pt - o).abs().max() > 1e-5)
-        assert moved
+def test_uavtrack_endings_step_limit_is_truncation():
+    env = make_env([0, 0.2, 1.0], max_steps=5)
+    env.reset(seed=0)
+    for k in range(5):
+        s, r, terminated, truncated, info = env.step(np.zeros((1, 2)))
+    assert truncated[0] and not terminated[0]
 
 
-def test_twin_critic_heads_independent_and_shape():
-    agent = TD3(4, 2, cfg=SMALL, seed=0)
-    c = agent.critic
-    for w, b in zip(c.weights, c.biases):
-        assert w.shape[0] == 2 and b.shape[0] == 2
-        assert not torch.allclose(w[0], w[1])
-    gen = torch.Generator().manual_seed(1)
-    s, a = torch.randn(7, 4, generator=gen), torch.rand(7, 2, generator=gen) * 2 - 1
-    q = c(s, a)
-    assert q.shape == (2, 7, 1)
-    assert not torch.allclose(q[0], q[1])
-    torch.testing.assert_close(c.q1(s, a), q[0])
-    # each head is an ordinary 3-layer MLP on [s, a] with its own weights (x @ W + b, ReLU between)
-    x = torch.cat([s, a], 1)
-    for k in range(2):
-        h = torch.relu(x @ c.weights[0][k] + c.biases[0][k])
-        h = torch.relu(h @ c.weights[1][k] + c.biases[1][k])
-        torch.testing.assert_close(h @ c.weights[2][k] + c.biases[2][k], q[k])
-    # no cross-talk: back-propagating Q1 alone writes gradients into head 1's slices only
-    c.grad.fill_(7.0)
-    c.backward(c.q1(s, a), torch.full((1, 7, 1), 0.3))
-    for g in c.grad_weights + c.grad_biases:
-        assert torch.all(g[1] == 7.0)
-        assert torch.count_nonzero(g[0] - 7.0) > 0
+def test_uavtrack_endings_success_only_for_fixed_targets_and_pays_hovering_value():
+    # Start on the tag at rest: Algorithm 3 line 6 holds at once for a fixed target.
+    for moving in (False, True):
+        env = make_env([0, 0.0, 1.0], moving=moving, agent="MLAE",
+                       camera_cfg=camera.CameraConfig(noise_base_m=0, noise_per_m=0))
+        env.reset(seed=0)
+        s, r, terminated, truncated, info = env.step(np.zeros((1, 2)))
+        assert bool(terminated[0]) == (not moving) and info["success"][0] == (not moving)
+        if not moving:
+            g, rc = env.cfg.discount, env.reward_cfg
+            # inside the innermost frame: r = c_5 = 100 (penalties ~0), plus gamma * 100 / (1 - gamma)
+            np.testing.assert_allclose(r[0], rc.reward_scale * (100 + g * 100 / (1 - g)), rtol=1e-3)
 
+
+def test_uavtrack_pd_closes_the_loop_on_a_fixed_target():
+    cfg = ut.EnvConfig()
+    eps = sc.fixed_episodes(np.array([[0, 0.4, 0.6], [0, -0.4, 1.4]]), cfg)
+    res = ut.evaluate(ut.pd_policy(ut.PDGains()), eps, 200, seed=0, record=True)
+    final = res["series"]["true_rel"][-20:]
+    assert np.all(np.abs(final) < 0.05), final.max()
+    assert not res["exited"].any()
+
+
+def test_uavtrack_an_exit_counts_both_axes_at_the_area_bound():
+    # One UAV tracks a fixed tag with the PD; another starts near the y bound and flies away from the tag.
+    cfg = ut.EnvConfig()
+    eps = sc.fixed_episodes(np.array([[0, 0.3, 1.0], [0, 0.95, 1.0]]), cfg)
+    pd = ut.pd_policy(ut.PDGains())
+    policy = lambda s, O: np.r_[pd(s, O)[:1], [[1.0, 0.0]]]          # the second UAV flies +y, away
+    res = ut.evaluate(policy, eps, 100, seed=0, record=True)
+    assert list(res["exited"]) == [False, True]
+    counted = res["series"]["scored"][:, 1]                          # (steps, 2): what E_y, E_z count
+    k = int(np.argmax(np.all(counted == [1.0, 0.8], axis=1)))         # the exit step
+    assert 0 < k < 20 and np.all(counted[k:] == [1.0, 0.8])
+    # the z axis never left (the tag is level with the UAV), yet it counts at its bound from the exit on
+    assert np.all(np.abs(counted[:k, 1]) < 0.1)
+    np.testing.assert_allclose(res["E"][1], 100 * np.sqrt(np.mean(counted ** 2, axis=0)))
+    # losing the target never scores better than tracking it, on either axis
+    assert np.all(res["E"][1] > res["E"][0])
+
+
+def test_uavtrack_an_exit_counts_for_the_rest_of_the_episode_even_if_the_uav_flies_back_in():
+    # The UAV starts 0.95 m to the side of the tag, is pushed out past the 1.0 m bound for 10 steps,
+    # then the PD flies it back: from the exit step on, every step counts at the bound (1.0 m, 0.8 m).
+    cfg = ut.EnvConfig()
+    eps = sc.fixed_episodes(np.array([[0, 0.95, 1.0]]), cfg)
+    pd = ut.pd_policy(ut.PDGains(kp=(1.0, 4.0, 4.0), kd=(1.0, 4.0, 4.0)))
+    calls = iter(range(10 ** 6))
+    policy = lambda s, O: np.array([[1.0, 0.0]]) if next(calls) < 10 else pd(s, O)
+    res = ut.evaluate(policy, eps, 150, seed=0, record=True)
+    true_y = res["series"]["true_rel"][:, 0, 0]
+    exit_k = int(np.argmax(np.abs(true_y) > 1.0))
+    assert exit_k > 0 and np.abs(true_y[-1]) < 0.2                # it left, and it came back to the tag
+    assert res["exited"][0]
+    np.testing.assert_array_equal(res["series"]["scored"][exit_k:, 0], [[1.0, 0.8]] * (150 - exit_k))
+    np.testing.assert_allclose(res["E"][0], 100 * np.sqrt(np.mean(res["series"]["scored"][:, 0] ** 2, axis=0)))
+
+
+def test_uavtrack_tune_pd_returns_the_gains_that_flew_best():
+    # Re-fly the returned gains and their grid neighbours on the RP starts, one evaluate per gain set:
+    # the returned set must score no worse than any neighbour, with the search's own score.
+    kp_grid, kd_grid = (2.0, 4.0, 8.0, 16.0, 32.0), (2.0, 4.0, 8.0, 16.0)
+    best = ut.tune_pd(kp_grid=kp_grid, kd_grid=kd_grid)
+    starts, cfg = sc.rp_starts(), ut.EnvConfig()
+
+    def flown(kp, kd):
+        g = ut.PDGains(kp=(1.0, kp, kp), kd=(1.0, kd, kd))
+        return float(ut.evaluate(ut.pd_policy(g), sc.fixed_episodes(starts, cfg), cfg.max_epsd_stps, 0)["E"].mean())
+
+    kp, kd = best.kp[1], best.kd[1]
+    assert best.kp[1] == best.kp[2] and best.kd[1] == best.kd[2] and best.kp[0] == best.kd[0] == 1.0
+    i, j = kp_grid.index(kp), kd_grid.index(kd)
+    neighbours = [(kp_grid[a], kd_grid[b]) for a, b in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1))
+                  if 0 <= a < len(kp_grid) and 0 <= b < len(kd_grid)]
+    assert neighbours
+    mine = flown(kp, kd)
+    assert all(mine <= flown(a, b) for a, b in neighbours)
+
+
+def test_uavtrack_tracking_env_refuses_non_finite_and_wrong_shape_actions():
+    env = ut.TrackingEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()))
+    env.reset(seed=0)
+    for bad, word in ((np.array([[0.1, np.nan], [0.0, 0.0]]), "nan"), (np.array([[np.inf, 0.0], [0.0, 0.0]]), "inf"),
+                      (np.zeros(3), r"shape \(3,\)")):
+        with pytest.raises(ValueError, match=word):
+            env.step(bad)
+    s, *_ = env.step(np.zeros((2, 2)))                     # nothing was flown on the bad actions
+    assert env.steps == 1 and np.isfinite(s).all()
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1),
+       actions=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=1, max_size=60))
+def test_uavtrack_env_property_random_actions_keep_the_contract(seed, actions):
+    env = make_env([[0, 0.3, 0.8], [0, -0.5, 1.5], [0, 0.0, 1.0]], agent="MLAE", max_steps=40)
+    s, info = env.reset(seed=seed)
+    for a in actions:
+        s, r, terminated, truncated, info = env.step(np.tile(a, (3, 1)))    # out-of-range actions are clipped
+        assert s.shape == (3, 4) and s.dtype == np.float32 and np.all(np.isfinite(s))
+        assert r.shape == (3,) and np.all(np.isfinite(r))
+        assert terminated.dtype == bool and truncated.dtype == bool
+        assert np.all(np.abs(env.quad.pos) < 50) and np.all(np.abs(env.quad.vel) < 20)
+        assert np.all(np.abs(env.quad.roll) <= np.deg2rad(25) + 1e-9)
+        assert np.all(np.isfinite(info["O"]))
+
+
+def test_uavtrack_estimator_tracks_a_constant_velocity_and_coasts_through_misses():
+    """Noise-free camera, UAV drifting at a constant 0.3 m/s in y past a fixed tag: the relative
+    velocity estimate converges to -0.3 m/s, and during forced misses the estimate keeps
+    following the true relative position (own-motion prediction), where a held state would not."""
+    cam = camera.CameraConfig(noise_base_m=0, noise_per_m=0, dropout_rate=1e-12)
+    env = make_env([0, 0.0, 1.0], moving=True, camera_cfg=cam, max_steps=1000,
+                   quad_cfg=qd.QuadConfig(drag_coeff_kgps=0.0))
+    env.reset(seed=0)
+    env.quad.vel[:] = [0.0, 0.3, 0.0]
+    env.prev_drone_vel = env.quad.vel.copy()
+    for _ in range(30):
+        env.step(np.zeros((1, 2)))
+    np.testing.assert_allclose(env.rel_vel[0, 1], -0.3, atol=2e-3)
+    env.camera.channel_bad[:] = True                         # a burst of misses starts now
+    p_bg = env.camera_cfg.p_bad_to_good
+    env.camera_cfg = dataclasses.replace(cam, dropout_mean_burst=1e9)   # ... and never ends
+    env.camera.cfg = env.camera_cfg
+    held = env.camera.held.copy()
+    for _ in range(10):
+        s, r, te, tr, info = env.step(np.zeros((1, 2)))
+        assert not info["detected"][0]
+    true_y = info["true_rel"][0, 1]
+    assert abs(true_y - held[0, 1]) > 0.25                  # the held camera value is 30 cm stale
+    np.testing.assert_allclose(env.rel_pos[0, 1], true_y, atol=5e-3)   # the estimate is not
+    assert p_bg > 0
+
+
+# =============================================================================
+# nets
+# =============================================================================
 
 def _autograd_mlp(params, x, n_layers):
     """The same stacked MLP written with autograd: weights then biases, ReLU between layers."""
@@ -689,7 +864,7 @@ def _autograd_mlp(params, x, n_layers):
 
 
 @pytest.mark.parametrize("nets", [2, 1])
-def test_hand_written_backward_matches_autograd(nets):
+def test_nets_hand_written_backward_matches_autograd(nets):
     from nets import StackedMLP
     net = StackedMLP([6, 32, 16, 3], 2, torch.Generator().manual_seed(0))
     gen = torch.Generator().manual_seed(2)
@@ -715,7 +890,7 @@ def test_hand_written_backward_matches_autograd(nets):
     assert torch.equal(net.grad, before)
 
 
-def test_bf16_hidden_layers_stay_close_to_fp32():
+def test_nets_bf16_hidden_layers_stay_close_to_fp32():
     # The opt-in bfloat16 path rounds the hidden matmul to 8 mantissa bits: outputs agree with fp32 to
     # ~0.2 % and the whole gradient vector to 2-4 % (measured over 8 seeds); bounds with a 2x margin.
     from nets import StackedMLP
@@ -733,7 +908,7 @@ def test_bf16_hidden_layers_stay_close_to_fp32():
     assert bf16._inputs[1].dtype == torch.float32                 # activations between layers stay fp32
 
 
-def test_flat_adam_matches_torch_optim_adam():
+def test_nets_flat_adam_matches_torch_optim_adam():
     from nets import Adam
     rng = torch.Generator().manual_seed(0)
     p_mine = torch.randn(50, generator=rng)
@@ -773,6 +948,143 @@ def test_nets_backward_after_another_forward_raises():
     net.backward(net.forward(y), g)
     assert torch.equal(net.grad, fresh)
     net.backward(net.forward(y[:1], nets=1)[0][None], g[:1])          # a view of it (as TwinCritic.q1 returns)
+
+
+# =============================================================================
+# td3
+# =============================================================================
+
+SMALL = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
+
+
+def _fill(agent, n=1000, seed=0, terminated_frac=0.1):
+    rng = np.random.default_rng(seed)
+    agent.buffer.add(rng.normal(size=(n, 4)), rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 4)),
+                     rng.normal(size=n), rng.random(n) < terminated_frac)
+
+
+def _params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _changed(before, module):
+    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters()))
+
+
+def _q_after_training(terminated: float, steps: int = 300) -> float:
+    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, critic_lr=3e-3, actor_lr=3e-4, tau=0.1)
+    agent = TD3(4, 2, cfg=cfg, seed=3)
+    rng = np.random.default_rng(3)
+    n = 2000
+    states = rng.normal(size=(n, 4))
+    actions = rng.uniform(-1, 1, (n, 2))
+    agent.buffer.add(states, actions, rng.normal(size=(n, 4)), np.full(n, 1.0), np.full(n, terminated))
+    for _ in range(steps):
+        agent.train()
+    with torch.no_grad():
+        q = agent.critic(torch.tensor(states[:500], dtype=torch.float32),
+                         torch.tensor(actions[:500], dtype=torch.float32))
+    return q.mean().item()
+
+
+def _twin_agents():
+    a = TD3(4, 2, cfg=SMALL, seed=0)
+    _fill(a, seed=4)
+    for _ in range(5):
+        a.train()
+    b = TD3(4, 2, cfg=SMALL, seed=99)          # different initialisation and generator
+    _fill(b, seed=4)                           # the buffer is not part of the state_dict
+    return a, b
+
+
+def _assert_same_future(a, b, calls=4):
+    s = np.random.default_rng(5).normal(size=(16, 4))
+    np.testing.assert_array_equal(a.select_action(s), b.select_action(s))
+    np.testing.assert_array_equal(a.select_action(s[0]), b.select_action(s[0]))
+    assert a.total_it == b.total_it
+    for _ in range(calls):                      # 5 train calls so far: the next one is an actor update
+        assert a.train() == b.train()
+    np.testing.assert_array_equal(a.select_action(s), b.select_action(s))
+
+
+class DoubleIntegrator:
+    """1-D double integrator to the set-point 0, Gymnasium-style (a tiny stand-in env)."""
+
+    def __init__(self, rng):
+        self.rng, self.dt = rng, 0.1
+
+    def reset(self):
+        self.x = np.array([self.rng.uniform(-1, 1), 0.0])
+        self.t = 0
+        return self.x.copy()
+
+    def step(self, a):
+        self.x = self.x + self.dt * np.array([self.x[1], float(a[0])])
+        self.t += 1
+        r = -(self.x[0] ** 2 + 0.1 * self.x[1] ** 2)
+        return self.x.copy(), r, False, self.t >= 50
+
+
+def test_td3_delayed_actor_updates_every_policy_delay_calls():
+    agent = TD3(4, 2, cfg=TD3Config(hidden=32, batch_size=64, buffer_size=10_000, policy_delay=3), seed=0)
+    _fill(agent)
+    for call in range(1, 10):
+        a0, c0 = _params(agent.actor), _params(agent.critic)
+        at0, ct0 = _params(agent.actor_target), _params(agent.critic_target)
+        out = agent.train()
+        due = call % 3 == 0
+        assert _changed(c0, agent.critic), call                 # critic: every call
+        assert _changed(a0, agent.actor) == due, call           # actor: calls 3, 6, 9
+        assert _changed(at0, agent.actor_target) == due, call   # targets move with the actor
+        assert _changed(ct0, agent.critic_target) == due, call
+        assert ("actor_loss" in out) == due
+
+
+def test_td3_soft_target_update_moves_by_exactly_tau():
+    tau = 0.3
+    agent = TD3(4, 2, cfg=TD3Config(hidden=32, batch_size=64, buffer_size=10_000, tau=tau), seed=1)
+    _fill(agent)
+    # targets start as exact copies
+    for t, o in [(agent.actor_target, agent.actor), (agent.critic_target, agent.critic)]:
+        for pt, po in zip(t.parameters(), o.parameters()):
+            assert torch.equal(pt, po)
+    agent.train()                                   # call 1: critic only
+    at_old, ct_old = _params(agent.actor_target), _params(agent.critic_target)
+    agent.train()                                   # call 2: actor + targets
+    for old, target, online in [(at_old, agent.actor_target, agent.actor),
+                                (ct_old, agent.critic_target, agent.critic)]:
+        moved = False
+        for o, pt, po in zip(old, target.parameters(), online.parameters()):
+            expected = (1 - tau) * o + tau * po.detach()
+            torch.testing.assert_close(pt, expected, rtol=0, atol=1e-6)
+            moved |= bool((pt - o).abs().max() > 1e-5)
+        assert moved
+
+
+def test_td3_twin_critic_heads_independent_and_shape():
+    agent = TD3(4, 2, cfg=SMALL, seed=0)
+    c = agent.critic
+    for w, b in zip(c.weights, c.biases):
+        assert w.shape[0] == 2 and b.shape[0] == 2
+        assert not torch.allclose(w[0], w[1])
+    gen = torch.Generator().manual_seed(1)
+    s, a = torch.randn(7, 4, generator=gen), torch.rand(7, 2, generator=gen) * 2 - 1
+    q = c(s, a)
+    assert q.shape == (2, 7, 1)
+    assert not torch.allclose(q[0], q[1])
+    torch.testing.assert_close(c.q1(s, a), q[0])
+    # each head is an ordinary 3-layer MLP on [s, a] with its own weights (x @ W + b, ReLU between)
+    x = torch.cat([s, a], 1)
+    for k in range(2):
+        h = torch.relu(x @ c.weights[0][k] + c.biases[0][k])
+        h = torch.relu(h @ c.weights[1][k] + c.biases[1][k])
+        torch.testing.assert_close(h @ c.weights[2][k] + c.biases[2][k], q[k])
+    # no cross-talk: back-propagating Q1 alone writes gradients into head 1's slices only
+    c.grad.fill_(7.0)
+    c.backward(c.q1(s, a), torch.full((1, 7, 1), 0.3))
+    for g in c.grad_weights + c.grad_biases:
+        assert torch.all(g[1] == 7.0)
+        assert torch.count_nonzero(g[0] - 7.0) > 0
 
 
 def test_td3_actor_backward_after_another_call_raises():
@@ -833,7 +1145,7 @@ def test_td3_train_matches_the_autograd_reference():
         assert not all(torch.equal(p, q) for p, q in zip(moved.parameters(), expected.parameters())), name
 
 
-def test_bellman_target_terminated_vs_bootstrapped_first_loss():
+def test_td3_bellman_target_terminated_vs_bootstrapped_first_loss():
     # One transition copied through the whole buffer, so every minibatch is that transition and the
     # first critic loss is sum_k (Q_k(s, a) - y)^2 with the critic as it was before the step.
     s = np.array([0.1, -0.2, 0.3, 0.05], np.float32)
@@ -854,23 +1166,7 @@ def test_bellman_target_terminated_vs_bootstrapped_first_loss():
         assert agent.train()["critic_loss"] == pytest.approx(expected, rel=1e-4)
 
 
-def _q_after_training(terminated: float, steps: int = 300) -> float:
-    cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, critic_lr=3e-3, actor_lr=3e-4, tau=0.1)
-    agent = TD3(4, 2, cfg=cfg, seed=3)
-    rng = np.random.default_rng(3)
-    n = 2000
-    states = rng.normal(size=(n, 4))
-    actions = rng.uniform(-1, 1, (n, 2))
-    agent.buffer.add(states, actions, rng.normal(size=(n, 4)), np.full(n, 1.0), np.full(n, terminated))
-    for _ in range(steps):
-        agent.train()
-    with torch.no_grad():
-        q = agent.critic(torch.tensor(states[:500], dtype=torch.float32),
-                         torch.tensor(actions[:500], dtype=torch.float32))
-    return q.mean().item()
-
-
-def test_terminated_transitions_not_bootstrapped():
+def test_td3_terminated_transitions_not_bootstrapped():
     # r = 1 everywhere.  Terminal: Q -> r = 1.  Not terminal, Q climbs towards r/(1-gamma) = 100.
     q_term = _q_after_training(terminated=1.0)
     assert q_term == pytest.approx(1.0, abs=0.05)
@@ -878,27 +1174,7 @@ def test_terminated_transitions_not_bootstrapped():
     assert q_boot > 3.0                       # control: the same run with bootstrapping goes well past r
 
 
-def _twin_agents():
-    a = TD3(4, 2, cfg=SMALL, seed=0)
-    _fill(a, seed=4)
-    for _ in range(5):
-        a.train()
-    b = TD3(4, 2, cfg=SMALL, seed=99)          # different initialisation and generator
-    _fill(b, seed=4)                           # the buffer is not part of the state_dict
-    return a, b
-
-
-def _assert_same_future(a, b, calls=4):
-    s = np.random.default_rng(5).normal(size=(16, 4))
-    np.testing.assert_array_equal(a.select_action(s), b.select_action(s))
-    np.testing.assert_array_equal(a.select_action(s[0]), b.select_action(s[0]))
-    assert a.total_it == b.total_it
-    for _ in range(calls):                      # 5 train calls so far: the next one is an actor update
-        assert a.train() == b.train()
-    np.testing.assert_array_equal(a.select_action(s), b.select_action(s))
-
-
-def test_state_dict_round_trip_via_file(tmp_path):
+def test_td3_state_dict_round_trip_via_file(tmp_path):
     a, b = _twin_agents()
     s = np.random.default_rng(5).normal(size=(16, 4))
     assert not np.array_equal(a.select_action(s), b.select_action(s))   # really different before
@@ -907,30 +1183,10 @@ def test_state_dict_round_trip_via_file(tmp_path):
     _assert_same_future(a, b)
 
 
-def test_state_dict_round_trip_in_process():
+def test_td3_state_dict_round_trip_in_process():
     a, b = _twin_agents()
     b.load_state_dict(a.state_dict())
     _assert_same_future(a, b)
-
-
-# --------------------------------------------------------------------------- TD3 learns a small task
-
-class DoubleIntegrator:
-    """1-D double integrator to the set-point 0, Gymnasium-style (a tiny stand-in env)."""
-
-    def __init__(self, rng):
-        self.rng, self.dt = rng, 0.1
-
-    def reset(self):
-        self.x = np.array([self.rng.uniform(-1, 1), 0.0])
-        self.t = 0
-        return self.x.copy()
-
-    def step(self, a):
-        self.x = self.x + self.dt * np.array([self.x[1], float(a[0])])
-        self.t += 1
-        r = -(self.x[0] ** 2 + 0.1 * self.x[1] ** 2)
-        return self.x.copy(), r, False, self.t >= 50
 
 
 def test_td3_learns_double_integrator():
@@ -958,114 +1214,9 @@ def test_td3_learns_double_integrator():
         assert abs(env.x[0]) < 0.25 and cost < 0.5 * 50 * x0 ** 2, (x0, env.x, cost)
 
 
-# --------------------------------------------------------------------------- targets, environment, Algorithm 3
-
-def test_square_target_path_hand_computed():
-    # Side 1 m at 0.2 m/s from (y, z) = (-0.5, -0.5), clockwise as seen from the UAV (y points left):
-    # t = 0 s at (-0.5, -0.5), t = 2.5 s half-way along the bottom edge (0, -0.5),
-    # t = 5 s at (0.5, -0.5), t = 7.5 s at (0.5, 0), t = 20 s back at the start.
-    cfg = ut.EnvConfig()
-    tg = sc.make_targets(sc.SQUARE, sc.nominal_center(cfg, 1), side_m=1.0, speed_mps=0.2)
-    for t, (y, z) in [(0, (-0.5, -0.5)), (2.5, (0, -0.5)), (5, (0.5, -0.5)), (7.5, (0.5, 0)), (20, (-0.5, -0.5))]:
-        np.testing.assert_allclose(tg.position(t)[0], [1.5, y, 1.0 + z], atol=1e-9)
-
-
-def test_blinking_target_jumps_each_period():
-    cfg = ut.EnvConfig()
-    jumps = np.array([[[0.0, 0.0], [0.3, -0.2], [-0.1, 0.1]]])
-    tg = sc.make_targets(sc.BLINKING, sc.nominal_center(cfg, 1), jumps=jumps)
-    np.testing.assert_allclose(tg.position(2.9)[0], [1.5, 0.0, 1.0])
-    np.testing.assert_allclose(tg.position(3.0)[0], [1.5, 0.3, 0.8])
-    np.testing.assert_allclose(tg.position(6.5)[0], [1.5, -0.1, 1.1])
-
-
-def test_rp_starts_are_the_papers_nine_positions():
-    rp = sc.rp_starts()
-    assert rp.shape == (9, 3)
-    assert {tuple(p) for p in rp} == {(0, y, z) for y in (0.15, 0.5, -0.5) for z in (0.5, 1.15, 1.5)}
-
-
-def make_env(drone_start, moving=False, agent="MLAE", max_steps=200, **kw):
-    cfg = ut.EnvConfig()
-    start = np.atleast_2d(np.asarray(drone_start, float))
-    eps = sc.fixed_episodes(start, cfg)
-    eps.moving = moving
-    env = ut.TrackingEnv(len(start), eps, rw.AGENTS[agent], max_steps=max_steps, **kw)
-    return env
-
-
-def test_env_gymnasium_contract():
-    env = make_env([[0, 0.3, 0.8], [0, -0.2, 1.2]])
-    s, info = env.reset(seed=0)
-    assert s.shape == (2, 4) and s.dtype == np.float32 and info["O"].shape == (2, 9)
-    # the state vector is (y_rel, z_rel, vy_rel, vz_rel): the first start sees the tag 0.3 m to
-    # its right (y_rel = -0.3) and 0.2 m above (z_rel = +0.2)
-    np.testing.assert_allclose(s[0, :2], np.array([-0.3, 0.2]), atol=1e-6)
-    s, r, terminated, truncated, info = env.step(np.zeros((2, 2)))
-    assert r.shape == terminated.shape == truncated.shape == (2,)
-    assert terminated.dtype == bool and truncated.dtype == bool
-
-
-def test_endings_area_exit_is_terminal_and_pays_worst_return():
-    env = make_env([0, 0.95, 1.0], agent="C")            # 5 cm inside the y bound of 1 m
-    env.reset(seed=0)
-    for _ in range(20):
-        s, r, terminated, truncated, info = env.step(np.array([[1.0, 0.0]]))   # fly away from the tag
-        if terminated[0]:
-            break
-    assert terminated[0] and not truncated[0] and info["area_exceeded"][0]
-    g, rc = env.cfg.discount, env.reward_cfg
-    worst = -(rc.w_p + rc.w0_v + rc.w0_a)
-    np.testing.assert_allclose(r[0], rc.reward_scale * worst / (1 - g), rtol=1e-6)
-
-
-def test_endings_step_limit_is_truncation():
-    env = make_env([0, 0.2, 1.0], max_steps=5)
-    env.reset(seed=0)
-    for k in range(5):
-        s, r, terminated, truncated, info = env.step(np.zeros((1, 2)))
-    assert truncated[0] and not terminated[0]
-
-
-def test_endings_success_only_for_fixed_targets_and_pays_hovering_value():
-    # Start on the tag at rest: Algorithm 3 line 6 holds at once for a fixed target.
-    for moving in (False, True):
-        env = make_env([0, 0.0, 1.0], moving=moving, agent="MLAE",
-                       camera_cfg=tc.CameraConfig(noise_base_m=0, noise_per_m=0))
-        env.reset(seed=0)
-        s, r, terminated, truncated, info = env.step(np.zeros((1, 2)))
-        assert bool(terminated[0]) == (not moving) and info["success"][0] == (not moving)
-        if not moving:
-            g, rc = env.cfg.discount, env.reward_cfg
-            # inside the innermost frame: r = c_5 = 100 (penalties ~0), plus gamma * 100 / (1 - gamma)
-            np.testing.assert_allclose(r[0], rc.reward_scale * (100 + g * 100 / (1 - g)), rtol=1e-3)
-
-
-def test_pd_closes_the_loop_on_a_fixed_target():
-    cfg = ut.EnvConfig()
-    eps = sc.fixed_episodes(np.array([[0, 0.4, 0.6], [0, -0.4, 1.4]]), cfg)
-    res = ut.evaluate(ut.pd_policy(ut.PDGains()), eps, 200, seed=0, record=True)
-    final = res["series"]["true_rel"][-20:]
-    assert np.all(np.abs(final) < 0.05), final.max()
-    assert not res["exited"].any()
-
-
-# --------------------------------------------------------------------------- the fair experiment (issue 9)
-
-def test_curriculum_stage_clock_runs_over_the_td3_phase():
-    c = trn.Curriculum("F", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
-    # the PD exploration steps are all stage 1; the 15 000 TD3 steps split 5 000 / 5 000 / 5 000
-    assert [c.stage(s) for s in (0, 4_999, 5_000, 9_999, 10_000, 14_999, 15_000, 19_999)] == [1, 1, 1, 1, 2, 2, 3, 3]
-    for total, pd in ((3_000, 600), (60_000, 5_000)):             # at any budget
-        c = trn.Curriculum("F", trn.TrainConfig(total_steps=total, pd_explr_stps=pd))
-        stages = np.array([c.stage(s) for s in range(pd, total)])
-        np.testing.assert_allclose(np.bincount(stages)[1:] / (total - pd), [1 / 3] * 3, atol=1e-3)
-    fm = trn.Curriculum("FM", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
-    assert fm.moving_from == 10_000 and not fm.moving(9_999) and fm.moving(10_000)
-    assert not any(trn.Curriculum("F", trn.TrainConfig()).moving(s) for s in (0, 10_000, 19_999))
-    with pytest.raises(ValueError, match="F or FM"):
-        trn.Curriculum("M")
-
+# =============================================================================
+# training
+# =============================================================================
 
 SMALL_RUN = trn.TrainConfig(total_steps=900, pd_explr_stps=300, validate_every=300, n_validation=4)
 
@@ -1111,8 +1262,23 @@ def priced_by_hand(steps, agent, stage=None, cfg=rw.RewardConfig(), g=0.99):
     return np.array(out, np.float32)
 
 
+def test_training_curriculum_stage_clock_runs_over_the_td3_phase():
+    c = trn.Curriculum("F", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
+    # the PD exploration steps are all stage 1; the 15 000 TD3 steps split 5 000 / 5 000 / 5 000
+    assert [c.stage(s) for s in (0, 4_999, 5_000, 9_999, 10_000, 14_999, 15_000, 19_999)] == [1, 1, 1, 1, 2, 2, 3, 3]
+    for total, pd in ((3_000, 600), (60_000, 5_000)):             # at any budget
+        c = trn.Curriculum("F", trn.TrainConfig(total_steps=total, pd_explr_stps=pd))
+        stages = np.array([c.stage(s) for s in range(pd, total)])
+        np.testing.assert_allclose(np.bincount(stages)[1:] / (total - pd), [1 / 3] * 3, atol=1e-3)
+    fm = trn.Curriculum("FM", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
+    assert fm.moving_from == 10_000 and not fm.moving(9_999) and fm.moving(10_000)
+    assert not any(trn.Curriculum("F", trn.TrainConfig()).moving(s) for s in (0, 10_000, 19_999))
+    with pytest.raises(ValueError, match="F or FM"):
+        trn.Curriculum("M")
+
+
 @pytest.mark.parametrize("relabel", [True, False])
-def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatch, relabel):
+def test_training_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatch, relabel):
     seen = spy_training(monkeypatch)
     res = trn.train("ML", "F", 0, dataclasses.replace(SMALL_RUN, relabel_buffer=relabel))
     agent, stored = rw.AGENTS["ML"], seen["buffer"].rewards()
@@ -1136,7 +1302,7 @@ def test_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatc
     assert all(abs(n - n_td3 / 3) <= 200 for n in res.updates_per_stage), res.updates_per_stage
 
 
-def test_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
+def test_training_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
     # A validation stand-in under which the fixed-phase actors look best: FM must still keep a moving-phase one.
     real = trn.evaluate
 
@@ -1158,251 +1324,13 @@ def test_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
             assert res.best_step > SMALL_RUN.total_steps * SMALL_RUN.fm_fixed_fraction
 
 
-def test_an_exit_counts_both_axes_at_the_area_bound():
-    # One UAV tracks a fixed tag with the PD; another starts near the y bound and flies away from the tag.
-    cfg = ut.EnvConfig()
-    eps = sc.fixed_episodes(np.array([[0, 0.3, 1.0], [0, 0.95, 1.0]]), cfg)
-    pd = ut.pd_policy(ut.PDGains())
-    policy = lambda s, O: np.r_[pd(s, O)[:1], [[1.0, 0.0]]]          # the second UAV flies +y, away
-    res = ut.evaluate(policy, eps, 100, seed=0, record=True)
-    assert list(res["exited"]) == [False, True]
-    counted = res["series"]["scored"][:, 1]                          # (steps, 2): what E_y, E_z count
-    k = int(np.argmax(np.all(counted == [1.0, 0.8], axis=1)))         # the exit step
-    assert 0 < k < 20 and np.all(counted[k:] == [1.0, 0.8])
-    # the z axis never left (the tag is level with the UAV), yet it counts at its bound from the exit on
-    assert np.all(np.abs(counted[:k, 1]) < 0.1)
-    np.testing.assert_allclose(res["E"][1], 100 * np.sqrt(np.mean(counted ** 2, axis=0)))
-    # losing the target never scores better than tracking it, on either axis
-    assert np.all(res["E"][1] > res["E"][0])
-
-
-def test_an_exit_counts_for_the_rest_of_the_episode_even_if_the_uav_flies_back_in():
-    # The UAV starts 0.95 m to the side of the tag, is pushed out past the 1.0 m bound for 10 steps,
-    # then the PD flies it back: from the exit step on, every step counts at the bound (1.0 m, 0.8 m).
-    cfg = ut.EnvConfig()
-    eps = sc.fixed_episodes(np.array([[0, 0.95, 1.0]]), cfg)
-    pd = ut.pd_policy(ut.PDGains(kp=(1.0, 4.0, 4.0), kd=(1.0, 4.0, 4.0)))
-    calls = iter(range(10 ** 6))
-    policy = lambda s, O: np.array([[1.0, 0.0]]) if next(calls) < 10 else pd(s, O)
-    res = ut.evaluate(policy, eps, 150, seed=0, record=True)
-    true_y = res["series"]["true_rel"][:, 0, 0]
-    exit_k = int(np.argmax(np.abs(true_y) > 1.0))
-    assert exit_k > 0 and np.abs(true_y[-1]) < 0.2                # it left, and it came back to the tag
-    assert res["exited"][0]
-    np.testing.assert_array_equal(res["series"]["scored"][exit_k:, 0], [[1.0, 0.8]] * (150 - exit_k))
-    np.testing.assert_allclose(res["E"][0], 100 * np.sqrt(np.mean(res["series"]["scored"][:, 0] ** 2, axis=0)))
-
-
-def test_tune_pd_returns_the_gains_that_flew_best():
-    # Re-fly the returned gains and their grid neighbours on the RP starts, one evaluate per gain set:
-    # the returned set must score no worse than any neighbour, with the search's own score.
-    kp_grid, kd_grid = (2.0, 4.0, 8.0, 16.0, 32.0), (2.0, 4.0, 8.0, 16.0)
-    best = ut.tune_pd(kp_grid=kp_grid, kd_grid=kd_grid)
-    starts, cfg = sc.rp_starts(), ut.EnvConfig()
-
-    def flown(kp, kd):
-        g = ut.PDGains(kp=(1.0, kp, kp), kd=(1.0, kd, kd))
-        return float(ut.evaluate(ut.pd_policy(g), sc.fixed_episodes(starts, cfg), cfg.max_epsd_stps, 0)["E"].mean())
-
-    kp, kd = best.kp[1], best.kd[1]
-    assert best.kp[1] == best.kp[2] and best.kd[1] == best.kd[2] and best.kp[0] == best.kd[0] == 1.0
-    i, j = kp_grid.index(kp), kd_grid.index(kd)
-    neighbours = [(kp_grid[a], kd_grid[b]) for a, b in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1))
-                  if 0 <= a < len(kp_grid) and 0 <= b < len(kd_grid)]
-    assert neighbours
-    mine = flown(kp, kd)
-    assert all(mine <= flown(a, b) for a, b in neighbours)
-
-
-def test_tracking_env_refuses_non_finite_and_wrong_shape_actions():
-    env = ut.TrackingEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()))
-    env.reset(seed=0)
-    for bad, word in ((np.array([[0.1, np.nan], [0.0, 0.0]]), "nan"), (np.array([[np.inf, 0.0], [0.0, 0.0]]), "inf"),
-                      (np.zeros(3), r"shape \(3,\)")):
-        with pytest.raises(ValueError, match=word):
-            env.step(bad)
-    s, *_ = env.step(np.zeros((2, 2)))                     # nothing was flown on the bad actions
-    assert env.steps == 1 and np.isfinite(s).all()
-
-
-def test_paper_tests_score_refuses_a_policy_that_returns_nan_or_the_wrong_shape():
-    import paper_tests
-    with pytest.raises(ValueError, match="nan"):
-        paper_tests.score(lambda s, O: np.full((len(s), 2), np.nan), 2)
-    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
-        paper_tests.score(lambda s, O: np.zeros((len(s), 3)), 2)
-    for n in (0, -3, 2.5, True):
-        with pytest.raises(ValueError, match="n_episodes must be a positive integer"):
-            paper_tests.score(lambda s, O: np.zeros((len(s), 2)), n)
-
-
-def test_validation_flies_with_the_runs_own_reward_config(monkeypatch):
+def test_training_validation_flies_with_the_runs_own_reward_config(monkeypatch):
     seen = []
     real = ut.evaluate
     monkeypatch.setattr(trn, "evaluate", lambda *a, **k: seen.append(k.get("reward_cfg")) or real(*a, **k))
     rc = dataclasses.replace(rw.RewardConfig(), max_rel_pos_m=(1.2, 0.9))
-    trn.train("C", "F", 0, trn.TrainConfig(total_steps=60, pd_explr_stps=30, validate_every=30, n_validation=2),
-              reward_cfg=rc)
+    trn.train("C", "F", 0, TINY, reward_cfg=rc)
     assert seen and all(r is rc for r in seen)
-
-
-# --------------------------------------------------------------------------- the command line, end to end
-
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, str(HERE / "run_experiments.py"), *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=600)
-
-
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("quick") / "out"
-    p = run_cli("--quick", "--out", str(out))
-    assert p.returncode == 0, p.stderr
-    return out, p
-
-
-def test_cli_quick_writes_the_output_contract(quick_run):
-    out, p = quick_run
-    with open(out / "results.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    for col in ("agent", "training", "seed", "scenario", "episode", "E_y", "E_z"):
-        assert col in rows[0]
-    got = {(r["agent"], r["training"], r["scenario"]) for r in rows}
-    for scenario in ("fixed", "square", "blinking"):
-        for key in (("MLAE", "F"), ("MLAE", "FM"), ("PD", "-"), ("PD-tuned", "-")):
-            assert (*key, scenario) in got
-    # the baselines fly the same 4 test episodes in every scenario; the PD is not the tuned PD
-    assert sum(r["agent"] == "PD" and r["scenario"] == "fixed" for r in rows) == 4
-    pd = [float(r["E_y"]) for r in rows if r["agent"] == "PD"]
-    tuned = [float(r["E_y"]) for r in rows if r["agent"] == "PD-tuned"]
-    assert pd != tuned
-    md = (out / "tables.md").read_text()
-    for n in (5, 6, 7):
-        assert f"Table {n}" in md
-    figs = {f.name for f in (out / "figures").iterdir()}
-    assert {"learning_curves.png", "timeseries_fixed.png", "timeseries_square.png",
-            "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
-    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
-        ckpt = torch.load(out / "runs" / run / "actor.pt", weights_only=True)
-        assert ckpt["agent"] == "MLAE" and ckpt["format"] == store.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
-    with open(out / "curves.csv", newline="") as f:
-        assert {r["run"] for r in csv.DictReader(f)} == {"MLAE-F-s0", "MLAE-FM-s0"}
-    assert not list(out.rglob("*.tmp*")), "no temporary file may be left behind"
-    assert "Table 5" in p.stdout and "steps/s" in p.stdout
-
-
-def test_cli_rerun_skips_finished_runs(quick_run):
-    out, _ = quick_run
-    before = (out / "runs" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns
-    p = run_cli("--quick", "--out", str(out))
-    assert p.returncode == 0, p.stderr
-    assert "finished earlier: skipped" in p.stdout
-    assert (out / "runs" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns == before
-
-
-import run_experiments as rx
-
-
-def test_cli_bench_quick_writes_the_table(tmp_path):
-    from experiments import benchmark
-    p = run_cli("--bench", "--quick", "--out", str(tmp_path))
-    assert p.returncode == 0, p.stderr
-    table = json.loads((tmp_path / "bench.json").read_text())
-    for key, _, _ in benchmark.TARGETS:
-        assert math.isfinite(table[key]) and table[key] > 0, key
-        assert key in p.stdout
-    assert p.stdout.count("target ") == len(benchmark.TARGETS)
-    assert 0 < table["one_run_update_share"] < 1 and 0 < table["bf16_one_run_update_share"] < 1
-
-
-def cli_in_process(args, capsys):
-    """run_experiments.main in this process: (exit code, stderr)."""
-    code = rx.main(list(args))
-    return code, capsys.readouterr().err
-
-
-@pytest.mark.parametrize("args, word", [
-    (["--agent", "XYZ"], "unknown agent"),
-    (["--training", "G"], "unknown training"),
-    (["--steps", "0"], "--steps"),
-    (["--steps", "-5"], "--steps"),
-    (["--seeds", "0"], "--seeds"),
-    (["--seed", "-1"], "--seed"),
-    (["--jobs", "0"], "--jobs"),
-    (["--test-episodes", "0"], "--test-episodes"),
-    (["--quick", "--steps", "100"], "conflict"),
-    (["--seed", "3", "3"], "given twice"),
-    (["--training", "F", "FM", "F"], "given twice"),
-    (["--agent", "C", "MLAE", "C"], "given twice"),
-    (["--penalty-scale", "0"], "--penalty-scale"),
-    (["--exit-horizon", "0"], "--exit-horizon"),
-])
-def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, word):
-    code, err = cli_in_process([*args, "--out", str(tmp_path / "o")], capsys)
-    assert code == 2
-    assert word in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
-
-
-def test_cli_out_that_is_a_file_is_refused(tmp_path, capsys):
-    f = tmp_path / "afile"
-    f.write_text("keep me")
-    code, err = cli_in_process(["--quick", "--out", str(f)], capsys)
-    assert code == 2 and "is a file" in err
-    assert f.read_text() == "keep me"
-
-
-def test_cli_out_not_writable_is_refused(tmp_path, capsys):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        if os.access(ro, os.W_OK):          # root ignores permission bits: use a path under a file instead
-            (tmp_path / "f").write_text("")
-            target = tmp_path / "f" / "sub"
-        else:
-            target = ro / "out"
-        code, err = cli_in_process(["--quick", "--out", str(target)], capsys)
-        assert code == 2 and ("cannot be written" in err or "is a file" in err)
-    finally:
-        ro.chmod(0o700)
-
-
-def copy_of(quick_run, tmp_path) -> Path:
-    out = tmp_path / "copy"
-    shutil.copytree(quick_run[0], out)
-    return out
-
-
-def test_cli_corrupt_or_foreign_checkpoint_is_refused(quick_run, tmp_path, capsys):
-    out = copy_of(quick_run, tmp_path)
-    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # truncate both: the report loads the best one
-        p = out / "runs" / run / "actor.pt"
-        p.write_bytes(p.read_bytes()[:100])
-    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
-    assert code == 2 and "cannot be read" in err and "delete" in err
-    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # a torch file that is not ours
-        torch.save({"something": torch.zeros(1)}, out / "runs" / run / "actor.pt")
-    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
-    assert code == 2 and "not a uavtrack checkpoint" in err
-    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # ours, from before the nets.py networks (format 1)
-        torch.save({"actor": {"l1.weight": torch.zeros(256, 4)}, "agent": "MLAE", "training": "F", "seed": 0},
-                   out / "runs" / run / "actor.pt")
-    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
-    assert code == 2 and "incompatible version" in err and "format 1" in err
-
-
-def test_cli_results_of_an_incompatible_version_are_refused(quick_run, tmp_path, capsys):
-    out = copy_of(quick_run, tmp_path)
-    p = out / "runs" / "MLAE-F-s0" / "episodes.csv"
-    lines = p.read_text().splitlines()
-    p.write_text("\n".join([lines[0].replace("E_y,", "Ey_old,")] + lines[1:]) + "\n")
-    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
-    assert code == 2 and "incompatible version" in err
-
-
-# --------------------------------------------------------------------------- reliability
-
-TINY = trn.TrainConfig(total_steps=400, pd_explr_stps=150, validate_every=200, n_validation=4)
 
 
 def test_training_is_bit_identical_for_a_seed_and_differs_across_seeds():
@@ -1412,7 +1340,7 @@ def test_training_is_bit_identical_for_a_seed_and_differs_across_seeds():
     assert not torch.equal(a.actor_state["flat"], c.actor_state["flat"])
 
 
-def test_non_finite_observation_is_caught_at_its_step(monkeypatch):
+def test_training_non_finite_observation_is_caught_at_its_step(monkeypatch):
     real_step = ut.TrackingEnv.step
     calls = {"n": 0}
 
@@ -1429,152 +1357,271 @@ def test_non_finite_observation_is_caught_at_its_step(monkeypatch):
         trn.train("MLAE", "F", 0, TINY)
 
 
-def test_non_finite_loss_is_caught(monkeypatch):
+def test_training_non_finite_loss_is_caught(monkeypatch):
     real_train = TD3.train
     monkeypatch.setattr(TD3, "train", lambda self: {**real_train(self), "critic_loss": float("inf")})
     with pytest.raises(FloatingPointError, match=r"non-finite critic_loss at env step 151"):
         trn.train("C", "F", 0, TINY)
 
 
-def test_cli_killed_run_resumes_to_identical_results(quick_run, tmp_path):
-    """SIGKILL the whole command at a random moment, start it again: same results as uninterrupted."""
-    ref, _ = quick_run
-    out = tmp_path / "killed"
-    delay = np.random.default_rng().uniform(2.0, 7.0)       # a quick run takes 10-30 s: always mid-way
-    p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    with pytest.raises(subprocess.TimeoutExpired):
-        p.wait(timeout=delay)                                 # still running: kill it and its workers
-    os.killpg(p.pid, signal.SIGKILL)
-    p.wait()
-    done = run_cli("--quick", "--out", str(out))
-    assert done.returncode == 0, (delay, done.stderr)
-    for f in ("runs/MLAE-F-s0/episodes.csv", "runs/MLAE-FM-s0/episodes.csv", "runs/baselines/episodes.csv",
-              "results.csv"):
-        assert (out / f).read_bytes() == (ref / f).read_bytes(), (delay, f)
-    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
-        a = torch.load(out / "runs" / run / "actor.pt", weights_only=True)["actor"]
-        b = torch.load(ref / "runs" / run / "actor.pt", weights_only=True)["actor"]
-        assert a["sizes"] == b["sizes"] and torch.equal(a["flat"], b["flat"])
-    assert not list(out.rglob(".*.tmp*"))
+# =============================================================================
+# paper_tests
+# =============================================================================
+
+def test_paper_tests_score_refuses_a_policy_that_returns_nan_or_the_wrong_shape():
+    import paper_tests
+    with pytest.raises(ValueError, match="nan"):
+        paper_tests.score(lambda s, O: np.full((len(s), 2), np.nan), 2)
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        paper_tests.score(lambda s, O: np.zeros((len(s), 3)), 2)
+    for n in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="n_episodes must be a positive integer"):
+            paper_tests.score(lambda s, O: np.zeros((len(s), 2)), n)
 
 
-def live_processes_in_group(pgid: int) -> list:
-    """Pids of the processes of a process group that are still alive (not zombies), from /proc (Linux)."""
-    live = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()    # after "pid (comm)": state, ppid, pgrp, ...
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            live.append(int(stat.parent.name))
-    return live
+def test_paper_tests_give_the_rows_of_results_csv():
+    pd = ut.pd_policy(ut.PDGains())
+    rows = paper_tests.score(pd, 4, "PD", "-", 0)
+    assert list(rows[0]) == store.RESULT_FIELDS == paper_tests.FIELDS
+    # the call sequence run_experiments used before the tests were public, seeds written out
+    for scenario, seed in (("fixed", 1), ("square", 2), ("blinking", 3)):
+        eps = sc.scenario_episodes(scenario, 4, seed, ut.EnvConfig())
+        res = ut.evaluate(pd, eps, sc.TEST_STEPS[scenario], seed=seed)
+        mine = [r for r in rows if r["scenario"] == scenario]
+        assert [r["E_y"] for r in mine] == [f"{e:.4f}" for e in res["E"][:, 0]]
+        assert [r["E_z_meas"] for r in mine] == [f"{e:.4f}" for e in res["E_meas"][:, 1]]
+    # and the values it gave (PD, 4 episodes) before the change
+    assert [(r["E_y"], r["E_z"]) for r in rows[::4]] == [("0.2936", "9.7904"), ("8.2927", "7.0572"),
+                                                         ("13.7461", "12.0484")]
+    assert paper_tests.episodes("blinking", 4).drone_start.tobytes() == eps.drone_start.tobytes()
 
 
-def test_cli_ctrl_c_is_one_line_exit_130_and_resumes(quick_run, tmp_path):
-    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) mid-training: one line, exit 130,
-    workers stopped, no temporary files; the same command then resumes to the uninterrupted results."""
-    ref, _ = quick_run
-    out = tmp_path / "interrupted"
-    p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 60
-    while not list(out.glob("runs/MLAE-*/")) and time.monotonic() < deadline:     # wait until training runs
-        time.sleep(0.2)
-    time.sleep(1.0)
-    os.killpg(p.pid, signal.SIGINT)
-    stdout, stderr = p.communicate(timeout=60)
-    assert p.returncode == 130, stderr
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1 and "rerun the same command to resume" in lines[0] and "Traceback" not in stderr, stderr
-    assert live_processes_in_group(p.pid) == []                # no worker of that command is left running
-    assert not list(out.rglob(".*.tmp*"))
-    done = run_cli("--quick", "--out", str(out))
-    assert done.returncode == 0, done.stderr
-    assert (out / "results.csv").read_bytes() == (ref / "results.csv").read_bytes()
+# =============================================================================
+# uavtrack_gym
+# =============================================================================
+
+def rollout(reset, step, actions):
+    """Fly a fixed action sequence, resetting after each ending; every value each call returned."""
+    out = [reset()]
+    for a in actions:
+        out.append(step(a))
+        if np.any(out[-1][2]) or np.any(out[-1][3]):
+            out.append(reset())
+    return out
 
 
-def test_merge_refuses_a_test_episode_twice():
+def test_uavtrack_gym_env_passes_gymnasiums_checker_without_a_warning():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                        # check_env warns on e.g. infinite bounds
+        for training in ("F", "FM"):
+            env = gymnasium.make("UAVTrack-v0", agent="MLAE", training=training)
+            assert isinstance(env.unwrapped, ug.UAVTrackEnv)
+            check_env(env.unwrapped)
+            s, info = env.reset(seed=0)
+            s, r, terminated, truncated, info = env.step(env.action_space.sample())
+            assert s.shape == (4,) and type(r) is float and type(terminated) is bool and type(truncated) is bool
+            assert info["O"].shape == (9,)
+
+
+def test_uavtrack_gym_rollout_is_bit_identical_to_tracking_env_through_the_curriculum():
+    # FM, 600 steps: the switch to moving squares at env step 300, Algorithm 2's stage 2 from 300
+    # (150 PD steps, then thirds of the 450 TD3 steps), stage 3 from 450; episodes end by exits too.
+    seed, agent = 5, "MLAE"
+    actions = 0.5 * np.random.default_rng(0).uniform(-1, 1, (600, 2))
+    env = ug.UAVTrackEnv(agent, "FM", total_steps=600, pd_explr_stps=150)
+    tc_ = dataclasses.replace(trn.TrainConfig(), total_steps=600, pd_explr_stps=150)
+    assert env.curriculum == trn.Curriculum("FM", tc_)        # train's own schedule
+    native = ut.TrackingEnv(1, trn.Curriculum("FM", tc_), rw.AGENTS[agent], seed=seed)
+    seeded = iter([seed])
+
+    def native_reset():
+        s, info = native.reset()
+        return s, {**info, "stage": native.stage, "moving": native.episodes.moving}
+
+    gym_calls = rollout(lambda: env.reset(seed=next(seeded, None)), env.step, actions)
+    nat_calls = rollout(native_reset, native.step, actions)
+    assert len(gym_calls) == len(nat_calls) > 610                               # over ten episodes
+    stages, moving = set(), set()
+    for g, n in zip(gym_calls, nat_calls):
+        assert g[0].tobytes() == n[0][0].tobytes()                              # observation, bit for bit
+        assert g[-1]["O"].tobytes() == n[-1]["O"][0].tobytes()
+        if len(g) == 5:
+            assert np.float32(g[1]) == n[1][0] and (g[2], g[3]) == (n[2][0], n[3][0])
+            assert g[4]["reward_terms"].tobytes() == n[4]["reward_terms"][0].tobytes()
+        else:                                                                   # a reset: the curriculum's choice
+            assert (g[1]["stage"], g[1]["moving"]) == (n[1]["stage"], n[1]["moving"])
+            stages.add(g[1]["stage"]), moving.add(g[1]["moving"])
+    assert stages == {1, 2, 3} and moving == {False, True}
+
+
+def test_uavtrack_gym_pd_boosted_exploration_stores_the_same_transitions_as_train(monkeypatch):
+    agents = []
+
+    class Recording(TD3):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            agents.append(self)
+
+    monkeypatch.setattr(trn, "TD3", Recording)
+    seed, steps = 3, 400                           # PD exploration only; FM switches to squares at step 200
+    trn.train("MLAE", "FM", seed, trn.TrainConfig(total_steps=steps, pd_explr_stps=steps, validate_every=10 ** 9,
+                                                n_validation=1))
+    env = ug.UAVTrackEnv("MLAE", "FM", total_steps=steps, pd_explr_stps=steps)
+    rng, buffer = np.random.default_rng([seed, 1]), ReplayBuffer(4, 2, steps)     # train's noise stream
+    s, info = env.reset(seed=seed)
+    moving = set()
+    while buffer.count < steps:
+        assert env.exploring
+        a = env.pd_explore(info["O"], rng)                       # Algorithm 1: the PD plus noise
+        s2, r, terminated, truncated, info = env.step(a)
+        buffer.add(s, a, s2, r, terminated)
+        moving.add(info["moving"])
+        s = s2
+        if terminated or truncated:
+            s, info = env.reset()
+    assert not env.exploring and moving == {False, True}
+    assert agents[0].buffer.count == steps
+    assert torch.equal(buffer.rows[:steps], agents[0].buffer.rows[:steps])
+
+
+def test_uavtrack_gym_observation_bounds_hold_random_and_pd_episodes_including_exits():
+    """200 UAVs with held random actions (most exit, fast) and 400 with the PD plus noise (the
+    exploration's 0.3, and 1.0, which exits), half on RP starts, half on squares; a clipped
+    observation warns, and the warning is an error here, so the unclipped estimates are checked."""
+    rng = np.random.default_rng(0)
+    peak, exits = np.zeros(4), 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for policy in ("random", "pd 0.3", "pd 1.0"):
+            batch = ug.UAVTrackBatch(100, "C", "FM", total_steps=2, pd_explr_stps=0)    # squares from step 1
+            for _ in range(2):                                   # the first batch fixed targets, then squares
+                s, info = batch.reset(seed=int(rng.integers(1000)))
+                held = rng.choice([-1.0, 1.0], (100, 2))
+                while not batch.done:
+                    if policy == "random":
+                        change = rng.random(100) < 0.1
+                        held[change] = rng.uniform(-1, 1, (change.sum(), 2))
+                        a = held
+                    else:
+                        a = np.clip(batch.pd_action(info["O"]) + rng.normal(0, float(policy[3:]), (100, 2)), -1, 1)
+                    s, r, terminated, truncated, info = batch.step(a)
+                    assert s in batch.observation_space
+                    peak = np.maximum(peak, np.abs(s[info["active"]]).max(axis=0))
+                    exits += int(info["area_exceeded"][info["active"]].sum())
+    assert exits > 250 and peak[0] > 1.0                  # the exit steps, past the area, were among them
+    assert np.all(peak < ug.observation_high())
+
+
+def test_uavtrack_gym_batch_samples_n_training_episodes_and_matches_tracking_env():
+    tc_ = trn.TrainConfig()
+    batch = ug.UAVTrackBatch(6, "MLA", "F")
+    native = ut.TrackingEnv(6, trn.Curriculum("F", tc_), rw.AGENTS["MLA"], seed=4)
+    actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))
+    (sg, ig), (sn, inn) = batch.reset(seed=4), native.reset()
+    assert len({tuple(p) for p in native.episodes.drone_start}) == 6                 # n episodes, not one
+    assert sg.tobytes() == sn.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
+    k, stored = 0, 0
+    while not batch.done:
+        g, n = batch.step(actions[k]), native.step(actions[k])
+        act = g[4]["active"]
+        assert g[0][act].tobytes() == n[0][act].tobytes()         # ended UAVs fly on, clipped to the bounds
+        assert np.array_equal(g[0], np.clip(n[0], -ug.observation_high(), ug.observation_high()))
+        assert np.array_equal(g[1][act], n[1][act]) and np.all(g[1][~act] == 0)
+        assert np.array_equal(g[2], n[2] & act) and np.array_equal(g[3], n[3] & act)
+        stored, k = stored + int(act.sum()), k + 1
+    assert 0 < stored < 6 * k <= 6 * 200 and batch.env_steps == stored           # the clock counts transitions
+    with pytest.raises(RuntimeError, match="call reset"):
+        batch.step(actions[0])
+
+
+def test_uavtrack_gym_vector_env_gives_the_new_episodes_O_after_an_auto_reset():
+    envs = gymnasium.make_vec("UAVTrack-v0", num_envs=2, vectorization_mode="sync", agent="C")
+    s, info = envs.reset(seed=0)
+    resets, ended = 0, np.zeros(2, bool)
+    for a in np.random.default_rng(2).choice([-1.0, 1.0], (80, 2, 2)):     # full thrust: exits within ~2 s
+        s, r, terminated, truncated, info = envs.step(a)       # an ended sub-env is reset by this step
+        # the observation is O's (y, z, v_y, v_z) on every step, auto-reset steps included (a missing
+        # info["O"] would read as zeros there)
+        np.testing.assert_array_equal(s, info["O"][:, [1, 2, 4, 5]].astype(np.float32))
+        resets, ended = resets + int(ended.sum()), terminated | truncated
+    assert resets >= 4
+
+
+def test_uavtrack_gym_discount_and_reward_scale_price_the_endings_and_a_wrong_discount_is_refused():
+    rc = rw.RewardConfig()
+    worst = -(rc.w_p + rc.w0_v + rc.w0_a)
+    for discount, scale in ((0.99, 0.01), (0.9, 1.0)):
+        env = ug.UAVTrackEnv("C", "F", discount=discount, reward_scale=scale)
+        env.reset(seed=0)
+        for _ in range(100):
+            s, r, terminated, truncated, info = env.step(np.array([1.0, 1.0]))     # straight out of the area
+            if terminated:
+                break
+        assert info["area_exceeded"] and env.discount == discount and env.reward_scale == scale
+        np.testing.assert_allclose(r, scale * worst / (1 - discount), rtol=1e-6)    # Algorithm 3, README 13
+    env.check_discount(0.9)
+    with pytest.raises(ValueError, match=r"discount 0\.9 .* with 0\.99: make both the same"):
+        env.check_discount(0.99)
+
+
+@pytest.mark.parametrize("kwargs, word", [({"total_steps": -5}, "total_steps must be a positive"),
+                                          ({"total_steps": 0}, "total_steps must be a positive"),
+                                          ({"pd_explr_stps": -1}, "pd_explr_stps must be a non-negative"),
+                                          ({"discount": 1.0}, r"discount must be in \(0, 1\)"),
+                                          ({"reward_scale": float("nan")}, "reward_scale must be positive"),
+                                          ({"agent": "XY"}, "unknown agent 'XY'"),
+                                          ({"render_mode": "ansi"}, "render_mode must be None or one of"),
+                                          ({"flight": 1}, "unexpected keyword argument 'flight'")])
+def test_uavtrack_gym_make_refuses_bad_arguments_naming_the_value(kwargs, word):
+    with pytest.raises((ValueError, TypeError), match=word):
+        gymnasium.make("UAVTrack-v0", **kwargs)
+
+
+def test_uavtrack_gym_step_refuses_a_nan_action_and_never_flies_on_it():
+    env = gymnasium.make("UAVTrack-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="nan"):
+        env.step(np.array([np.nan, 0.0], np.float32))
+    s, r, *_ = env.step(np.zeros(2, np.float32))
+    assert np.isfinite(s).all() and np.isfinite(r)
+
+
+def test_uavtrack_gym_render_rgb_array_shows_the_tag_where_the_camera_sees_it():
+    env = gymnasium.make("UAVTrack-v0", render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    env.reset(seed=3)
+    img = env.render()
+    assert img.shape == (ug.CAMERA_PANEL_PX[0], ug.CAMERA_PANEL_PX[1] + ug.VIEW_PANEL_PX, 3) and img.dtype == np.uint8
+    # the tag's dark pixels in the camera panel lie where tag_camera projects its corners (half resolution)
+    te = env.unwrapped.tracking_env
+    q, tag = te.quad, te.episodes.targets.position(te.t_s)
+    uv, front = camera.tag_corner_pixels(q.pos, q.roll, q.pitch, q.yaw, tag, te.camera_cfg)
+    assert front.all()
+    cam = img[:, :ug.CAMERA_PANEL_PX[1]]
+    rows, cols = np.nonzero((cam == ug.TAG).all(axis=2))
+    lo, hi = uv[0].min(axis=0) / 2, uv[0].max(axis=0) / 2
+    assert len(rows) > 50 and lo[0] - 1 <= cols.min() and cols.max() <= hi[0] + 1
+    assert lo[1] - 1 <= rows.min() and rows.max() <= hi[1] + 1
+    assert (cam[6:20, 6:20] == ug.SEEN).all()              # the first fix is a detection
+    plain = gymnasium.make("UAVTrack-v0")
+    plain.reset(seed=3)
+    assert plain.render() is None                          # no render_mode: nothing drawn
+
+
+# =============================================================================
+# experiments.store
+# =============================================================================
+
+def test_store_merge_refuses_a_test_episode_twice():
     row = {"agent": "C", "training": "F", "seed": "0", "scenario": "fixed", "episode": "3"}
     store.check_unique_episodes([row, {**row, "episode": "4"}], "x")
     with pytest.raises(store.UsageError, match="C/F/0/fixed/3 .* appears twice"):
         store.check_unique_episodes([row, {**row, "E_y": "1"}, row], "results.csv")
 
 
-@settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1),
-       actions=st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=1, max_size=60))
-def test_env_property_random_actions_keep_the_contract(seed, actions):
-    env = make_env([[0, 0.3, 0.8], [0, -0.5, 1.5], [0, 0.0, 1.0]], agent="MLAE", max_steps=40)
-    s, info = env.reset(seed=seed)
-    for a in actions:
-        s, r, terminated, truncated, info = env.step(np.tile(a, (3, 1)))    # out-of-range actions are clipped
-        assert s.shape == (3, 4) and s.dtype == np.float32 and np.all(np.isfinite(s))
-        assert r.shape == (3,) and np.all(np.isfinite(r))
-        assert terminated.dtype == bool and truncated.dtype == bool
-        assert np.all(np.abs(env.quad.pos) < 50) and np.all(np.abs(env.quad.vel) < 20)
-        assert np.all(np.abs(env.quad.roll) <= np.deg2rad(25) + 1e-9)
-        assert np.all(np.isfinite(info["O"]))
-
-
-# --------------------------------------------------------------------------- the estimator (alpha-beta tracker)
-
-def test_estimator_tracks_a_constant_velocity_and_coasts_through_misses():
-    """Noise-free camera, UAV drifting at a constant 0.3 m/s in y past a fixed tag: the relative
-    velocity estimate converges to -0.3 m/s, and during forced misses the estimate keeps
-    following the true relative position (own-motion prediction), where a held state would not."""
-    cam = tc.CameraConfig(noise_base_m=0, noise_per_m=0, dropout_rate=1e-12)
-    env = make_env([0, 0.0, 1.0], moving=True, camera_cfg=cam, max_steps=1000,
-                   quad_cfg=qd.QuadConfig(drag_coeff_kgps=0.0))
-    env.reset(seed=0)
-    env.quad.vel[:] = [0.0, 0.3, 0.0]
-    env.prev_drone_vel = env.quad.vel.copy()
-    for _ in range(30):
-        env.step(np.zeros((1, 2)))
-    np.testing.assert_allclose(env.rel_vel[0, 1], -0.3, atol=2e-3)
-    env.camera.channel_bad[:] = True                         # a burst of misses starts now
-    p_bg = env.camera_cfg.p_bad_to_good
-    env.camera_cfg = dataclasses.replace(cam, dropout_mean_burst=1e9)   # ... and never ends
-    env.camera.cfg = env.camera_cfg
-    held = env.camera.held.copy()
-    for _ in range(10):
-        s, r, te, tr, info = env.step(np.zeros((1, 2)))
-        assert not info["detected"][0]
-    true_y = info["true_rel"][0, 1]
-    assert abs(true_y - held[0, 1]) > 0.25                  # the held camera value is 30 cm stale
-    np.testing.assert_allclose(env.rel_pos[0, 1], true_y, atol=5e-3)   # the estimate is not
-    assert p_bg > 0
-
-
-# --------------------------------------------------------------------------- report: tables and claims
-
-
-def synthetic_rows(errors: dict, n_episodes=20, seeds=(0, 1, 2)):
-    """Rows of results.csv with E_y = E_z = the given value (+ small per-episode spread) per agent."""
-    rng = np.random.default_rng(0)
-    rows = []
-    for agent, e in errors.items():
-        trainings = ("-",) if agent in ("PD", "PD-tuned") else ("F", "FM")
-        for t in trainings:
-            for s in ((0,) if t == "-" else seeds):
-                for sc in ("fixed", "square", "blinking"):
-                    for i in range(n_episodes):
-                        v = e + 0.1 * rng.standard_normal()
-                        rows.append({"agent": agent, "training": t, "seed": s, "scenario": sc,
-                                     "episode": i, "E_y": v, "E_z": v})
-    return rows
-
-
-def test_report_error_reduction_rate_and_cell_medians():
-    # best RL agent at ~4 cm against a PD at ~10 cm: the paper's error reduction rate is 60 %
-    md, cells = report.tables_markdown(synthetic_rows({"MLAE": 4.0, "PD": 10.0, "PD-tuned": 3.0}),
-                                       ["MLAE"], ["F", "FM"], 3, 20, "cmd", 60.0)
-    assert abs(cells.point(("MLAE", "F", "fixed", "y")) - 4.0) < 0.1
-    lo, hi = cells.interval(("MLAE", "F", "fixed", "y"))
-    assert lo < 4.0 < hi and hi - lo < 0.3
-    assert "| Error reduction rate (best RL vs PD) | 60 % | 60 % | 60 % | 60 % |" in md
-
+# =============================================================================
+# experiments.claims
+# =============================================================================
 
 def test_claims_verdicts_follow_the_data():
     errors = {a: 20.0 for a in rw.AGENTS}
@@ -1615,8 +1662,20 @@ def test_claims_counted_once_cited_and_as_the_paper_states_them():
     assert any(c.args[:2] == ("CAE", "FM") and c.kind == "best" and c.args[3] == "mean" for c in all_claims)
 
 
-def less_claim(a, b):
-    return claims.Claim("t", "s", "less", ((a, "F", "fixed", "mean"), (b, "F", "fixed", "mean")))
+# =============================================================================
+# experiments.verdicts
+# =============================================================================
+
+def tie_rows(rng, n_agents=4, n_seeds=5, n_episodes=16):
+    """Agents drawn from one distribution: seed effects and episode noise, the test episodes shared."""
+    episode = rng.gamma(4, 1, n_episodes)                         # each test episode's difficulty, all agents
+    rows = []
+    for a in range(n_agents):
+        for s in range(n_seeds):
+            e = episode * np.exp(0.2 * rng.standard_normal()) + 0.5 * rng.standard_normal(n_episodes) ** 2
+            rows += [{"agent": f"X{a}", "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+                      "E_y": v, "E_z": v} for i, v in enumerate(e)]
+    return rows
 
 
 def test_verdicts_equivalent_only_inside_the_margin_and_inconclusive_otherwise():
@@ -1661,18 +1720,6 @@ def test_verdicts_resampled_percentiles_equal_a_materialised_resample():
         assert np.array_equal(cells.per_seed(key, q), by_hand)
 
 
-def tie_rows(rng, n_agents=4, n_seeds=5, n_episodes=16):
-    """Agents drawn from one distribution: seed effects and episode noise, the test episodes shared."""
-    episode = rng.gamma(4, 1, n_episodes)                         # each test episode's difficulty, all agents
-    rows = []
-    for a in range(n_agents):
-        for s in range(n_seeds):
-            e = episode * np.exp(0.2 * rng.standard_normal()) + 0.5 * rng.standard_normal(n_episodes) ** 2
-            rows += [{"agent": f"X{a}", "training": "F", "seed": s, "scenario": "fixed", "episode": i,
-                      "E_y": v, "E_z": v} for i, v in enumerate(e)]
-    return rows
-
-
 def test_verdicts_best_of_a_true_tie_errs_at_most_at_the_level():
     # A true four-way tie: "X0 is best" must neither hold nor fail more often than the level allows.
     rng = np.random.default_rng(11)
@@ -1706,30 +1753,35 @@ def test_verdicts_best_holds_when_x_beats_each_rival_and_fails_when_one_beats_x(
     assert verdicts.judge(cells, claim("B", "not_best")).verdict == "holds"
 
 
-def test_report_no_verdict_contradicts_its_printed_interval():
-    errors = {a: 10.0 + i for i, a in enumerate(rw.AGENTS)}
-    errors.update(PD=14.0, **{"PD-tuned": 10.5})
-    md = report.claims_table(verdicts.Cells(synthetic_rows(errors, n_episodes=24, seeds=range(4))), 4)
-    table = md.split("\n\n")[1].splitlines()[2:]
-    seen = set()
-    for line in table:
-        cols = [c.strip() for c in line.strip("|").split("|")]
-        lo, hi = (float(x.replace("%", "")) for x in cols[3].split(","))
-        v = cols[4]
-        seen.add(v)
-        assert {"holds": hi < 0, "does not hold": lo > 0, "equivalent": -10 < lo and hi < 10,
-                "inconclusive": lo <= 0 <= hi and not (-10 < lo and hi < 10)}[v], line
-        assert (float(cols[5]) <= 0.05) == (v != "inconclusive"), line             # its p-value, same level
-    assert {"holds", "does not hold"} <= seen
-    assert report.pct(-0.004) == "-0.4 %" and report.pct(0.0996) == "+9.96 %" and report.pct(0.25) == "+25 %"
-
-
 def test_verdicts_holm_rejects_in_step_down_order():
     # m = 4: thresholds 0.0125, 0.0167, 0.025, 0.05 for the sorted p-values
     assert verdicts.holm([0.01, 0.04, 0.015, None, 0.2]) == [True, False, True, None, False]
     assert verdicts.holm([0.02, 0.001]) == [True, True]          # 0.001 <= 0.025, then 0.02 <= 0.05
     assert verdicts.holm([0.03, 0.03]) == [False, False]         # 0.03 > 0.025 stops the procedure
 
+
+def test_verdicts_spread_is_per_seed_not_pooled():
+    # Agent W: each seed's episodes tight (spread 0.2) but the seeds far apart; agent N: every seed spread 2.
+    rows = []
+    for agent, seed_offsets, width in (("W", (0, 10, 20, 30), 0.2), ("N", (0, 0, 0, 0), 2.0)):
+        for s, off in enumerate(seed_offsets):
+            for i in range(20):
+                v = 5 + off + width * (i / 19 - 0.5) * 2
+                rows.append({"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
+                             "E_y": v, "E_z": v})
+    cells = verdicts.Cells(rows)
+    w, n = ("W", "F", "fixed", "y"), ("N", "F", "fixed", "y")
+    assert cells.spread(w) < 0.25 < 1.5 < cells.spread(n)               # per seed: W is the narrow one
+    assert cells.between_seed_spread(w) > 10 > cells.between_seed_spread(n) == 0
+    pooled_iqr = lambda k: np.subtract(*np.percentile(cells.data[k], [75, 25]))
+    assert pooled_iqr(w) > pooled_iqr(n)                               # pooling would say the opposite
+    claim = claims.Claim("W narrower", "s", "narrower", ([w], [n]))
+    assert verdicts.judge(cells, claim).verdict == "holds"
+
+
+# =============================================================================
+# experiments.stability
+# =============================================================================
 
 def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_episodes=32):
     """Agents A and B whose seeds and test episodes sit at normal quantiles: every grid size has the
@@ -1781,23 +1833,36 @@ def test_stability_fresh_seeds_count_reversals_and_confirmations():
     assert same["C<D"] == 1.0                                     # identical agents: equivalent in every resample
 
 
-def test_verdicts_spread_is_per_seed_not_pooled():
-    # Agent W: each seed's episodes tight (spread 0.2) but the seeds far apart; agent N: every seed spread 2.
-    rows = []
-    for agent, seed_offsets, width in (("W", (0, 10, 20, 30), 0.2), ("N", (0, 0, 0, 0), 2.0)):
-        for s, off in enumerate(seed_offsets):
-            for i in range(20):
-                v = 5 + off + width * (i / 19 - 0.5) * 2
-                rows.append({"agent": agent, "training": "F", "seed": s, "scenario": "fixed", "episode": i,
-                             "E_y": v, "E_z": v})
-    cells = verdicts.Cells(rows)
-    w, n = ("W", "F", "fixed", "y"), ("N", "F", "fixed", "y")
-    assert cells.spread(w) < 0.25 < 1.5 < cells.spread(n)               # per seed: W is the narrow one
-    assert cells.between_seed_spread(w) > 10 > cells.between_seed_spread(n) == 0
-    pooled_iqr = lambda k: np.subtract(*np.percentile(cells.data[k], [75, 25]))
-    assert pooled_iqr(w) > pooled_iqr(n)                               # pooling would say the opposite
-    claim = claims.Claim("W narrower", "s", "narrower", ([w], [n]))
-    assert verdicts.judge(cells, claim).verdict == "holds"
+# =============================================================================
+# experiments.report
+# =============================================================================
+
+def test_report_error_reduction_rate_and_cell_medians():
+    # best RL agent at ~4 cm against a PD at ~10 cm: the paper's error reduction rate is 60 %
+    md, cells = report.tables_markdown(synthetic_rows({"MLAE": 4.0, "PD": 10.0, "PD-tuned": 3.0}),
+                                       ["MLAE"], ["F", "FM"], 3, 20, "cmd", 60.0)
+    assert abs(cells.point(("MLAE", "F", "fixed", "y")) - 4.0) < 0.1
+    lo, hi = cells.interval(("MLAE", "F", "fixed", "y"))
+    assert lo < 4.0 < hi and hi - lo < 0.3
+    assert "| Error reduction rate (best RL vs PD) | 60 % | 60 % | 60 % | 60 % |" in md
+
+
+def test_report_no_verdict_contradicts_its_printed_interval():
+    errors = {a: 10.0 + i for i, a in enumerate(rw.AGENTS)}
+    errors.update(PD=14.0, **{"PD-tuned": 10.5})
+    md = report.claims_table(verdicts.Cells(synthetic_rows(errors, n_episodes=24, seeds=range(4))), 4)
+    table = md.split("\n\n")[1].splitlines()[2:]
+    seen = set()
+    for line in table:
+        cols = [c.strip() for c in line.strip("|").split("|")]
+        lo, hi = (float(x.replace("%", "")) for x in cols[3].split(","))
+        v = cols[4]
+        seen.add(v)
+        assert {"holds": hi < 0, "does not hold": lo > 0, "equivalent": -10 < lo and hi < 10,
+                "inconclusive": lo <= 0 <= hi and not (-10 < lo and hi < 10)}[v], line
+        assert (float(cols[5]) <= 0.05) == (v != "inconclusive"), line             # its p-value, same level
+    assert {"holds", "does not hold"} <= seen
+    assert report.pct(-0.004) == "-0.4 %" and report.pct(0.0996) == "+9.96 %" and report.pct(0.25) == "+25 %"
 
 
 def test_report_cli_reports_a_subset_of_trainings_and_seeds(tmp_path, capsys):
@@ -1835,6 +1900,10 @@ def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
     assert sum(r["agent"] == "PD" for r in pooled) == sum(r["agent"] == "PD" for r in a)
     assert abs(verdicts.Cells(pooled).point(("MLAE", "F", "fixed", "y")) - 4.5) < 0.6     # between the two grids
 
+
+# =============================================================================
+# experiments.sensitivity
+# =============================================================================
 
 def test_sensitivity_arm_replaces_only_the_cells_it_trained():
     from experiments import sensitivity
@@ -1878,6 +1947,10 @@ def test_sensitivity_exit_price_factor_scales_only_the_exit_and_its_default_keep
         store.refuse_reuse(Path("run"), store.RESULTS_VERSION, old, held, "fix")
 
 
+# =============================================================================
+# experiments.design
+# =============================================================================
+
 def design_arm(folder: Path, effects: dict, seeds=range(5)):
     """A results.csv of F runs with E = effects[agent] (small episode noise) for every agent given."""
     rows = [{**r, "E_y_meas": 0, "E_z_meas": 0, "exited": 0}
@@ -1889,7 +1962,7 @@ def design_arm(folder: Path, effects: dict, seeds=range(5)):
         w.writerows(rows)
 
 
-def test_sensitivity_design_effects_and_difference_in_differences(tmp_path):
+def test_design_effects_and_difference_in_differences(tmp_path):
     from experiments import sensitivity as sn
     ach, cls = design.ACHIEVEMENT, design.CLASSICAL
     # baseline: achievement 4 cm, classical 8 cm (effect 4 / 8 - 1 = -50 %); x100: achievement 10, classical 5
@@ -1917,6 +1990,26 @@ def test_sensitivity_design_effects_and_difference_in_differences(tmp_path):
     assert "fixed: (0.01, ×1) achievement beats classical; (0.01, ×100) classical beats achievement" in md
 
 
+# =============================================================================
+# experiments.budget
+# =============================================================================
+
+def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
+    from experiments import budget
+    best = {20_000: 10.0, 25_000: 6.0, 30_000: 5.1, 40_000: 5.0, 50_000: 4.95, 60_000: 4.9}
+    rows = [{"run": f"CA-F-s{s}", "step": step, "val_E_cm": e + 0.01 * s} for s in range(3)
+            for step, e in best.items()]
+    rows += [{"run": "CA-F-s0", "step": 27_500, "val_E_cm": 50.0}]           # a bad evaluation: selection ignores it
+    md, chosen = budget.summary(rows, "cmd")
+    assert chosen == 30_000, md                                             # 5.1 -> 4.9 is 4 %; 6.0 -> 4.9 is 18 %
+    still_learning = [{**r, "val_E_cm": r["val_E_cm"] * (0.5 if r["step"] == 60_000 else 1)} for r in rows]
+    assert budget.summary(still_learning, "cmd")[1] is None                 # the longest budget has not converged
+
+
+# =============================================================================
+# experiments.provenance
+# =============================================================================
+
 def test_provenance_committed_summaries_match_their_committed_inputs():
     from experiments import provenance
     root = Path(__file__).parent / "results"
@@ -1943,19 +2036,218 @@ def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
     assert provenance.stale_inputs(tmp_path / "a.csv") is None
 
 
-def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
-    from experiments import budget
-    best = {20_000: 10.0, 25_000: 6.0, 30_000: 5.1, 40_000: 5.0, 50_000: 4.95, 60_000: 4.9}
-    rows = [{"run": f"CA-F-s{s}", "step": step, "val_E_cm": e + 0.01 * s} for s in range(3)
-            for step, e in best.items()]
-    rows += [{"run": "CA-F-s0", "step": 27_500, "val_E_cm": 50.0}]           # a bad evaluation: selection ignores it
-    md, chosen = budget.summary(rows, "cmd")
-    assert chosen == 30_000, md                                             # 5.1 -> 4.9 is 4 %; 6.0 -> 4.9 is 18 %
-    still_learning = [{**r, "val_E_cm": r["val_E_cm"] * (0.5 if r["step"] == 60_000 else 1)} for r in rows]
-    assert budget.summary(still_learning, "cmd")[1] is None                 # the longest budget has not converged
+# =============================================================================
+# experiments.benchmark
+# =============================================================================
+
+def test_benchmark_quick_writes_the_table(tmp_path):
+    from experiments import benchmark
+    p = run_cli("--bench", "--quick", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    table = json.loads((tmp_path / "bench.json").read_text())
+    for key, _, _ in benchmark.TARGETS:
+        assert math.isfinite(table[key]) and table[key] > 0, key
+        assert key in p.stdout
+    assert p.stdout.count("target ") == len(benchmark.TARGETS)
+    assert 0 < table["one_run_update_share"] < 1 and 0 < table["bf16_one_run_update_share"] < 1
 
 
-def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
+# =============================================================================
+# run_experiments
+# =============================================================================
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick") / "out"
+    p = run_cli("--quick", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    return out, p
+
+
+def cli_in_process(args, capsys):
+    """run_experiments.main in this process: (exit code, stderr)."""
+    code = rx.main(list(args))
+    return code, capsys.readouterr().err
+
+
+def copy_of(quick_run, tmp_path) -> Path:
+    out = tmp_path / "copy"
+    shutil.copytree(quick_run[0], out)
+    return out
+
+
+def live_processes_in_group(pgid: int) -> list:
+    """Pids of the processes of a process group that are still alive (not zombies), from /proc (Linux)."""
+    live = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()    # after "pid (comm)": state, ppid, pgrp, ...
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            live.append(int(stat.parent.name))
+    return live
+
+
+def test_run_experiments_quick_writes_the_output_contract(quick_run):
+    out, p = quick_run
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for col in ("agent", "training", "seed", "scenario", "episode", "E_y", "E_z"):
+        assert col in rows[0]
+    got = {(r["agent"], r["training"], r["scenario"]) for r in rows}
+    for scenario in ("fixed", "square", "blinking"):
+        for key in (("MLAE", "F"), ("MLAE", "FM"), ("PD", "-"), ("PD-tuned", "-")):
+            assert (*key, scenario) in got
+    # the baselines fly the same 4 test episodes in every scenario; the PD is not the tuned PD
+    assert sum(r["agent"] == "PD" and r["scenario"] == "fixed" for r in rows) == 4
+    pd = [float(r["E_y"]) for r in rows if r["agent"] == "PD"]
+    tuned = [float(r["E_y"]) for r in rows if r["agent"] == "PD-tuned"]
+    assert pd != tuned
+    md = (out / "tables.md").read_text()
+    for n in (5, 6, 7):
+        assert f"Table {n}" in md
+    figs = {f.name for f in (out / "figures").iterdir()}
+    assert {"learning_curves.png", "timeseries_fixed.png", "timeseries_square.png",
+            "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
+        ckpt = torch.load(out / "runs" / run / "actor.pt", weights_only=True)
+        assert ckpt["agent"] == "MLAE" and ckpt["format"] == store.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
+    with open(out / "curves.csv", newline="") as f:
+        assert {r["run"] for r in csv.DictReader(f)} == {"MLAE-F-s0", "MLAE-FM-s0"}
+    assert not list(out.rglob("*.tmp*")), "no temporary file may be left behind"
+    assert "Table 5" in p.stdout and "steps/s" in p.stdout
+
+
+def test_run_experiments_rerun_skips_finished_runs(quick_run):
+    out, _ = quick_run
+    before = (out / "runs" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns
+    p = run_cli("--quick", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "finished earlier: skipped" in p.stdout
+    assert (out / "runs" / "MLAE-F-s0" / "actor.pt").stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--agent", "XYZ"], "unknown agent"),
+    (["--training", "G"], "unknown training"),
+    (["--steps", "0"], "--steps"),
+    (["--steps", "-5"], "--steps"),
+    (["--seeds", "0"], "--seeds"),
+    (["--seed", "-1"], "--seed"),
+    (["--jobs", "0"], "--jobs"),
+    (["--test-episodes", "0"], "--test-episodes"),
+    (["--quick", "--steps", "100"], "conflict"),
+    (["--seed", "3", "3"], "given twice"),
+    (["--training", "F", "FM", "F"], "given twice"),
+    (["--agent", "C", "MLAE", "C"], "given twice"),
+    (["--penalty-scale", "0"], "--penalty-scale"),
+    (["--exit-horizon", "0"], "--exit-horizon"),
+])
+def test_run_experiments_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, word):
+    code, err = cli_in_process([*args, "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert word in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_run_experiments_out_that_is_a_file_is_refused(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("keep me")
+    code, err = cli_in_process(["--quick", "--out", str(f)], capsys)
+    assert code == 2 and "is a file" in err
+    assert f.read_text() == "keep me"
+
+
+def test_run_experiments_out_not_writable_is_refused(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):          # root ignores permission bits: use a path under a file instead
+            (tmp_path / "f").write_text("")
+            target = tmp_path / "f" / "sub"
+        else:
+            target = ro / "out"
+        code, err = cli_in_process(["--quick", "--out", str(target)], capsys)
+        assert code == 2 and ("cannot be written" in err or "is a file" in err)
+    finally:
+        ro.chmod(0o700)
+
+
+def test_run_experiments_corrupt_or_foreign_checkpoint_is_refused(quick_run, tmp_path, capsys):
+    out = copy_of(quick_run, tmp_path)
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # truncate both: the report loads the best one
+        p = out / "runs" / run / "actor.pt"
+        p.write_bytes(p.read_bytes()[:100])
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "cannot be read" in err and "delete" in err
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # a torch file that is not ours
+        torch.save({"something": torch.zeros(1)}, out / "runs" / run / "actor.pt")
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "not a uavtrack checkpoint" in err
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):                 # ours, from before the nets.py networks (format 1)
+        torch.save({"actor": {"l1.weight": torch.zeros(256, 4)}, "agent": "MLAE", "training": "F", "seed": 0},
+                   out / "runs" / run / "actor.pt")
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "incompatible version" in err and "format 1" in err
+
+
+def test_run_experiments_results_of_an_incompatible_version_are_refused(quick_run, tmp_path, capsys):
+    out = copy_of(quick_run, tmp_path)
+    p = out / "runs" / "MLAE-F-s0" / "episodes.csv"
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join([lines[0].replace("E_y,", "Ey_old,")] + lines[1:]) + "\n")
+    code, err = cli_in_process(["--quick", "--out", str(out)], capsys)
+    assert code == 2 and "incompatible version" in err
+
+
+def test_run_experiments_killed_run_resumes_to_identical_results(quick_run, tmp_path):
+    """SIGKILL the whole command at a random moment, start it again: same results as uninterrupted."""
+    ref, _ = quick_run
+    out = tmp_path / "killed"
+    delay = np.random.default_rng().uniform(2.0, 7.0)       # a quick run takes 10-30 s: always mid-way
+    p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    with pytest.raises(subprocess.TimeoutExpired):
+        p.wait(timeout=delay)                                 # still running: kill it and its workers
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    done = run_cli("--quick", "--out", str(out))
+    assert done.returncode == 0, (delay, done.stderr)
+    for f in ("runs/MLAE-F-s0/episodes.csv", "runs/MLAE-FM-s0/episodes.csv", "runs/baselines/episodes.csv",
+              "results.csv"):
+        assert (out / f).read_bytes() == (ref / f).read_bytes(), (delay, f)
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
+        a = torch.load(out / "runs" / run / "actor.pt", weights_only=True)["actor"]
+        b = torch.load(ref / "runs" / run / "actor.pt", weights_only=True)["actor"]
+        assert a["sizes"] == b["sizes"] and torch.equal(a["flat"], b["flat"])
+    assert not list(out.rglob(".*.tmp*"))
+
+
+def test_run_experiments_ctrl_c_is_one_line_exit_130_and_resumes(quick_run, tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) mid-training: one line, exit 130,
+    workers stopped, no temporary files; the same command then resumes to the uninterrupted results."""
+    ref, _ = quick_run
+    out = tmp_path / "interrupted"
+    p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not list(out.glob("runs/MLAE-*/")) and time.monotonic() < deadline:     # wait until training runs
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(p.pid, signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "rerun the same command to resume" in lines[0] and "Traceback" not in stderr, stderr
+    assert live_processes_in_group(p.pid) == []                # no worker of that command is left running
+    assert not list(out.rglob(".*.tmp*"))
+    done = run_cli("--quick", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert (out / "results.csv").read_bytes() == (ref / "results.csv").read_bytes()
+
+
+def test_run_experiments_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
     out = copy_of(quick_run, tmp_path)
     results = out / "runs" / "MLAE-F-s0" / "episodes.csv"
     before = results.read_bytes()
@@ -1966,7 +2258,7 @@ def test_cli_retests_a_checkpoint_without_retraining(quick_run, tmp_path):
     assert results.read_bytes() == before
 
 
-def test_cli_checkpoints_from_tests_another_folders_runs_on_more_episodes(quick_run, tmp_path, capsys):
+def test_run_experiments_checkpoints_from_tests_another_folders_runs_on_more_episodes(quick_run, tmp_path, capsys):
     src, _ = quick_run
     out = tmp_path / "more_episodes"
     p = run_cli("--quick", "--training", "F", "--checkpoints-from", str(src), "--test-episodes", "6",
@@ -1986,243 +2278,9 @@ def test_cli_checkpoints_from_tests_another_folders_runs_on_more_episodes(quick_
     assert code == 2 and "no runs/ folder" in err
 
 
-# --------------------------------------------------------------------------- Gymnasium environment (issue 11)
-
-import warnings
-
-import gymnasium
-from gymnasium.utils.env_checker import check_env
-
-import paper_tests
-import run_experiments
-import uavtrack_gym as ug
-from td3 import ReplayBuffer
-
-
-def rollout(reset, step, actions):
-    """Fly a fixed action sequence, resetting after each ending; every value each call returned."""
-    out = [reset()]
-    for a in actions:
-        out.append(step(a))
-        if np.any(out[-1][2]) or np.any(out[-1][3]):
-            out.append(reset())
-    return out
-
-
-def test_gym_env_passes_gymnasiums_checker_without_a_warning():
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")                        # check_env warns on e.g. infinite bounds
-        for training in ("F", "FM"):
-            env = gymnasium.make("UAVTrack-v0", agent="MLAE", training=training)
-            assert isinstance(env.unwrapped, ug.UAVTrackEnv)
-            check_env(env.unwrapped)
-            s, info = env.reset(seed=0)
-            s, r, terminated, truncated, info = env.step(env.action_space.sample())
-            assert s.shape == (4,) and type(r) is float and type(terminated) is bool and type(truncated) is bool
-            assert info["O"].shape == (9,)
-
-
-def test_gym_rollout_is_bit_identical_to_tracking_env_through_the_curriculum():
-    # FM, 600 steps: the switch to moving squares at env step 300, Algorithm 2's stage 2 from 300
-    # (150 PD steps, then thirds of the 450 TD3 steps), stage 3 from 450; episodes end by exits too.
-    seed, agent = 5, "MLAE"
-    actions = 0.5 * np.random.default_rng(0).uniform(-1, 1, (600, 2))
-    env = ug.UAVTrackEnv(agent, "FM", total_steps=600, pd_explr_stps=150)
-    tc_ = dataclasses.replace(trn.TrainConfig(), total_steps=600, pd_explr_stps=150)
-    assert env.curriculum == trn.Curriculum("FM", tc_)        # train's own schedule
-    native = ut.TrackingEnv(1, trn.Curriculum("FM", tc_), rw.AGENTS[agent], seed=seed)
-    seeded = iter([seed])
-
-    def native_reset():
-        s, info = native.reset()
-        return s, {**info, "stage": native.stage, "moving": native.episodes.moving}
-
-    gym_calls = rollout(lambda: env.reset(seed=next(seeded, None)), env.step, actions)
-    nat_calls = rollout(native_reset, native.step, actions)
-    assert len(gym_calls) == len(nat_calls) > 610                               # over ten episodes
-    stages, moving = set(), set()
-    for g, n in zip(gym_calls, nat_calls):
-        assert g[0].tobytes() == n[0][0].tobytes()                              # observation, bit for bit
-        assert g[-1]["O"].tobytes() == n[-1]["O"][0].tobytes()
-        if len(g) == 5:
-            assert np.float32(g[1]) == n[1][0] and (g[2], g[3]) == (n[2][0], n[3][0])
-            assert g[4]["reward_terms"].tobytes() == n[4]["reward_terms"][0].tobytes()
-        else:                                                                   # a reset: the curriculum's choice
-            assert (g[1]["stage"], g[1]["moving"]) == (n[1]["stage"], n[1]["moving"])
-            stages.add(g[1]["stage"]), moving.add(g[1]["moving"])
-    assert stages == {1, 2, 3} and moving == {False, True}
-
-
-def test_gym_pd_boosted_exploration_stores_the_same_transitions_as_train(monkeypatch):
-    agents = []
-
-    class Recording(TD3):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            agents.append(self)
-
-    monkeypatch.setattr(trn, "TD3", Recording)
-    seed, steps = 3, 400                           # PD exploration only; FM switches to squares at step 200
-    trn.train("MLAE", "FM", seed, trn.TrainConfig(total_steps=steps, pd_explr_stps=steps, validate_every=10 ** 9,
-                                                n_validation=1))
-    env = ug.UAVTrackEnv("MLAE", "FM", total_steps=steps, pd_explr_stps=steps)
-    rng, buffer = np.random.default_rng([seed, 1]), ReplayBuffer(4, 2, steps)     # train's noise stream
-    s, info = env.reset(seed=seed)
-    moving = set()
-    while buffer.count < steps:
-        assert env.exploring
-        a = env.pd_explore(info["O"], rng)                       # Algorithm 1: the PD plus noise
-        s2, r, terminated, truncated, info = env.step(a)
-        buffer.add(s, a, s2, r, terminated)
-        moving.add(info["moving"])
-        s = s2
-        if terminated or truncated:
-            s, info = env.reset()
-    assert not env.exploring and moving == {False, True}
-    assert agents[0].buffer.count == steps
-    assert torch.equal(buffer.rows[:steps], agents[0].buffer.rows[:steps])
-
-
-def test_gym_observation_bounds_hold_random_and_pd_episodes_including_exits():
-    """200 UAVs with held random actions (most exit, fast) and 400 with the PD plus noise (the
-    exploration's 0.3, and 1.0, which exits), half on RP starts, half on squares; a clipped
-    observation warns, and the warning is an error here, so the unclipped estimates are checked."""
-    rng = np.random.default_rng(0)
-    peak, exits = np.zeros(4), 0
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        for policy in ("random", "pd 0.3", "pd 1.0"):
-            batch = ug.UAVTrackBatch(100, "C", "FM", total_steps=2, pd_explr_stps=0)    # squares from step 1
-            for _ in range(2):                                   # the first batch fixed targets, then squares
-                s, info = batch.reset(seed=int(rng.integers(1000)))
-                held = rng.choice([-1.0, 1.0], (100, 2))
-                while not batch.done:
-                    if policy == "random":
-                        change = rng.random(100) < 0.1
-                        held[change] = rng.uniform(-1, 1, (change.sum(), 2))
-                        a = held
-                    else:
-                        a = np.clip(batch.pd_action(info["O"]) + rng.normal(0, float(policy[3:]), (100, 2)), -1, 1)
-                    s, r, terminated, truncated, info = batch.step(a)
-                    assert s in batch.observation_space
-                    peak = np.maximum(peak, np.abs(s[info["active"]]).max(axis=0))
-                    exits += int(info["area_exceeded"][info["active"]].sum())
-    assert exits > 250 and peak[0] > 1.0                  # the exit steps, past the area, were among them
-    assert np.all(peak < ug.observation_high())
-
-
-def test_gym_batch_samples_n_training_episodes_and_matches_tracking_env():
-    tc_ = trn.TrainConfig()
-    batch = ug.UAVTrackBatch(6, "MLA", "F")
-    native = ut.TrackingEnv(6, trn.Curriculum("F", tc_), rw.AGENTS["MLA"], seed=4)
-    actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))
-    (sg, ig), (sn, inn) = batch.reset(seed=4), native.reset()
-    assert len({tuple(p) for p in native.episodes.drone_start}) == 6                 # n episodes, not one
-    assert sg.tobytes() == sn.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
-    k, stored = 0, 0
-    while not batch.done:
-        g, n = batch.step(actions[k]), native.step(actions[k])
-        act = g[4]["active"]
-        assert g[0][act].tobytes() == n[0][act].tobytes()         # ended UAVs fly on, clipped to the bounds
-        assert np.array_equal(g[0], np.clip(n[0], -ug.observation_high(), ug.observation_high()))
-        assert np.array_equal(g[1][act], n[1][act]) and np.all(g[1][~act] == 0)
-        assert np.array_equal(g[2], n[2] & act) and np.array_equal(g[3], n[3] & act)
-        stored, k = stored + int(act.sum()), k + 1
-    assert 0 < stored < 6 * k <= 6 * 200 and batch.env_steps == stored           # the clock counts transitions
-    with pytest.raises(RuntimeError, match="call reset"):
-        batch.step(actions[0])
-
-
-def test_gym_vector_env_gives_the_new_episodes_O_after_an_auto_reset():
-    envs = gymnasium.make_vec("UAVTrack-v0", num_envs=2, vectorization_mode="sync", agent="C")
-    s, info = envs.reset(seed=0)
-    resets, ended = 0, np.zeros(2, bool)
-    for a in np.random.default_rng(2).choice([-1.0, 1.0], (80, 2, 2)):     # full thrust: exits within ~2 s
-        s, r, terminated, truncated, info = envs.step(a)       # an ended sub-env is reset by this step
-        # the observation is O's (y, z, v_y, v_z) on every step, auto-reset steps included (a missing
-        # info["O"] would read as zeros there)
-        np.testing.assert_array_equal(s, info["O"][:, [1, 2, 4, 5]].astype(np.float32))
-        resets, ended = resets + int(ended.sum()), terminated | truncated
-    assert resets >= 4
-
-
-def test_gym_discount_and_reward_scale_price_the_endings_and_a_wrong_discount_is_refused():
-    rc = rw.RewardConfig()
-    worst = -(rc.w_p + rc.w0_v + rc.w0_a)
-    for discount, scale in ((0.99, 0.01), (0.9, 1.0)):
-        env = ug.UAVTrackEnv("C", "F", discount=discount, reward_scale=scale)
-        env.reset(seed=0)
-        for _ in range(100):
-            s, r, terminated, truncated, info = env.step(np.array([1.0, 1.0]))     # straight out of the area
-            if terminated:
-                break
-        assert info["area_exceeded"] and env.discount == discount and env.reward_scale == scale
-        np.testing.assert_allclose(r, scale * worst / (1 - discount), rtol=1e-6)    # Algorithm 3, README 13
-    env.check_discount(0.9)
-    with pytest.raises(ValueError, match=r"discount 0\.9 .* with 0\.99: make both the same"):
-        env.check_discount(0.99)
-
-
-@pytest.mark.parametrize("kwargs, word", [({"total_steps": -5}, "total_steps must be a positive"),
-                                          ({"total_steps": 0}, "total_steps must be a positive"),
-                                          ({"pd_explr_stps": -1}, "pd_explr_stps must be a non-negative"),
-                                          ({"discount": 1.0}, r"discount must be in \(0, 1\)"),
-                                          ({"reward_scale": float("nan")}, "reward_scale must be positive"),
-                                          ({"agent": "XY"}, "unknown agent 'XY'"),
-                                          ({"render_mode": "ansi"}, "render_mode must be None or one of"),
-                                          ({"flight": 1}, "unexpected keyword argument 'flight'")])
-def test_gym_make_refuses_bad_arguments_naming_the_value(kwargs, word):
-    with pytest.raises((ValueError, TypeError), match=word):
-        gymnasium.make("UAVTrack-v0", **kwargs)
-
-
-def test_gym_step_refuses_a_nan_action_and_never_flies_on_it():
-    env = gymnasium.make("UAVTrack-v0").unwrapped
-    env.reset(seed=0)
-    with pytest.raises(ValueError, match="nan"):
-        env.step(np.array([np.nan, 0.0], np.float32))
-    s, r, *_ = env.step(np.zeros(2, np.float32))
-    assert np.isfinite(s).all() and np.isfinite(r)
-
-
-def test_gym_render_rgb_array_shows_the_tag_where_the_camera_sees_it():
-    env = gymnasium.make("UAVTrack-v0", render_mode="rgb_array")
-    check_env(env.unwrapped, skip_render_check=False)
-    env.reset(seed=3)
-    img = env.render()
-    assert img.shape == (ug.CAMERA_PANEL_PX[0], ug.CAMERA_PANEL_PX[1] + ug.VIEW_PANEL_PX, 3) and img.dtype == np.uint8
-    # the tag's dark pixels in the camera panel lie where tag_camera projects its corners (half resolution)
-    te = env.unwrapped.tracking_env
-    q, tag = te.quad, te.episodes.targets.position(te.t_s)
-    uv, front = tc.tag_corner_pixels(q.pos, q.roll, q.pitch, q.yaw, tag, te.camera_cfg)
-    assert front.all()
-    cam = img[:, :ug.CAMERA_PANEL_PX[1]]
-    rows, cols = np.nonzero((cam == ug.TAG).all(axis=2))
-    lo, hi = uv[0].min(axis=0) / 2, uv[0].max(axis=0) / 2
-    assert len(rows) > 50 and lo[0] - 1 <= cols.min() and cols.max() <= hi[0] + 1
-    assert lo[1] - 1 <= rows.min() and rows.max() <= hi[1] + 1
-    assert (cam[6:20, 6:20] == ug.SEEN).all()              # the first fix is a detection
-    plain = gymnasium.make("UAVTrack-v0")
-    plain.reset(seed=3)
-    assert plain.render() is None                          # no render_mode: nothing drawn
-
-
-def test_paper_tests_give_the_rows_of_results_csv():
-    pd = ut.pd_policy(ut.PDGains())
-    rows = paper_tests.score(pd, 4, "PD", "-", 0)
-    assert list(rows[0]) == store.RESULT_FIELDS == paper_tests.FIELDS
-    # the call sequence run_experiments used before the tests were public, seeds written out
-    for scenario, seed in (("fixed", 1), ("square", 2), ("blinking", 3)):
-        eps = sc.scenario_episodes(scenario, 4, seed, ut.EnvConfig())
-        res = ut.evaluate(pd, eps, sc.TEST_STEPS[scenario], seed=seed)
-        mine = [r for r in rows if r["scenario"] == scenario]
-        assert [r["E_y"] for r in mine] == [f"{e:.4f}" for e in res["E"][:, 0]]
-        assert [r["E_z_meas"] for r in mine] == [f"{e:.4f}" for e in res["E_meas"][:, 1]]
-    # and the values it gave (PD, 4 episodes) before the change
-    assert [(r["E_y"], r["E_z"]) for r in rows[::4]] == [("0.2936", "9.7904"), ("8.2927", "7.0572"),
-                                                         ("13.7461", "12.0484")]
-    assert paper_tests.episodes("blinking", 4).drone_start.tobytes() == eps.drone_start.tobytes()
-
+# =============================================================================
+# the layers of the import graph
+# =============================================================================
 
 # The import graph's layers: a module may import only modules of lower layers (the world never imports
 # the learner, the learner never the experiments); every module of the repository is listed here.
@@ -2272,3 +2330,4 @@ def test_layers_every_module_imports_only_lower_layers():
         ["uavtrack_gym"]
     # the rule catches what it is for: the world importing the learner (as uavtrack once did for actor_policy)
     assert upward_imports({**graph, "uavtrack": graph["uavtrack"] | {"td3"}}, LAYERS) == {"uavtrack": {"td3"}}
+
