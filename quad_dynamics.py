@@ -125,11 +125,13 @@ def _substep_weights(n_sub: int, dt: float, cfg: QuadConfig):
 
 
 def step(state: QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray,
-         duration_s: float, cfg: QuadConfig, wind_accel: np.ndarray | None = None) -> QuadState:
+         duration_s: float, cfg: QuadConfig, wind_accel: np.ndarray | None = None,
+         thrust_gain: np.ndarray | None = None) -> QuadState:
     """Advance N vehicles by `duration_s` with commands held constant (zero-order hold).
 
     accel_cmd (N, 3) in the heading frame, yaw_rate_cmd (N,), wind_accel (N, 3)
-    an optional external acceleration (gust) in the world frame.  The lags are
+    an optional external acceleration (gust) in the world frame, thrust_gain (N,) an optional true
+    thrust per commanded (an autopilot whose hover-thrust estimate is off, fidelity R4).  The lags are
     integrated exactly over each physics substep (so the first-order step
     response is exact); the translation uses semi-implicit Euler.  The K
     substeps are computed at once, not in a Python loop: the lags have closed
@@ -143,6 +145,8 @@ def step(state: QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray,
     n_sub, dt = int(round(duration_s / cfg.physics_dt_s)), cfg.physics_dt_s
     w = _substep_weights(n_sub, dt, cfg)
     thrust_sp, roll_sp, pitch_sp = inverse_kinematics(accel_cmd, cfg)
+    if thrust_gain is not None:
+        thrust_sp = thrust_sp * thrust_gain
     lag = lambda x0, sp, d: sp + (x0 - sp) * d                 # (K, N): the value after each substep
     roll, pitch = lag(state.roll, roll_sp, w["att"]), lag(state.pitch, pitch_sp, w["att"])
     thrust, yaw_rate = lag(state.thrust, thrust_sp, w["thr"]), lag(state.yaw_rate, yaw_rate_cmd, w["yaw"])

@@ -25,6 +25,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import fidelity as fd
 import paper_tests
 import rewards as rw
 import scenarios as sc
@@ -68,8 +69,8 @@ def train_and_test(job: dict) -> dict:
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
-    policy = trn.actor_policy(trn.load_actor(actor_state, td3_cfg))
-    rows = paper_tests.score(policy, job["n_test"], job["agent"], job["training"], job["seed"])
+    policy = trn.actor_policy(trn.load_actor(actor_state, td3_cfg, env_cfg))
+    rows = paper_tests.score(policy, job["n_test"], job["agent"], job["training"], job["seed"], env_cfg=env_cfg)
     store.write_csv(run.episodes, rows, RESULT_FIELDS)    # last: its presence marks the run finished
     wall = time.perf_counter() - t_start
     print(f"[{name}] done in {wall / 60:.1f} min ({note})", flush=True)
@@ -147,10 +148,10 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
             print(f"timeseries_{scenario}.png not redrawn: {run.name}'s checkpoint is not here (retrain it to redraw)")
             continue
         ckpt = run.load_checkpoint()
-        _, _, _, td3_cfg = store.configs(ckpt["settings"])
+        _, _, env_cfg, td3_cfg = store.configs(ckpt["settings"])
         episodes = sc.scenario_episodes(scenario, 1, sc.TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg)), episodes,
-                          sc.TEST_STEPS[scenario], seed=sc.TEST_SEEDS[scenario], record=True)
+        res = ut.evaluate(trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg, env_cfg)), episodes,
+                          sc.TEST_STEPS[scenario], seed=sc.TEST_SEEDS[scenario], record=True, env_cfg=env_cfg)
         figures.time_series(res, run.name, scenario, fig_dir, command)
     return md
 
@@ -160,8 +161,8 @@ def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
     base = rw.RewardConfig()
     reward_cfg = replace(base, reward_scale=a.reward_scale, w_p=base.w_p * a.penalty_scale,
                          w0_v=base.w0_v * a.penalty_scale, w0_a=base.w0_a * a.penalty_scale)
-    env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon)
-    tc = replace(tc, relabel_buffer=not a.stale_buffer)
+    env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon, action_history=a.action_history)
+    tc = replace(tc, relabel_buffer=not a.stale_buffer, fidelity=a.train_fidelity)
     return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg),
                                   "env_cfg": asdict(env_cfg), "bf16": a.bf16}))
 
@@ -185,6 +186,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="do not relabel multistage rewards in the replay buffer (sensitivity study)")
     p.add_argument("--exit-horizon", type=int,
                    help="leaving the area pays the worst step reward for this many steps (default: for ever)")
+    p.add_argument("--train-fidelity", default="nominal", metavar="RUNG",
+                   help="train (and select) in this rung of the fidelity ladder (fidelity.RUNGS, or 'randomised': "
+                        "a rung per episode); tests stay the paper's (default: nominal, today's simulator)")
+    p.add_argument("--action-history", type=int, default=0, metavar="K",
+                   help="append the last K actions to the state vector (the remedy for delay; default: 0)")
     p.add_argument("--test-episodes", type=int, help="test episodes per scenario (default: 32; 4 with --quick)")
     p.add_argument("--checkpoints-from", metavar="DIR",
                    help="test the checkpoints (runs/<run>/actor.pt) that DIR holds for this command's runs instead "
@@ -218,6 +224,12 @@ def check_args(a: argparse.Namespace) -> None:
         v = getattr(a, flag)
         if v is not None and v <= 0:
             raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")
+    if a.action_history < 0:
+        raise UsageError(f"--action-history must be a non-negative number of actions, got {a.action_history}")
+    try:
+        fd.resolve(a.train_fidelity)
+    except ValueError as e:
+        raise UsageError(f"--train-fidelity: {e}")
     if a.seed is not None and min(a.seed) < 0:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
     if a.checkpoints_from is not None and not (Path(a.checkpoints_from) / "runs").is_dir():

@@ -128,11 +128,13 @@ class TagDetector:
         self.channel_bad[idx] = False
         self.held[idx] = rel_pos_true
 
-    def measure(self, drone_pos, roll, pitch, yaw, tag_center):
+    def measure(self, drone_pos, roll, pitch, yaw, tag_center, blocked=None, pose_error_m=None):
         """One camera frame: (measured relative position (N, 3), detected (N,)).
 
         The relative position is target minus UAV in the level heading frame.
-        On a miss the last measurement is held.
+        On a miss the last measurement is held.  `blocked` (N,) bool: frames missed for other
+        reasons (no frame at this step, or the flight's dropout: fidelity.py); `pose_error_m` (N, 3):
+        an error added to the pose of a detection (fidelity R5), heading frame.
         """
         cfg, n = self.cfg, drone_pos.shape[0]
         u = self.rng.random(n)
@@ -140,11 +142,15 @@ class TagDetector:
         rel_world = tag_center - drone_pos
         dist = _norm3(rel_world)
         detected = ~self.channel_bad & _visible(rotation_matrix(roll, pitch, yaw), rel_world, dist, cfg)
+        if blocked is not None:
+            detected &= ~blocked
         cy, sy = np.cos(yaw), np.sin(yaw)
         rel_heading = rel_world.copy()                                 # rotate by -yaw about z
         rel_heading[:, 0] = cy * rel_world[:, 0] + sy * rel_world[:, 1]
         rel_heading[:, 1] = -sy * rel_world[:, 0] + cy * rel_world[:, 1]
         sigma = cfg.noise_base_m + cfg.noise_per_m * dist
         noisy = rel_heading + sigma[:, None] * self.rng.standard_normal((n, 3))
+        if pose_error_m is not None:
+            noisy = noisy + pose_error_m
         self.held = np.where(detected[:, None], noisy, self.held)
         return self.held.copy(), detected

@@ -34,6 +34,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
+import fidelity as fd
 import quad_dynamics as qd
 import tag_camera as tc
 from experiments import claims, store
@@ -1000,6 +1001,177 @@ def test_pd_closes_the_loop_on_a_fixed_target():
     assert not res["exited"].any()
 
 
+# --------------------------------------------------------------------------- fidelity (issue 17)
+# Each perturbation of fidelity.py against its definition; nominal against today's committed rows.
+
+def _open_loop_y(env: ut.TrackingEnv, step_at: int, steps: int, action_y: float) -> np.ndarray:
+    """The UAVs' true y after each control step when the action jumps from 0 to (action_y, 0) at step_at."""
+    env.reset(seed=0)
+    ys = []
+    for k in range(steps):
+        a = np.zeros((env.n, 2))
+        a[:, 0] = action_y if k >= step_at else 0.0
+        env.step(a)
+        ys.append(env.quad.pos[:, 1].copy())
+    return np.array(ys)
+
+
+def test_fidelity_nominal_is_todays_simulator():
+    # the committed PD rows (results/paper/runs/baselines, made before fidelity.py existed) are flown again
+    committed = [r for r in store.read_rows(HERE / "results/paper/runs/baselines/episodes.csv")
+                 if r["agent"] == "PD" and r["scenario"] == "fixed"]
+    eps = sc.paper_test_episodes("fixed", len(committed), ut.EnvConfig())
+    res = ut.evaluate(ut.pd_policy(ut.PDGains()), eps, sc.TEST_STEPS["fixed"], seed=sc.TEST_SEEDS["fixed"],
+                      fidelity=fd.Fidelity())
+    assert [f"{e:.4f}" for e in res["E"][:, 0]] == [r["E_y"] for r in committed]
+    assert [f"{e:.4f}" for e in res["E_meas"][:, 1]] == [r["E_z_meas"] for r in committed]
+    # a rung draws from generators of its own: the camera's stream is consumed exactly as in the nominal world
+    states = []
+    for rung in ("nominal", "realistic"):
+        env = ut.TrackingEnv(4, eps if len(eps) == 4 else sc.paper_test_episodes("fixed", 4, ut.EnvConfig()),
+                             fidelity=rung)
+        env.reset(seed=1)
+        for _ in range(10):
+            env.step(np.zeros((4, 2)))
+        states.append(env.rng.bit_generator.state["state"]["state"])
+    assert states[0] == states[1]
+
+
+@pytest.mark.parametrize("latency_s", [0.05, 0.15])
+def test_fidelity_delay_shifts_the_response_to_a_command_step_by_exactly_d(latency_s):
+    # open loop (x and yaw gains 0, the action a step), so the response is the airframe's alone; the reference
+    # is the nominal quad flown substep by substep with the command switched d later
+    gains = ut.PDGains(kp=(0.0, 1.0, 1.0), kd=(0.0, 1.0, 1.0), kp_yaw=0.0)
+    eps = sc.paper_test_episodes("fixed", 3, ut.EnvConfig())
+    env = ut.TrackingEnv(3, eps, pd_gains=gains, max_steps=10 ** 6, fidelity=fd.Fidelity(latency_s=latency_s))
+    y = _open_loop_y(env, step_at=5, steps=15, action_y=0.5)
+    cfg, quad = qd.QuadConfig(), qd.QuadState.hover(eps.drone_start)
+    switch = int(round((0.5 + latency_s) / 0.01))                       # substep at which the command arrives
+    ref = []
+    for i in range(150):
+        cmd = np.zeros((3, 3))
+        cmd[:, 1] = 1.0 if i >= switch else 0.0                          # 0.5 x 2 m/s^2
+        quad = qd.step(quad, cmd, np.zeros(3), 0.01, cfg)
+        if (i + 1) % 10 == 0:
+            ref.append(quad.pos[:, 1].copy())
+    np.testing.assert_allclose(y, np.array(ref), atol=1e-12)
+    undelayed = _open_loop_y(ut.TrackingEnv(3, eps, pd_gains=gains, max_steps=10 ** 6), 5, 15, 0.5)
+    assert np.abs(y - undelayed).max() > 1e-3                            # the delay is really there
+    if latency_s > 0.1:                                                  # the queue: a whole step of it
+        whole = _open_loop_y(ut.TrackingEnv(3, eps, pd_gains=gains, max_steps=10 ** 6,
+                                            fidelity=fd.Fidelity(latency_s=0.1)), 5, 15, 0.5)
+        np.testing.assert_allclose(whole[1:], undelayed[:-1], atol=1e-12)
+
+
+def test_fidelity_gust_has_its_stationary_sigma_and_correlation_time():
+    fid = fd.Fidelity(gust_sigma_mps=1.0, gust_tau_s=0.5)
+    p = fd.Perturbations(fid, 4000, fd.generators((0,)), dt_s=0.1)
+    w = []
+    for _ in range(60):
+        w.append(p.gust.copy())
+        p.advance()
+    w = np.array(w)                                                      # (T, N, 3)
+    assert abs(w[..., 0].std() - 1.0) < 0.03 and abs(w[..., 1].std() - 1.0) < 0.03
+    assert abs(w[..., 2].std() - 0.5) < 0.015                            # MIL-F-8785C vertical ratio
+    lag = 5                                                              # 0.5 s = tau: correlation e^-1
+    r = np.mean(w[:-lag, :, 0] * w[lag:, :, 0]) / np.mean(w[..., 0] ** 2)
+    assert abs(r - np.exp(-1)) < 0.03
+    assert np.allclose(p.wind_accel(qd.QuadConfig()), 0.2 * p.gust)    # through the drag, k_d / m = 0.2 /s
+
+
+def test_fidelity_constant_wind_gives_the_pd_its_offset_a_over_kp_and_the_pid_removes_it():
+    # wind 1.5 m/s along +y: a = (k_d/m) w = 0.2 x 1.5 = 0.3 m/s^2; at rest kp y + a = 0, so y = -a / kp
+    fid = fd.Fidelity(wind_mean_mps=1.5, wind_direction_rad=np.pi / 2)
+    eps = sc.paper_test_episodes("fixed", 16, ut.EnvConfig())
+    offset = lambda policy: ut.evaluate(policy, eps, 300, seed=1, fidelity=fid,
+                                        record=True)["series"]["true_rel"][-50:, :, 0].mean()
+    assert abs(offset(ut.pd_policy(ut.PDGains())) - (-0.3 / 1.0)) < 0.01
+    assert abs(offset(ut.pd_policy(ut.PDGains(kp=(1, 16, 16), kd=(1, 8, 8)))) - (-0.3 / 16)) < 0.005
+    pid = ut.PIDPolicy(ut.PIDGains(kp=(1.0, 1.0), ki=(0.5, 0.5), kd=(1.0, 1.0)))
+    assert abs(offset(pid)) < 0.01
+
+
+def test_fidelity_pid_resets_with_each_evaluation_and_is_bounded():
+    pid = ut.PIDPolicy(ut.PIDGains(kp=(1.0, 1.0), ki=(2.0, 2.0), kd=(1.0, 1.0), integral_max_mps2=0.5))
+    eps = sc.paper_test_episodes("fixed", 4, ut.EnvConfig())
+    first = ut.evaluate(pid, eps, 50, seed=1)["E"]
+    assert np.all(np.abs(pid.ki * pid.integral) <= 0.5 + 1e-12)
+    np.testing.assert_array_equal(ut.evaluate(pid, eps, 50, seed=1)["E"], first)   # reset: the same again
+
+
+def test_fidelity_odometry_bias_is_a_random_walk_with_variance_proportional_to_t():
+    walk = 0.02                                                          # m/s per sqrt(s)
+    p = fd.Perturbations(fd.Fidelity(odometry_bias_walk_mps_sqrt_s=walk), 8000, fd.generators((0,)), dt_s=0.1)
+    var = {}
+    for k in range(1, 101):
+        p.advance()
+        var[k] = p.odometry_bias.var(axis=0).mean()
+    for k in (10, 100):                                                  # t = 1 s, 10 s
+        assert abs(var[k] / (walk ** 2 * 0.1 * k) - 1) < 0.05
+    noisy = fd.Perturbations(fd.Fidelity(odometry_noise_mps=0.1), 8000, fd.generators((1,)), dt_s=0.1)
+    assert abs((noisy.odometry(np.zeros((8000, 3))).std()) - 0.1) < 0.003
+
+
+def test_fidelity_dropout_rises_with_body_rate_as_stated():
+    fid, f_px = fd.Fidelity(flight_dropout=True), tc.CameraConfig().focal_px      # blur = f rate exposure
+    rate = np.array([0.5, 1.0, 3.0, 5.0, 10.0]) / (f_px * 0.01)        # blur 0.5 .. 10 px at 10 ms
+    p = fd.flight_miss_probability(rate, 0.0, 1.5, fid, f_px)
+    np.testing.assert_allclose(p, [0.0, 0.0, 0.5, 1.0, 1.0], atol=1e-12)   # ramp from 1 px to 5 px
+    assert fd.flight_miss_probability(0.0, np.deg2rad(57.5), 1.5, fid, f_px) == pytest.approx(0.5)
+    assert fd.flight_miss_probability(0.0, 0.0, 3.75, fid, f_px) == pytest.approx(0.5)
+    pert = fd.Perturbations(fid, 20000, fd.generators((0,)), dt_s=0.1)
+    miss = pert.flight_miss(np.full(20000, rate[2]), np.zeros(20000), np.full(20000, 1.5), f_px)
+    assert abs(miss.mean() - 0.5) < 0.015
+
+
+@pytest.mark.parametrize("rung, period", [("rate_5hz", 2), ("rate_2hz", 5)])
+def test_fidelity_detection_rate_gives_frames_every_2_or_5_steps(rung, period):
+    env = ut.TrackingEnv(16, sc.paper_test_episodes("fixed", 16, ut.EnvConfig()), fidelity=rung)
+    env.reset(seed=1)
+    detected = []
+    for _ in range(20):
+        detected.append(env.step(np.zeros((16, 2)))[4]["detected"])
+    detected = np.array(detected)                                        # (steps 1..20, N)
+    frames = np.arange(1, 21) % period == 0
+    assert not detected[~frames].any() and detected[frames].mean() > 0.7
+
+
+def test_fidelity_tag_pose_depth_error_grows_with_range_squared():
+    cam = tc.CameraConfig()
+    rng = np.random.default_rng(0)
+    std = {}
+    for depth in (1.5, 3.0):
+        rel = np.tile([depth, 0.0, 0.0], (20000, 1))
+        z = np.zeros(20000)
+        px, _ = tc.tag_corner_pixels(np.zeros((20000, 3)), z, z, z, rel, cam)
+        R = qd.rotation_matrix(z, z, z)
+        err = fd.tag_pose_error(px, 0.5 * rng.standard_normal(px.shape), R, R, rel, cam.focal_px,
+                                320.0, 240.0, cam.tag_side_m)
+        std[depth] = err.std(axis=0)
+    assert std[3.0][0] / std[1.5][0] == pytest.approx(4.0, rel=0.05)     # depth: range^2
+    assert std[3.0][1] / std[1.5][1] == pytest.approx(2.0, rel=0.05)     # lateral: range
+
+
+def test_fidelity_bad_rung_names_the_value_and_the_rungs():
+    with pytest.raises(ValueError, match="'lat_100'.*latency_100ms"):
+        paper_tests.score(lambda s, O: np.zeros((len(s), 2)), 2, fidelity="lat_100")
+    with pytest.raises(ValueError, match="multiple of the 0.01 s"):
+        ut.TrackingEnv(1, sc.paper_test_episodes("fixed", 1, ut.EnvConfig()),
+                       fidelity=fd.Fidelity(latency_s=0.055)).reset(seed=0)
+
+
+def test_fidelity_action_history_appends_the_last_actions_newest_first():
+    cfg = ut.EnvConfig(action_history=2)
+    env = ut.TrackingEnv(2, sc.paper_test_episodes("fixed", 2, cfg), env_cfg=cfg)
+    s, _ = env.reset(seed=0)
+    assert s.shape == (2, 8) and not s[:, 4:].any() and ut.state_dim(cfg) == 8
+    a1, a2 = np.array([[0.1, 0.2], [0.3, 0.4]]), np.array([[-0.5, 0.6], [0.7, -0.8]])
+    env.step(a1)
+    s = env.step(a2)[0]
+    np.testing.assert_allclose(s[:, 4:], np.c_[a2, a1], atol=1e-6)
+    assert ut.TrackingEnv(2, sc.paper_test_episodes("fixed", 2, cfg)).reset(seed=0)[0].shape == (2, 4)
+
+
 # --------------------------------------------------------------------------- the fair experiment (issue 9)
 
 def test_curriculum_stage_clock_runs_over_the_td3_phase():
@@ -1859,12 +2031,12 @@ def test_paper_tests_give_the_rows_of_results_csv():
 # The import graph's layers: a module may import only modules of lower layers (the world never imports
 # the learner, the learner never the experiments); every module of the repository is listed here.
 LAYERS = {
-    "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "uavtrack": 2,        # the world
+    "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "fidelity": 1, "uavtrack": 2,   # the world
     "nets": 3, "td3": 4,                                                                        # the learner
     "training": 5, "paper_tests": 6, "uavtrack_gym": 7,                                         # composed
     "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.benchmark": 8,
     "experiments.verdicts": 9, "experiments.report": 10, "experiments.figures": 11,
-    "experiments.sensitivity": 12, "experiments.budget": 12,
+    "experiments.sensitivity": 12, "experiments.budget": 12, "experiments.fidelity": 12,
     "run_experiments": 13,                                                                      # the command line
 }
 

@@ -12,10 +12,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+import fidelity as fd
 import rewards as rw
 from scenarios import EpisodeSet, concat_episodes, scenario_episodes, training_episodes
 from td3 import TD3, TD3Config
-from uavtrack import EnvConfig, TrackingEnv, check_discount, evaluate, pd_action
+from uavtrack import EnvConfig, TrackingEnv, check_discount, evaluate, pd_action, state_dim
 
 
 TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then moving (Algorithm 1)
@@ -47,6 +48,8 @@ class TrainConfig:
     relabel_buffer: bool = True           # decision: ML transitions get the current stage's reward when
                                           # sampled (False: the stale reward of the stage that stored them)
     stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # decision: Algorithm 2 stage lengths, shares of the TD3 phase
+    fidelity: str = "nominal"             # the world trained (and validated) in: a fidelity.RUNGS name or
+                                          # "randomised" (a rung per episode); "nominal" = today's simulator
 
     def with_budget(self, total_steps: int) -> "TrainConfig":
         """This schedule at another budget: PDExplrStps at most a quarter of it (the rule of --steps)."""
@@ -177,8 +180,8 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
     run = run_name(agent_label, training, seed)
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
-    agent = TD3(4, 2, 1.0, td3_cfg, seed=seed)
-    env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed)
+    agent = TD3(state_dim(env_cfg), 2, 1.0, td3_cfg, seed=seed)
+    env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, fidelity=fd.resolve(tc.fidelity))
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
     buffer_stage = None                                # the stage the stored rewards were priced for
     selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent)
@@ -227,6 +230,13 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     return result
 
 
+def validation_fidelity(tc: TrainConfig) -> fd.Fidelity:
+    """The world agent selection validates in: the training's rung; for "randomised", "realistic"
+    (a randomised rung drawn once for the validation batch would select for that one rung)."""
+    spec = fd.resolve(tc.fidelity)
+    return fd.RUNGS["realistic"] if isinstance(spec, fd.Randomised) else spec
+
+
 class Selection:
     """Agent selection (a decision; the paper selects agents but its procedure is lost): every
     `validate_every` env steps the current actor flies the seeded validation set, and the
@@ -242,7 +252,7 @@ class Selection:
     def validate(self, agent: TD3, step: int, phase: str, stage: int, selectable: bool) -> float:
         """Score the current actor at env step `step`; keep it if selectable and the best so far."""
         res = evaluate(actor_policy(agent), self.episodes, self.env_cfg.max_epsd_stps, self.tc.validation_seed,
-                       env_cfg=self.env_cfg, reward_cfg=self.reward_cfg)
+                       env_cfg=self.env_cfg, reward_cfg=self.reward_cfg, fidelity=validation_fidelity(self.tc))
         score = float(res["E"].mean())
         self.curve.append((step, phase, stage, score))
         if selectable and score < self.best_score:
@@ -274,9 +284,10 @@ def actor_policy(agent: TD3):
     return lambda s, O: agent.select_action(s)
 
 
-def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config()) -> TD3:
-    """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of)."""
-    agent = TD3(4, 2, 1.0, dataclasses.replace(td3_cfg, buffer_size=1))
+def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config(), env_cfg: EnvConfig = EnvConfig()) -> TD3:
+    """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of); `env_cfg`
+    the run's (its action_history sets the state size)."""
+    agent = TD3(state_dim(env_cfg), 2, 1.0, dataclasses.replace(td3_cfg, buffer_size=1))
     agent.actor.load_state_dict(actor_state)
     return agent
 

@@ -7,14 +7,16 @@ x = x_tag; relative quantities are target minus UAV, in the level heading frame.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+import fidelity as fd
 import quad_dynamics as qd
 import rewards as rw
 from scenarios import EpisodeSet, EpisodeSource, fixed_episodes, rp_starts
-from tag_camera import CameraConfig, TagDetector
+from tag_camera import CameraConfig, TagDetector, tag_corner_pixels
 
 
 @dataclass(frozen=True)
@@ -32,6 +34,13 @@ class EnvConfig:
     discount: float = 0.99                # must equal TD3Config.discount: prices the terminal endings
     exit_horizon_steps: int | None = None  # decision: leaving the area pays the worst step reward for this
                                            # many steps; None = for ever, r_worst / (1 - gamma) (README)
+    action_history: int = 0               # decision (issue 17, arm c): the last k actions appended to s_t, the
+                                          # standard remedy for delay; state 4 + 2k values; 0 = the paper's s_t
+
+
+def state_dim(cfg: EnvConfig) -> int:
+    """Length of the state vector s_t: (y, z, v_y, v_z) and the last `action_history` actions."""
+    return 4 + 2 * cfg.action_history
 
 
 @dataclass(frozen=True)
@@ -75,7 +84,8 @@ def pd_action(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -
 class TrackingEnv:
     """N UAVs tracking N tags; Gymnasium-style API without requiring gymnasium.
 
-    observation = state vector s_t = (y_rel, z_rel, vy_rel, vz_rel) (Sec. III.C), (N, 4)
+    observation = state vector s_t = (y_rel, z_rel, vy_rel, vz_rel) (Sec. III.C), (N, 4); with
+                  EnvConfig.action_history = k also the last k actions, newest first, (N, 4 + 2k)
     action      = (c_y, c_z) in [-1, 1]^2 (Sec. III.D), (N, 2); the PD flies x and yaw.
     info["O"]   = the 9-value observation O_t; also "detected", "true_rel", "success", "area_exceeded".
 
@@ -92,12 +102,19 @@ class TrackingEnv:
     info["reward_terms"] holds the components of each step reward (rewards.TERMS),
     so a stored transition can be priced again for another stage (`price`).
     There is no auto-reset: call reset() again.
+
+    `fidelity` (fidelity.py: a Fidelity, a rung name or a Randomised) perturbs the world: latency,
+    detection rate, odometry, wind, autopilot mismatch, tag pose, flight-driven dropout; the default
+    is today's simulator, bit for bit.  Its draws come from generators of its own, seeded by
+    reset(seed=) (or the constructor's seed); `fidelity_keys` (N,) makes episodes with equal keys
+    meet equal perturbations (fidelity.Perturbations).
     """
 
     def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
-                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None):
+                 pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None,
+                 fidelity=fd.NOMINAL, fidelity_keys=None):
         self.n, self.source = n, source
         self.env_steps = 0                              # steps since construction: the curriculum's clock
         self.agent = agent or rw.AGENTS["C"]
@@ -107,11 +124,15 @@ class TrackingEnv:
         self.stage = 3                                  # Algorithm 2 stage; the source sets it at reset
         self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
         self._r_worst, self._r_best = rw.reward_bounds(self.agent, reward_cfg)
+        self.fidelity, self.fidelity_keys = fd.resolve(fidelity), fidelity_keys
+        self.fidelity_rngs = None if seed is None or self.fidelity == fd.NOMINAL else fd.generators((seed, 1))
+        self.perturb = None                             # fidelity.Perturbations of the episodes; None: nominal
 
     # Gymnasium-style API ------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self.rng = np.random.default_rng(seed)
+            self.fidelity_rngs = None if self.fidelity == fd.NOMINAL else fd.generators((seed,))
         self.episodes, self.stage = self.source.draw(self.rng, self.n, self.env_steps)     # Algorithm 2 stage
         if len(self.episodes) != self.n:
             raise ValueError(f"the episode source gave {len(self.episodes)} episodes for {self.n} UAVs")
@@ -123,8 +144,10 @@ class TrackingEnv:
         self.rel_pos = tag - self.quad.pos                # measured (first fix is exact)
         self.rel_vel = np.zeros((self.n, 3))
         self.rel_acc = np.zeros((self.n, 3))
-        self.prev_drone_vel = self._drone_vel_heading()
+        self._reset_fidelity()
+        self.prev_drone_vel = self._odometry()
         self.last_detected = np.ones(self.n, bool)      # the first fix is a detection
+        self.last_actions = np.zeros((self.n, 2 * self.cfg.action_history))   # newest first
         info = self._info(self.last_detected, tag - self.quad.pos)
         return self._state(), info
 
@@ -138,14 +161,22 @@ class TrackingEnv:
         accel = pd_accel(self.observation(), self.pd_gains, cfg)    # PD owns x (and yaw below)
         accel[:, 1:] = cfg.max_accel_mps2 * action                  # TD3 (or the PD) owns y, z
         yaw_rate_cmd = -self.pd_gains.kp_yaw * self.quad.yaw
-        self.quad = qd.step(self.quad, accel, yaw_rate_cmd, cfg.dt_s, self.quad_cfg)
+        if self.perturb is None:
+            self.quad = qd.step(self.quad, accel, yaw_rate_cmd, cfg.dt_s, self.quad_cfg)
+        else:
+            self._fly(accel, yaw_rate_cmd)
         self.t_s += cfg.dt_s
         self.steps += 1
         self.env_steps += self.n
         tag = self.episodes.targets.position(self.t_s)
-        meas, detected = self.camera.measure(self.quad.pos, self.quad.roll, self.quad.pitch, self.quad.yaw, tag)
+        if self.perturb is None:
+            meas, detected = self.camera.measure(self.quad.pos, self.quad.roll, self.quad.pitch, self.quad.yaw, tag)
+        else:
+            meas, detected = self._camera_frame(tag)
         self._estimate(meas, detected)
         self.last_detected = detected
+        if cfg.action_history:
+            self.last_actions = np.concatenate([action, self.last_actions[:, :-2]], axis=1)
 
         yz, v_yz, a_yz = self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.rel_acc[:, 1:]
         terms = rw.reward_terms(yz, v_yz, a_yz, self.agent, self.reward_cfg)
@@ -176,6 +207,68 @@ class TrackingEnv:
         r = np.where(area_exceeded, exit_return, r)
         return (self.reward_cfg.reward_scale * r).astype(np.float32)
 
+    # fidelity (fidelity.py) --------------------------------------------------------
+    def _reset_fidelity(self) -> None:
+        """The episodes' perturbations: None for the nominal world (nothing is drawn or computed)."""
+        spec = self.fidelity
+        if spec == fd.NOMINAL:
+            self.perturb = None
+            return
+        if self.fidelity_rngs is None:                  # unseeded: spawned once from the env's stream
+            self.fidelity_rngs = fd.generators((int(self.rng.integers(2 ** 63)),))
+        fid = spec.draw(self.fidelity_rngs["rung"]) if isinstance(spec, fd.Randomised) else spec
+        if fid.nominal:
+            self.perturb = None
+            return
+        self.perturb = fd.Perturbations(fid, self.n, self.fidelity_rngs, self.cfg.dt_s, self.fidelity_keys)
+        self.plant_cfg = fid.plant(self.quad_cfg)
+        fd.frame_period_steps(fid.detection_rate_hz, self.cfg.dt_s)       # raises on a rate that does not divide
+        lag_steps, self.latency_substeps = fd.latency_split(fid.latency_s, self.cfg.dt_s, self.quad_cfg.physics_dt_s)
+        # R1: commands in flight, oldest first; before the first frame the UAV hovers (zero command)
+        self.commands = deque([np.zeros((self.n, 3))] * (lag_steps + 1), maxlen=lag_steps + 2)
+
+    def _fly(self, accel: np.ndarray, yaw_rate_cmd: np.ndarray) -> None:
+        """One control step of the perturbed world: the command of frame k - q holds from d after the
+        step starts, frame k - q - 1's before (R1); wind through the drag (R3); the true airframe (R4)."""
+        p = self.perturb
+        self.attitude_before = (self.quad.roll, self.quad.pitch)
+        self.commands.append(accel)
+        wind = p.wind_accel(self.plant_cfg)
+        fly = lambda q, a, t: qd.step(q, a, yaw_rate_cmd, t, self.plant_cfg, wind, p.thrust_gain)
+        if self.latency_substeps:
+            split_s = self.latency_substeps * self.plant_cfg.physics_dt_s
+            self.quad = fly(fly(self.quad, self.commands[0], split_s), self.commands[1], self.cfg.dt_s - split_s)
+        else:
+            self.quad = fly(self.quad, self.commands[1], self.cfg.dt_s)
+        p.advance()
+
+    def _camera_frame(self, tag: np.ndarray):
+        """One camera frame of the perturbed world: no frame between detections (R1's rate), the
+        flight's misses (R6), the pose solved from noisy corners by a misaligned camera (R5)."""
+        p, q, cam = self.perturb, self.quad, self.camera_cfg
+        fid, rel = p.fid, tag - self.quad.pos
+        blocked = None if p.frame_due(self.steps) else np.ones(self.n, bool)
+        if fid.flight_dropout:
+            dist = np.sqrt(np.sum(rel * rel, axis=1))
+            roll0, pitch0 = self.attitude_before
+            rate = np.sqrt(((q.roll - roll0) ** 2 + (q.pitch - pitch0) ** 2) / self.cfg.dt_s ** 2 + q.yaw_rate ** 2)
+            miss = p.flight_miss(rate, np.arccos(np.clip(rel[:, 0] / dist, -1, 1)), dist, cam.focal_px)
+            blocked = miss if blocked is None else blocked | miss
+        pose_error = None
+        if fid.corner_noise_px or fid.camera_misalignment_rad:
+            (r, pt, y), R_camera = fd.camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)
+            pixels, _ = tag_corner_pixels(q.pos, r, pt, y, tag, cam)
+            err = fd.tag_pose_error(pixels, p.corner_noise(), qd.rotation_matrix(q.roll, q.pitch, q.yaw), R_camera,
+                                    rel, cam.focal_px, 0.5 * cam.image_w_px, 0.5 * cam.image_h_px, cam.tag_side_m)
+            cy, sy = np.cos(q.yaw), np.sin(q.yaw)                  # world -> heading frame
+            pose_error = np.stack([cy * err[:, 0] + sy * err[:, 1], -sy * err[:, 0] + cy * err[:, 1], err[:, 2]], -1)
+        return self.camera.measure(q.pos, q.roll, q.pitch, q.yaw, tag, blocked, pose_error)
+
+    def _odometry(self) -> np.ndarray:
+        """The UAV's velocity in the heading frame as its odometry reports it (R2), (N, 3)."""
+        v = self._drone_vel_heading()
+        return v if self.perturb is None else self.perturb.odometry(v)
+
     # internals ------------------------------------------------------------------
     def _estimate(self, meas: np.ndarray, detected: np.ndarray) -> None:
         """Relative position / velocity / acceleration estimate from the camera.
@@ -188,7 +281,7 @@ class TrackingEnv:
         filtered finite difference of the velocity estimate.
         """
         cfg, dt = self.cfg, self.cfg.dt_s
-        v_drone = self._drone_vel_heading()
+        v_drone = self._odometry()
         vel_pred = self.rel_vel - (v_drone - self.prev_drone_vel)
         pos_pred = self.rel_pos + vel_pred * dt
         residual = np.where(detected[:, None], meas - pos_pred, 0.0)
@@ -210,7 +303,10 @@ class TrackingEnv:
         return np.concatenate([self.rel_pos, self.rel_vel, self.rel_acc], axis=1)
 
     def _state(self) -> np.ndarray:
-        """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4)."""
+        """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4), then the last action_history actions (N, 2k)."""
+        if self.cfg.action_history:
+            return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.last_actions],
+                                  axis=1).astype(np.float32)
         return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1).astype(np.float32)
 
     def _info(self, detected, true_rel, success=None, area_exceeded=None) -> dict:
@@ -232,10 +328,16 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     (MaxRelPos, 100 cm in y and 80 cm in z), the largest error any UAV still
     in the area can have, so losing the target never scores better than
     tracking it, on either axis.
+
+    `env_kwargs` go to TrackingEnv, e.g. fidelity= a rung (fidelity.RUNGS) to fly in a perturbed world
+    whose draws are seeded by `seed` as well.  A policy with a `reset(n)` method (a stateful controller,
+    e.g. PIDPolicy's integrator) is reset first.
     """
     env = TrackingEnv(len(episodes), episodes, max_steps=steps, **env_kwargs)
     s, info = env.reset(seed=seed)
     n = len(episodes)
+    if hasattr(policy, "reset"):
+        policy.reset(n)
     alive = np.ones(n, bool)
     err_true = np.zeros((steps, n, 2))
     err_meas = np.zeros((steps, n, 2))
@@ -265,18 +367,82 @@ def pd_policy(gains: PDGains, cfg: EnvConfig = EnvConfig()):
     return lambda s, O: pd_action(O, gains, cfg)
 
 
-def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),
-            seed: int = 0) -> PDGains:
-    """The tuned classical baseline: y-z PD gains by grid search on the RP starts
-    (fixed target), all (kp, kd, start) combinations flown as one vectorised batch."""
-    grid = np.array([(kp, kd) for kp in kp_grid for kd in kd_grid])       # (G, 2)
+@dataclass(frozen=True)
+class PIDGains:
+    """y-z PID on the measured relative state: a = Kp e + Ki integral(e) + Kd de/dt per axis (y, z)."""
+    kp: tuple = (1.0, 1.0)                # 1/s^2
+    ki: tuple = (0.0, 0.0)                # 1/s^3
+    kd: tuple = (1.0, 1.0)                # 1/s
+    integral_max_mps2: float = 1.0        # decision: anti-windup clamp |Ki integral(e)| <= this (half the action range)
+
+
+class PIDPolicy:
+    """A y-z PID as a policy of `evaluate` (the PD still flies x and yaw, as for every agent).
+
+    The integrator is state: `reset(n)` (called by `evaluate`) zeroes it for n episodes.  Anti-windup
+    by conditional integration (the error is not integrated while the command is saturated in its
+    direction) and a clamp of the integral term.  kp, ki, kd may be (N, 2) arrays (the gain search)."""
+
+    def __init__(self, gains: PIDGains, cfg: EnvConfig = EnvConfig(), kp=None, ki=None, kd=None):
+        self.gains, self.cfg = gains, cfg
+        self.kp = np.asarray(gains.kp if kp is None else kp, float)
+        self.ki = np.asarray(gains.ki if ki is None else ki, float)
+        self.kd = np.asarray(gains.kd if kd is None else kd, float)
+        self.integral = None
+
+    def reset(self, n: int) -> None:
+        self.integral = np.zeros((n, 2))                               # integral of e, m s
+
+    def __call__(self, s: np.ndarray, O: np.ndarray) -> np.ndarray:
+        if self.integral is None or len(self.integral) != len(O):
+            self.reset(len(O))
+        e, de = O[:, 1:3], O[:, 4:6]
+        u = self.kp * e + self.ki * self.integral + self.kd * de       # commanded acceleration, m/s^2
+        a_max = self.cfg.max_accel_mps2
+        saturated = (np.abs(u) >= a_max) & (np.sign(u) == np.sign(e))
+        self.integral = np.where(saturated, self.integral, self.integral + e * self.cfg.dt_s)
+        i_max = self.gains.integral_max_mps2 / np.maximum(self.ki, 1e-12)
+        self.integral = np.clip(self.integral, -i_max, i_max)
+        return np.clip(u / a_max, -1.0, 1.0)
+
+
+def _tuning_batch(cfg: EnvConfig, n_gains: int, fidelity) -> tuple:
+    """The gain searches' episodes: the RP starts, once for the nominal world (today's search); four
+    times under a perturbed one (its draws vary per episode), each gain flying the same draws (keys)."""
     starts = rp_starts()
-    g_idx = np.repeat(np.arange(len(grid)), len(starts))
-    episodes = fixed_episodes(np.tile(starts, (len(grid), 1)), cfg)
+    replicas = 1 if fd.resolve(fidelity) == fd.NOMINAL else 4
+    per_gain = np.tile(starts, (replicas, 1))
+    episodes = fixed_episodes(np.tile(per_gain, (n_gains, 1)), cfg)
+    keys = np.tile(np.arange(len(per_gain)), n_gains)
+    return episodes, len(per_gain), ({} if replicas == 1 else {"fidelity": fidelity, "fidelity_keys": keys})
+
+
+def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),
+            seed: int = 0, fidelity=fd.NOMINAL) -> PDGains:
+    """The tuned classical baseline: y-z PD gains by grid search on the RP starts
+    (fixed target), all (kp, kd, start) combinations flown as one vectorised batch.  With `fidelity`
+    (a rung) the search is flown in that world: the PD re-tuned for it, as an engineer would on the UAV."""
+    grid = np.array([(kp, kd) for kp in kp_grid for kd in kd_grid])       # (G, 2)
+    episodes, per_gain, fid_kwargs = _tuning_batch(cfg, len(grid), fidelity)
+    g_idx = np.repeat(np.arange(len(grid)), per_gain)
     base = PDGains()
     kp = np.c_[np.full(len(g_idx), base.kp[0]), grid[g_idx, 0], grid[g_idx, 0]]
     kd = np.c_[np.full(len(g_idx), base.kd[0]), grid[g_idx, 1], grid[g_idx, 1]]
-    res = evaluate(lambda s, O: pd_action(O, base, cfg, kp, kd), episodes, cfg.max_epsd_stps, seed)
-    score = res["E"].mean(axis=1).reshape(len(grid), len(starts)).mean(axis=1)
+    res = evaluate(lambda s, O: pd_action(O, base, cfg, kp, kd), episodes, cfg.max_epsd_stps, seed, **fid_kwargs)
+    score = res["E"].mean(axis=1).reshape(len(grid), per_gain).mean(axis=1)
     kp_best, kd_best = grid[int(np.argmin(score))]
     return PDGains(kp=(base.kp[0], kp_best, kp_best), kd=(base.kd[0], kd_best, kd_best), kp_yaw=base.kp_yaw)
+
+
+def tune_pid(cfg: EnvConfig = EnvConfig(), kp_grid=(1, 2, 4, 8, 16, 32), kd_grid=(1, 2, 4, 8),
+             ki_grid=(0.5, 1, 2, 4, 8), seed: int = 0, fidelity=fd.NOMINAL) -> PIDGains:
+    """The tuned PID baseline: (kp, ki, kd) for y and z by the same search as tune_pd (RP starts, fixed
+    target, one vectorised batch; under `fidelity`, in that world)."""
+    grid = np.array([(kp, ki, kd) for kp in kp_grid for ki in ki_grid for kd in kd_grid])    # (G, 3)
+    episodes, per_gain, fid_kwargs = _tuning_batch(cfg, len(grid), fidelity)
+    g = grid[np.repeat(np.arange(len(grid)), per_gain)]
+    policy = PIDPolicy(PIDGains(), cfg, kp=g[:, [0, 0]], ki=g[:, [1, 1]], kd=g[:, [2, 2]])
+    res = evaluate(policy, episodes, cfg.max_epsd_stps, seed, **fid_kwargs)
+    score = res["E"].mean(axis=1).reshape(len(grid), per_gain).mean(axis=1)
+    kp, ki, kd = (float(v) for v in grid[int(np.argmin(score))])
+    return PIDGains(kp=(kp, kp), ki=(ki, ki), kd=(kd, kd))

@@ -32,6 +32,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
+import fidelity as fd
 import rewards as rw
 import tag_camera
 import training as trn
@@ -56,10 +57,12 @@ AREA_MARGIN_M = 0.5
 SPEED_BOUND_MPS = 4.0
 
 
-def observation_high(reward_cfg: rw.RewardConfig = rw.RewardConfig()) -> np.ndarray:
-    """Upper bounds of (y, z, v_y, v_z) (the lower ones are their negatives), float32."""
+def observation_high(reward_cfg: rw.RewardConfig = rw.RewardConfig(), action_history: int = 0) -> np.ndarray:
+    """Upper bounds of (y, z, v_y, v_z) and of the last `action_history` actions (1 each; the lower
+    bounds are their negatives), float32."""
     y_m, z_m = reward_cfg.max_rel_pos_m
-    return np.array([y_m + AREA_MARGIN_M, z_m + AREA_MARGIN_M, SPEED_BOUND_MPS, SPEED_BOUND_MPS], np.float32)
+    return np.array([y_m + AREA_MARGIN_M, z_m + AREA_MARGIN_M, SPEED_BOUND_MPS, SPEED_BOUND_MPS]
+                    + [1.0] * (2 * action_history), np.float32)
 
 
 # --------------------------------------------------------------------------- the picture (render_mode="rgb_array")
@@ -129,7 +132,7 @@ class _Task:
 
     def _build(self, n: int, agent: str, training: str, total_steps: int | None, pd_explr_stps: int | None,
                discount: float | None, reward_scale: float | None, train_cfg: trn.TrainConfig,
-               env_cfg: ut.EnvConfig, reward_cfg: rw.RewardConfig) -> None:
+               env_cfg: ut.EnvConfig, reward_cfg: rw.RewardConfig, fidelity=None) -> None:
         if agent not in rw.AGENTS:
             raise ValueError(f"unknown agent {agent!r}: use one of {' '.join(rw.AGENTS)} (Table 4)")
         for name, value, ok, need in (
@@ -144,16 +147,20 @@ class _Task:
             train_cfg = train_cfg.with_budget(total_steps)
         if pd_explr_stps is not None:
             train_cfg = dataclasses.replace(train_cfg, pd_explr_stps=pd_explr_stps)
+        if fidelity is not None:        # a rung name (fidelity.RUNGS, "randomised") or a fidelity.Fidelity
+            fd.resolve(fidelity)        # raises ValueError naming the rungs
+            train_cfg = dataclasses.replace(train_cfg, fidelity=fidelity) if isinstance(fidelity, str) else train_cfg
+        self.fidelity = fd.resolve(train_cfg.fidelity if fidelity is None else fidelity)
         if discount is not None:
             env_cfg = dataclasses.replace(env_cfg, discount=discount)
         if reward_scale is not None:
             reward_cfg = dataclasses.replace(reward_cfg, reward_scale=reward_scale)
         self.agent, self.training, self.train_cfg = rw.AGENTS[agent], training, train_cfg
         self.curriculum = trn.Curriculum(training, train_cfg, env_cfg)    # raises on a training other than F/FM
-        self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg)
+        self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg, fidelity=self.fidelity)
         self.discount, self.reward_scale = env_cfg.discount, reward_cfg.reward_scale
         self.pd_explr_stps, self.pd_explr_noise = train_cfg.pd_explr_stps, train_cfg.pd_explr_noise
-        self._high = observation_high(reward_cfg)
+        self._high = observation_high(reward_cfg, env_cfg.action_history)
         self._warned = False
 
     @property
@@ -196,7 +203,7 @@ class _Task:
         past = np.any(out != s, axis=-1) & counts
         if not self._warned and np.any(past):
             self._warned = True
-            warnings.warn(f"an observation {s[past].reshape(-1, 4)[0].tolist()} left the declared bounds "
+            warnings.warn(f"an observation {s[past].reshape(-1, len(self._high))[0].tolist()} left the declared bounds "
                           f"{self._high.tolist()} and was clipped (uavtrack_gym: observation bounds); "
                           "warned once per environment")
         return out
@@ -211,6 +218,9 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     terminated   success on a fixed target, or leaving the area; truncated: MaxEpsdStps (200 steps)
     info         "O" (9,), "detected", "true_rel" (3,), "success", "area_exceeded", "stage", "moving";
                  after a step also "reward_terms" (6,), the parts of the reward (rewards.TERMS)
+    fidelity     a rung of the fidelity ladder (fidelity.RUNGS name, "randomised", or a fidelity.Fidelity) to
+                 train in (default: train_cfg.fidelity, "nominal"); env_cfg.action_history = k appends the
+                 last k actions to the observation (4 + 2k values)
     Episodes come from the curriculum (reset options are not used); `reset(seed=)` seeds np_random,
     which draws the episodes and the camera's noise.  The defaults are the paper's run: 20 000 steps,
     5 000 of PD exploration; `total_steps` alone also sets pd_explr_stps = min(5 000, total_steps / 4).
@@ -220,12 +230,12 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     def __init__(self, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
                  pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
                  train_cfg: trn.TrainConfig = trn.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
-                 reward_cfg: rw.RewardConfig = rw.RewardConfig(), render_mode: str | None = None):
+                 reward_cfg: rw.RewardConfig = rw.RewardConfig(), render_mode: str | None = None, fidelity=None):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
         self._build(1, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg, env_cfg,
-                    reward_cfg)
+                    reward_cfg, fidelity)
         self.observation_space = spaces.Box(-self._high, self._high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._ended = True
@@ -234,6 +244,8 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self.tracking_env.rng = self.np_random          # one generator: Gymnasium's, seeded by reset(seed=)
+        if seed is not None:                            # the fidelity's generators are spawned from it anew
+            self.tracking_env.fidelity_rngs = None
         s, info = self.tracking_env.reset()
         self._ended = False
         self._trail = []
@@ -278,10 +290,10 @@ class UAVTrackBatch(_Task):
     def __init__(self, num_envs: int, agent: str = "MLAE", training: str = "F", total_steps: int | None = None,
                  pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
                  train_cfg: trn.TrainConfig = trn.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
-                 reward_cfg: rw.RewardConfig = rw.RewardConfig()):
+                 reward_cfg: rw.RewardConfig = rw.RewardConfig(), fidelity=None):
         self.num_envs = num_envs
         self._build(num_envs, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg,
-                    env_cfg, reward_cfg)
+                    env_cfg, reward_cfg, fidelity)
         self.single_observation_space = spaces.Box(-self._high, self._high, dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
@@ -297,6 +309,7 @@ class UAVTrackBatch(_Task):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         if seed is not None or self.np_random is None:
             self.np_random = np.random.default_rng(seed)     # the same stream as Gymnasium's seeding
+            self.tracking_env.fidelity_rngs = None
         self.tracking_env.rng = self.np_random
         s, info = self.tracking_env.reset()
         self._active = np.ones(self.num_envs, bool)

@@ -1,0 +1,292 @@
+"""Fidelity: how the world departs from the idealised simulator (issue 17's ladder), as configuration.
+
+Today's simulator has no delay between the camera frame and the command, exact UAV velocity as
+odometry, no wind, an autopilot that is exactly the model, a tag pose with small Gaussian noise and
+dropout independent of the flight.  `Fidelity` names each departure in SI units; `RUNGS` are the
+named levels of the ladder (R1-R6 and `realistic`, the middle level of each at once).  `Fidelity()`
+is `nominal`, today's simulator bit for bit: the env then consumes the same random numbers and does
+the same arithmetic (tested), because every perturbation is skipped, not applied at zero.
+
+The perturbations are drawn by `Perturbations`, from generators of their own (one per process:
+wind, odometry, autopilot, tag pose, dropout), seeded by the episode set's seed (for the tests: the
+scenario's test seed), so the camera's stream and thus the nominal noise stay what they are, every
+agent meets the same wind, bias and misses, and two rungs that share a process share its draws.
+Pure functions hold the formulas (latency split, OU gust step, pose solve, dropout law); the
+TrackingEnv (uavtrack.py) composes them.  Vectorised over a leading episode axis N.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from quad_dynamics import QuadConfig, rotation_matrix
+
+STREAMS = ("wind", "odometry", "autopilot", "tag_pose", "dropout", "rung")   # one generator each
+FIDELITY_STREAM = 17                       # seed word that keeps these generators apart from the env's
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    """The world's perturbations; every default is today's simulator (no perturbation)."""
+    # R1 perception.  PX4's EKF2_EV_DELAY (vision-to-IMU delay) defaults to 175 ms (ekf2_params);
+    # AprilTag detection runs at 2-15 Hz on small onboard computers (issue 17's survey), 10 Hz here.
+    latency_s: float = 0.0                 # camera frame -> applied command; a multiple of the 0.01 s physics substep
+    detection_rate_hz: float = 10.0        # camera frames per second; must divide the 10 Hz control rate
+    # R2 odometry: the UAV's own velocity the tracker predicts with (TrackingEnv._estimate).
+    odometry_noise_mps: float = 0.0        # white noise std per axis (VIO/EKF velocity: 0.01-0.1 m/s; PX4 EKF2_EVV_NOISE 0.1)
+    odometry_bias_walk_mps_sqrt_s: float = 0.0   # random-walk bias: its std grows as this * sqrt(t)
+    # R3 wind, acting through the drag: a wind w adds (k_d/m) w to the acceleration.
+    wind_mean_mps: float = 0.0             # horizontal mean wind (light air to light breeze: 0-1.5 m/s)
+    wind_direction_rad: float | None = None   # None: uniform per episode; 0 = +x, pi/2 = +y (lateral)
+    gust_sigma_mps: float = 0.0            # Ornstein-Uhlenbeck gusts: stationary std per horizontal axis
+    gust_tau_s: float = 1.0                # their correlation time (issue 17: 0.3-1 s)
+    gust_vertical_ratio: float = 0.5       # MIL-F-8785C low altitude: sigma_w/sigma_u = (0.177 + 0.000823 h_ft)^0.4 = 0.5 at 1 m
+    # R4 autopilot mismatch: the true airframe differs from the model the controllers were made on.
+    tau_attitude_s: float | None = None    # roll/pitch lag (model 0.15 s; ArduCopter input TC 0.15 s, Crazyflie 0.12-0.2 s)
+    tau_thrust_s: float | None = None      # collective-thrust lag (model 0.05 s)
+    hover_thrust_error: float = 0.0        # true thrust / commanded - 1, sign drawn per episode (battery sag, mass: +-5-10 %)
+    # R5 tag pose: the pose solved from noisy corner pixels, so the depth error grows as range^2.
+    corner_noise_px: float = 0.0           # std of each corner coordinate (AprilTag corners: 0.3-1 px)
+    camera_misalignment_rad: float = 0.0   # fixed camera-IMU misalignment, random axis per episode (~1 deg)
+    # R6 dropout from the flight: a miss probability on top of the Gilbert-Elliott bursts (tag_camera).
+    flight_dropout: bool = False           # miss = 1 - (1 - p_blur)(1 - p_angle)(1 - p_range), each a linear ramp
+    exposure_s: float = 0.01               # decision: indoor exposure; blur = focal * body rate * exposure (px)
+    blur_ok_px: float = 1.0                # decision: tag36h11 is 8 cells across, 5 px a cell at 1.5 m: blur
+    blur_fail_px: float = 5.0              # of one cell (5 px) kills the decoding, below 1 px none
+    view_angle_ok_rad: float = float(np.deg2rad(40.0))    # decision: AprilTag detects well to ~40 deg off-axis ...
+    view_angle_fail_rad: float = float(np.deg2rad(75.0))  # ... and hardly beyond ~75 deg (Olson 2011, Fig. 8)
+    range_ok_m: float = 1.5                # decision: the tag is 41 px at 1.5 m (the x distance kept) ...
+    range_fail_m: float = 6.0              # ... and 10 px (CameraConfig.min_tag_px) at 6 m
+
+    @property
+    def nominal(self) -> bool:
+        return self == NOMINAL
+
+    def plant(self, quad_cfg: QuadConfig) -> QuadConfig:
+        """The true airframe's configuration (R4's lags), from the model's."""
+        changes = {k: v for k, v in (("tau_attitude_s", self.tau_attitude_s), ("tau_thrust_s", self.tau_thrust_s))
+                   if v is not None}
+        return dataclasses.replace(quad_cfg, **changes) if changes else quad_cfg
+
+
+NOMINAL = Fidelity()
+
+
+@dataclass(frozen=True)
+class Randomised:
+    """Domain randomisation: at each reset one of `rungs` (names of RUNGS) is drawn for the whole batch
+    (one episode when training, N = 1); the perturbations of that rung are then drawn as usual."""
+    rungs: tuple
+
+    def draw(self, rng: np.random.Generator) -> Fidelity:
+        return RUNGS[self.rungs[int(rng.integers(len(self.rungs)))]]
+
+
+MIDDLE = dict(latency_s=0.1, odometry_noise_mps=0.05, odometry_bias_walk_mps_sqrt_s=0.01, wind_mean_mps=0.75,
+              gust_sigma_mps=1.0, gust_tau_s=0.5, tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05,
+              corner_noise_px=0.5, camera_misalignment_rad=float(np.deg2rad(1.0)), flight_dropout=True)
+
+RUNGS = {
+    "nominal": NOMINAL,
+    # R1 perception latency and rate
+    "latency_50ms": Fidelity(latency_s=0.05),
+    "latency_100ms": Fidelity(latency_s=0.1),
+    "latency_150ms": Fidelity(latency_s=0.15),
+    "rate_5hz": Fidelity(detection_rate_hz=5.0),
+    "rate_2hz": Fidelity(detection_rate_hz=2.0),
+    # R2 odometry
+    "odometry_0.01": Fidelity(odometry_noise_mps=0.01, odometry_bias_walk_mps_sqrt_s=0.002),
+    "odometry_0.05": Fidelity(odometry_noise_mps=0.05, odometry_bias_walk_mps_sqrt_s=0.01),
+    "odometry_0.1": Fidelity(odometry_noise_mps=0.1, odometry_bias_walk_mps_sqrt_s=0.02),
+    # R3 wind: mean plus gusts
+    "wind_0.5": Fidelity(wind_mean_mps=0.0, gust_sigma_mps=0.5, gust_tau_s=1.0),
+    "wind_1.0": Fidelity(wind_mean_mps=0.75, gust_sigma_mps=1.0, gust_tau_s=0.5),
+    "wind_1.5": Fidelity(wind_mean_mps=1.5, gust_sigma_mps=1.5, gust_tau_s=0.3),
+    # R4 autopilot mismatch
+    "autopilot_0.1": Fidelity(tau_attitude_s=0.1, tau_thrust_s=0.03, hover_thrust_error=0.05),
+    "autopilot_0.2": Fidelity(tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05),
+    "autopilot_0.3": Fidelity(tau_attitude_s=0.3, tau_thrust_s=0.1, hover_thrust_error=0.1),
+    # R5 tag pose
+    "tag_pose_0.3": Fidelity(corner_noise_px=0.3, camera_misalignment_rad=float(np.deg2rad(0.5))),
+    "tag_pose_0.5": Fidelity(corner_noise_px=0.5, camera_misalignment_rad=float(np.deg2rad(1.0))),
+    "tag_pose_1.0": Fidelity(corner_noise_px=1.0, camera_misalignment_rad=float(np.deg2rad(2.0))),
+    # R6 dropout from the flight
+    "dropout_flight": Fidelity(flight_dropout=True),
+    "dropout_flight_slow": Fidelity(flight_dropout=True, exposure_s=0.02),
+    # all at once: the middle level of each
+    "realistic": Fidelity(**MIDDLE),
+}
+LADDER = {                                 # the rungs of each perturbation, in order of level (for figures)
+    "latency": ("nominal", "latency_50ms", "latency_100ms", "latency_150ms"),
+    "rate": ("nominal", "rate_5hz", "rate_2hz"),
+    "odometry": ("nominal", "odometry_0.01", "odometry_0.05", "odometry_0.1"),
+    "wind": ("nominal", "wind_0.5", "wind_1.0", "wind_1.5"),
+    "autopilot": ("nominal", "autopilot_0.1", "autopilot_0.2", "autopilot_0.3"),
+    "tag_pose": ("nominal", "tag_pose_0.3", "tag_pose_0.5", "tag_pose_1.0"),
+    "dropout": ("nominal", "dropout_flight", "dropout_flight_slow"),
+}
+RANDOMISED = Randomised(tuple(r for r in RUNGS if r != "realistic"))   # "randomised": a rung per episode
+
+
+def resolve(fidelity) -> Fidelity | Randomised:
+    """A Fidelity, a Randomised, or a rung name (RUNGS, or "randomised"); a bad name raises ValueError."""
+    if isinstance(fidelity, (Fidelity, Randomised)):
+        return fidelity
+    if isinstance(fidelity, str):
+        if fidelity == "randomised":
+            return RANDOMISED
+        if fidelity in RUNGS:
+            return RUNGS[fidelity]
+    raise ValueError(f"unknown fidelity {fidelity!r}: use a fidelity.Fidelity or one of the rungs "
+                     f"{', '.join([*RUNGS, 'randomised'])}")
+
+
+# --------------------------------------------------------------------------- formulas
+
+def latency_split(latency_s: float, dt_s: float, physics_dt_s: float) -> tuple[int, int]:
+    """A delay d = q dt + r as (q control steps of queue, r in physics substeps): for the first r of
+    each step the command of frame k - q - 1 still holds, then frame k - q's (R1)."""
+    substeps = latency_s / physics_dt_s
+    if latency_s < 0 or abs(substeps - round(substeps)) > 1e-6:
+        raise ValueError(f"latency_s must be a non-negative multiple of the {physics_dt_s} s physics substep, "
+                         f"got {latency_s}")
+    per_step = int(round(dt_s / physics_dt_s))
+    q, r = divmod(int(round(substeps)), per_step)
+    return q, r
+
+
+def frame_period_steps(detection_rate_hz: float, dt_s: float) -> int:
+    """Control steps between camera frames: 10 Hz -> 1, 5 Hz -> 2, 2 Hz -> 5."""
+    period = 1.0 / (detection_rate_hz * dt_s) if detection_rate_hz > 0 else 0.0
+    if period < 1 - 1e-9 or abs(period - round(period)) > 1e-6:
+        raise ValueError(f"detection_rate_hz must divide the {1 / dt_s:g} Hz control rate, got {detection_rate_hz}")
+    return int(round(period))
+
+
+def ou_step(w: np.ndarray, sigma: np.ndarray, tau_s: float, dt_s: float, normal: np.ndarray) -> np.ndarray:
+    """Exact Ornstein-Uhlenbeck step: w' = w e^{-dt/tau} + sigma sqrt(1 - e^{-2 dt/tau}) n, with `normal`
+    n ~ N(0, 1) of w's shape, so w stays N(0, sigma^2) with autocorrelation e^{-|lag|/tau}."""
+    phi = np.exp(-dt_s / tau_s)
+    return w * phi + sigma * np.sqrt(1.0 - phi * phi) * normal
+
+
+def pose_from_corners(pixels: np.ndarray, focal_px: float, cx_px: float, cy_px: float, tag_side_m: float):
+    """Tag centre in the camera (body) frame (N, 3) from its corner pixels (N, 4, 2), for a near
+    fronto-parallel tag: depth = f L / side_px, lateral = -(u_c - c_x) depth / f (tag_camera's
+    pinhole: optical axis body +x, u to body -y, v to body -z)."""
+    u, v = pixels[..., 0], pixels[..., 1]
+    side_px = np.mean(np.hypot(u - np.roll(u, 1, axis=1), v - np.roll(v, 1, axis=1)), axis=1)
+    depth = focal_px * tag_side_m / side_px
+    return np.stack([depth, -(u.mean(axis=1) - cx_px) * depth / focal_px,
+                     -(v.mean(axis=1) - cy_px) * depth / focal_px], axis=-1)
+
+
+def ramp(x, ok, fail):
+    """0 below `ok`, 1 above `fail`, linear in between."""
+    return np.clip((np.asarray(x, float) - ok) / (fail - ok), 0.0, 1.0)
+
+
+def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, fid: Fidelity, focal_px: float):
+    """R6: the probability that a frame is missed because of the flight: motion blur (focal x body rate
+    x exposure, px), the view angle off the tag's normal and the range, each a linear ramp."""
+    blur_px = focal_px * np.asarray(body_rate_radps) * fid.exposure_s
+    keep = ((1 - ramp(blur_px, fid.blur_ok_px, fid.blur_fail_px))
+            * (1 - ramp(view_angle_rad, fid.view_angle_ok_rad, fid.view_angle_fail_rad))
+            * (1 - ramp(range_m, fid.range_ok_m, fid.range_fail_m)))
+    return 1.0 - keep
+
+
+# --------------------------------------------------------------------------- the processes of N episodes
+
+def generators(seed_words: tuple) -> dict:
+    """One generator per process (STREAMS), seeded by `seed_words` and kept apart from the env's stream."""
+    return {s: np.random.default_rng([*seed_words, FIDELITY_STREAM, i]) for i, s in enumerate(STREAMS)}
+
+
+class Perturbations:
+    """The perturbation processes of N episodes under one Fidelity, drawn from `rngs` (`generators`).
+
+    `keys` (N,) ints: episodes with the same key meet the same perturbations (the gain searches fly
+    every gain on the same draws); default each episode its own.  Per-episode draws are made once;
+    per-step draws every control step, always the same count, so every agent meets the same ones."""
+
+    def __init__(self, fid: Fidelity, n: int, rngs: dict, dt_s: float, keys=None):
+        self.fid, self.n, self.dt_s, self.rng = fid, n, dt_s, rngs
+        self.keys = np.arange(n) if keys is None else np.asarray(keys, int)
+        if self.keys.shape != (n,):
+            raise ValueError(f"fidelity keys must be one int per episode, shape ({n},); got {self.keys.shape}")
+        self.m = int(self.keys.max()) + 1
+        k = self.keys
+        # R3: mean wind in a random (or given) horizontal direction, gusts started stationary
+        theta = self.rng["wind"].uniform(0, 2 * np.pi, self.m)[k] if fid.wind_direction_rad is None \
+            else np.full(n, fid.wind_direction_rad)
+        self.wind_mean = fid.wind_mean_mps * np.stack([np.cos(theta), np.sin(theta), np.zeros(n)], -1)   # (N, 3)
+        self.gust_sigma = fid.gust_sigma_mps * np.array([1.0, 1.0, fid.gust_vertical_ratio])
+        self.gust = self.gust_sigma * self.rng["wind"].standard_normal((self.m, 3))[k]                   # (N, 3)
+        # R2: the bias starts at zero and walks
+        self.odometry_bias = np.zeros((n, 3))
+        # R4: thrust gain 1 +- error, the sign per episode
+        sign = np.where(self.rng["autopilot"].random(self.m) < 0.5, -1.0, 1.0)[k]
+        self.thrust_gain = 1.0 + fid.hover_thrust_error * sign if fid.hover_thrust_error else None
+        # R5: camera attitude offset, a fixed small rotation about a random axis (as Euler offsets)
+        axis = self.rng["tag_pose"].standard_normal((self.m, 3))[k]
+        self.misalignment = fid.camera_misalignment_rad * axis / np.linalg.norm(axis, axis=1, keepdims=True)
+
+    @property
+    def has_wind(self) -> bool:
+        return bool(self.fid.wind_mean_mps or self.fid.gust_sigma_mps)
+
+    def wind_accel(self, quad_cfg: QuadConfig) -> np.ndarray | None:
+        """The wind's acceleration through the drag, (k_d/m) w, world frame (N, 3); None without wind."""
+        if not self.has_wind:
+            return None
+        return (quad_cfg.drag_coeff_kgps / quad_cfg.mass_kg) * (self.wind_mean + self.gust)
+
+    def advance(self) -> None:
+        """One control step of the gust and the odometry bias (their draws are made with or without them)."""
+        f, dt = self.fid, self.dt_s
+        if f.gust_sigma_mps:
+            self.gust = ou_step(self.gust, self.gust_sigma, f.gust_tau_s, dt, self._normal("wind", 3))
+        if f.odometry_bias_walk_mps_sqrt_s:
+            self.odometry_bias = self.odometry_bias + f.odometry_bias_walk_mps_sqrt_s * np.sqrt(dt) * \
+                self._normal("odometry", 3)
+
+    def odometry(self, v_true: np.ndarray) -> np.ndarray:
+        """The UAV's velocity as its odometry reports it, (N, 3): truth + bias + white noise."""
+        if not (self.fid.odometry_noise_mps or self.fid.odometry_bias_walk_mps_sqrt_s):
+            return v_true
+        return v_true + self.odometry_bias + self.fid.odometry_noise_mps * self._normal("odometry", 3)
+
+    def frame_due(self, step: int) -> bool:
+        """A camera frame at this control step (R1's detection rate)."""
+        return step % frame_period_steps(self.fid.detection_rate_hz, self.dt_s) == 0
+
+    def flight_miss(self, body_rate_radps, view_angle_rad, range_m, focal_px: float) -> np.ndarray:
+        """R6: which frames the flight makes miss, (N,) bool."""
+        u = self.rng["dropout"].random(self.m)[self.keys]
+        return u < flight_miss_probability(body_rate_radps, view_angle_rad, range_m, self.fid, focal_px)
+
+    def corner_noise(self) -> np.ndarray:
+        return self.fid.corner_noise_px * self._normal("tag_pose", 4, 2)
+
+    def _normal(self, stream: str, *shape) -> np.ndarray:
+        return self.rng[stream].standard_normal((self.m, *shape))[self.keys]
+
+
+def tag_pose_error(pixels, noise_px, R_believed, R_camera, rel_world, focal_px, cx_px, cy_px, tag_side_m):
+    """R5: the error of the solved tag position, world frame (N, 3).  The camera (attitude R_camera,
+    misaligned from the autopilot's R_believed) sees the corners at `pixels` (N, 4, 2) plus `noise_px`;
+    the pose solved from them is propagated as solve(noisy) - solve(true) (the solver's own
+    approximation cancels), and rotated to the world with the attitude the estimator believes."""
+    c_cam = np.einsum("nji,nj->ni", R_camera, rel_world)                     # R_camera^T rel: the true pose
+    solve = lambda px: pose_from_corners(px, focal_px, cx_px, cy_px, tag_side_m)
+    c_hat = c_cam + solve(pixels + noise_px) - solve(pixels)
+    return np.einsum("nij,nj->ni", R_believed, c_hat) - rel_world
+
+
+def camera_attitude(roll, pitch, yaw, misalignment):
+    """The misaligned camera's Euler angles and rotation matrix (N, 3, 3)."""
+    r, p, y = roll + misalignment[:, 0], pitch + misalignment[:, 1], yaw + misalignment[:, 2]
+    return (r, p, y), rotation_matrix(r, p, y)
