@@ -1,0 +1,199 @@
+"""The fidelity study (issue 17): every stored actor and the classical baselines re-tested on every
+rung of the fidelity ladder (fidelity.RUNGS), and every claim judged again at each rung.
+
+    python -m experiments.fidelity                        # results/paper's actors, every rung
+    python -m experiments.fidelity --grid results/paper --rungs nominal latency_100ms --out /tmp/f
+
+For each rung: each run's selected actor (runs/<run>/actor.pt) flies the rung's test episodes
+(paper_tests.score: >= 32 per scenario, the test seeds seeding the rung's draws too, so every agent
+meets the same wind, bias and misses), and so do four baselines: the paper's PD, the tuned PD of
+the grid (tuned in the nominal world), the PD re-tuned in the rung (uavtrack.tune_pd(fidelity=),
+as an engineer would tune it on the real UAV) and a PID tuned in the rung (uavtrack.tune_pid).
+Written resumably, one file per rung x run (a finished file is skipped):
+  <out>/<rung>/runs/<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json,
+  <out>/<rung>/results.csv (the rung's rows merged, store.RESULT_FIELDS),
+then <out>/summary.md (each claim's verdict at each rung; the cells beside the paper's Tables 5-7)
+and <out>/error_vs_level.png.  A run trained in another world (TrainConfig.fidelity, or
+EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with the frozen agents.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import fidelity as fd
+import paper_tests
+import training as trn
+import uavtrack as ut
+from experiments import claims, store, verdicts
+from experiments.store import RESULT_FIELDS, RunDir
+
+BASELINE_LABELS = ("PD", "PD-tuned", "PD-retuned", "PID-tuned")
+# The paper's median errors (cm, Y / Z) that survived in our copy (Tables 5-7, quoted in claims.py).
+PAPER_CELLS = {("MLAE", "F", "fixed"): (39.5, 51.4), ("MLAE", "FM", "fixed"): (125.4, 122.8),
+               ("MLA", "FM", "fixed"): (64.9, 114.0), ("MLAE", "F", "square"): (43.3, 54.4),
+               ("MLA", "FM", "square"): (80.0, 118.1), ("PD", "F", "square"): (300.0, 319.0),
+               ("CAE", "F", "blinking"): (51.6, None), ("MLE", "F", "blinking"): (None, 52.8),
+               ("CAE", "FM", "blinking"): (60.6, None), ("CE", "FM", "blinking"): (None, 56.1)}
+
+
+def arm_label(agent: str, tc: trn.TrainConfig, env_cfg: ut.EnvConfig) -> str:
+    """An agent's label in the study: its Table 4 label, marked when it was trained in another world."""
+    label = agent if tc.fidelity == "nominal" else f"{agent}@{tc.fidelity}"
+    return label + (f"+h{env_cfg.action_history}" if env_cfg.action_history else "")
+
+
+def retest_run(run: RunDir, rung: str, n_test: int) -> list:
+    """A stored run's selected actor flown on a rung's test episodes: rows of results.csv."""
+    ckpt = run.load_checkpoint()
+    tc, _, env_cfg, td3_cfg = store.configs(ckpt["settings"])
+    policy = trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg, env_cfg))
+    return paper_tests.score(policy, n_test, arm_label(ckpt["agent"], tc, env_cfg), ckpt["training"],
+                             ckpt["seed"], fidelity=rung, env_cfg=env_cfg)
+
+
+def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
+    """(rows, gains) of the four baselines on a rung: the paper's PD, the grid's tuned PD, and the PD
+    and PID tuned in the rung."""
+    retuned, pid = ut.tune_pd(fidelity=rung), ut.tune_pid(fidelity=rung)
+    policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), ut.PIDPolicy(pid))
+    rows = []
+    for label, policy in zip(BASELINE_LABELS, policies):
+        rows += paper_tests.score(policy, n_test, label, "-", 0, fidelity=rung)
+    return rows, {"PD-tuned": asdict(tuned), "PD-retuned": asdict(retuned), "PID-tuned": asdict(pid)}
+
+
+def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None = None) -> None:
+    """Every rung x (run with an actor in `grids`) x baselines, skipping the files already written."""
+    found = [RunDir(p.parent) for g in grids for p in sorted((Path(g) / "runs").glob("*/actor.pt"))
+             if runs is None or p.parent.name in runs]
+    tuned_json = Path(grids[0]) / "runs" / "baselines" / "tuned_pd.json"
+    tuned = ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v
+                          for k, v in json.loads(tuned_json.read_text()).items()}) if tuned_json.exists() \
+        else ut.tune_pd()
+    for rung in rungs:
+        fd.resolve(rung)                          # a bad name stops before anything is flown
+        d = out / rung
+        (d / "runs").mkdir(parents=True, exist_ok=True)
+        t0, done = time.perf_counter(), 0
+        if not (d / "baselines.csv").exists():
+            rows, gains = baseline_rows(rung, n_test, tuned)
+            store.write_json(d / "tuned.json", gains)
+            store.write_csv(d / "baselines.csv", rows, RESULT_FIELDS)
+        for run in found:
+            path = d / "runs" / f"{run.path.parent.parent.name}__{run.name}.csv"
+            if not path.exists():
+                store.write_csv(path, retest_run(run, rung, n_test), RESULT_FIELDS)
+                done += 1
+        rows = store.read_rows(d / "baselines.csv")
+        for p in sorted((d / "runs").glob("*.csv")):
+            rows += store.read_rows(p)
+        store.check_unique_episodes(rows, d / "results.csv")
+        store.write_csv(d / "results.csv", rows, RESULT_FIELDS)
+        print(f"[{rung}] {done} run(s) re-tested, {len(found) - done} earlier, in {time.perf_counter() - t0:.1f} s",
+              flush=True)
+
+
+# --------------------------------------------------------------------------- summary
+
+def verdict_of(cells: verdicts.Cells, claim) -> str:
+    """A claim's verdict at one rung: the one place that reads verdicts.judge's answer."""
+    judged = verdicts.judge(cells, claim)
+    if judged is None:
+        return "n/a"
+    return getattr(judged, "verdict", None) or judged[2]
+
+
+def cell_text(cells: verdicts.Cells, agent: str, training: str, scenario: str) -> str:
+    keys = [(agent, training, scenario, ax) for ax in ("y", "z")]
+    return " / ".join(f"{cells.point(k):.1f}" if k in cells else "-" for k in keys)
+
+
+def summary(out: Path, rungs: list, command: str) -> str:
+    """summary.md: the claims at each rung, the calibration cells beside the paper's, the figure."""
+    cells = {r: verdicts.Cells(store.read_rows(out / r / "results.csv")) for r in rungs
+             if (out / r / "results.csv").exists()}
+    rungs = list(cells)
+    lines = [f"# Fidelity ladder: verdicts at each rung\n\nMade by `{command}` (experiments/fidelity.py). "
+             "Rungs: fidelity.RUNGS; verdicts: experiments.verdicts.judge on each rung's rows.\n",
+             "| claim | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    for claim in claims.paper_claims():
+        lines.append(f"| {claim.text} | " + " | ".join(verdict_of(cells[r], claim) for r in rungs) + " |")
+    lines += ["", "## Calibration: our cells (E_y / E_z, cm; median over seeds of per-seed medians) beside the "
+              "paper's Tables 5-7", "", "| cell | paper | " + " | ".join(rungs) + " |", "|---|---|" + "---|" * len(rungs)]
+    for (agent, training, scenario), (py, pz) in PAPER_CELLS.items():
+        paper = " / ".join("-" if v is None else f"{v:.1f}" for v in (py, pz))
+        lines.append(f"| {agent}-{training} {scenario} | {paper} | "
+                     + " | ".join(cell_text(cells[r], agent, training, scenario) for r in rungs) + " |")
+    lines += ["", "## Baselines (mean of E_y and E_z cells, cm)", "",
+              "| baseline, scenario | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    for b in BASELINE_LABELS:
+        for scenario in paper_tests.SCENARIOS:
+            lines.append(f"| {b}, {scenario} | " + " | ".join(cell_text(cells[r], b, "F", scenario) for r in rungs)
+                         + " |")
+    lines += ["", f"Figure: `error_vs_level.png` (mean E over the three scenarios, per agent family and "
+              "baseline, against each perturbation's level)."]
+    md = "\n".join(lines) + "\n"
+    store.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    figure(cells, out / "error_vs_level.png", command)
+    return md
+
+
+def figure(cells: dict, path: Path, command: str) -> None:
+    """Mean E (the three scenarios' mean cells) against the level of each perturbation (fidelity.LADDER)."""
+    from experiments.figures import plt, save
+    families = sorted({k[:2] for c in cells.values() for k in c.data})
+    ladders = {name: [r for r in rungs if r in cells] for name, rungs in fd.LADDER.items()}
+    ladders = {k: v for k, v in ladders.items() if len(v) > 1}
+    if not ladders:
+        return
+    fig, axes = plt.subplots(1, len(ladders), figsize=(3.2 * len(ladders), 3.6), squeeze=False)
+    for ax, (name, rungs) in zip(axes[0], ladders.items()):
+        for agent, training in families:
+            if agent in BASELINE_LABELS and training == "FM":
+                continue
+            keys = [(agent, training, s, "mean") for s in paper_tests.SCENARIOS]
+            ys = [sum(cells[r].point(k) for k in keys) / 3 if all(k in cells[r] for k in keys) else float("nan")
+                  for r in rungs]
+            label = agent if agent in BASELINE_LABELS else f"{agent}-{training}"
+            ax.plot(range(len(rungs)), ys, marker="o", ls="--" if agent in BASELINE_LABELS else "-", label=label)
+        ax.set_xticks(range(len(rungs)), [r.replace(f"{name}_", "") for r in rungs], rotation=45, fontsize=7)
+        ax.set_title(name)
+        ax.set_yscale("log")
+    axes[0][0].set_ylabel("mean E, cm")
+    axes[0][-1].legend(fontsize=6)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    save(fig, path, command)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--grid", nargs="+", default=["results/paper"], help="results folders whose runs/*/actor.pt to re-test")
+    p.add_argument("--rungs", nargs="+", default=list(fd.RUNGS), help="rungs (fidelity.RUNGS; default: all)")
+    p.add_argument("--runs", nargs="+", help="only these runs (e.g. MLAE-F-s0)")
+    p.add_argument("--n-test", type=int, default=32, help="test episodes per scenario (default: 32)")
+    p.add_argument("--out", default="results/fidelity")
+    p.add_argument("--summary-only", action="store_true", help="write summary.md and the figure from the files there")
+    a = p.parse_args(argv)
+    try:
+        for r in a.rungs:
+            fd.resolve(r)
+        if a.n_test < 1:
+            raise ValueError(f"--n-test must be positive, got {a.n_test}")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out)
+    command = "python -m experiments.fidelity " + " ".join(argv if argv is not None else sys.argv[1:])
+    if not a.summary_only:
+        retest(a.grid, a.rungs, out, a.n_test, a.runs)
+    print(summary(out, a.rungs, command))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
