@@ -129,7 +129,7 @@ def summary(out: Path, rungs: list, command: str) -> str:
         paper = " / ".join("-" if v is None else f"{v:.1f}" for v in (py, pz))
         lines.append(f"| {agent}-{training} {scenario} | {paper} | "
                      + " | ".join(cell_text(cells[r], agent, training, scenario) for r in rungs) + " |")
-    lines += ["", "## Baselines (mean of E_y and E_z cells, cm)", "",
+    lines += ["", "## Baselines (E_y / E_z cells, cm)", "",
               "| baseline, scenario | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
     for b in BASELINE_LABELS:
         for scenario in paper_tests.SCENARIOS:
