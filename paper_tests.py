@@ -22,7 +22,7 @@ import scenarios as sc
 import uavtrack as ut
 
 SCENARIOS = sc.SCENARIOS                         # Sec. IV.A-C (owned by scenarios.py)
-BASELINES = ("PD", "PD-tuned")                   # the paper's PD, and the PD with gains tuned by uavtrack.tune_pd
+BASELINES = ("PD", "PD-tuned")                   # the paper's PD, and the PD with gains tuned by baselines.tune_pd
 FIELDS = ["agent", "training", "seed", "scenario", "episode", "E_y", "E_z", "E_y_meas", "E_z_meas", "exited"]
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]

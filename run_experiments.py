@@ -26,6 +26,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 import fidelity as fd
+import baselines
 import paper_tests
 import rewards as rw
 import scenarios as sc
@@ -96,14 +97,14 @@ class Progress:
               flush=True)
 
 
-def baselines(base: RunDir, n_test: int) -> None:
+def fly_baselines(base: RunDir, n_test: int) -> None:
     """The paper's PD and the tuned classical baseline (paper_tests.BASELINES), on the same test
     episodes as every agent: reused if stored (and made alike), else flown and stored."""
     if base.finished():
         store.check_baselines(base, n_test)
         return
     base.path.mkdir(parents=True, exist_ok=True)
-    tuned = ut.tune_pd()
+    tuned = baselines.tune_pd()
     rows = []
     for label, gains in zip(paper_tests.BASELINES, (ut.PDGains(), tuned)):
         rows += paper_tests.score(ut.pd_policy(gains), n_test, label, "-", 0)
@@ -340,7 +341,7 @@ def run(a: argparse.Namespace, argv) -> int:
     print(f"{len(jobs)} run(s) to do, {min(a.jobs, max(len(jobs), 1))} at a time: {trained} to train "
           f"({tc.total_steps} env steps), {len(jobs) - trained} trained earlier, only to test; testing on "
           f"{n_test} episodes per scenario", flush=True)
-    baselines(RunDir(out / "runs" / "baselines"), n_test)
+    fly_baselines(RunDir(out / "runs" / "baselines"), n_test)
     if jobs:
         run_pool(jobs, min(a.jobs, len(jobs)))
     if a.no_report:

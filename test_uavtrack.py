@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings, strategies as st
+import baselines
 import fidelity as fd
 import quad_dynamics as qd
 import tag_camera as camera
@@ -775,27 +776,6 @@ def test_uavtrack_an_exit_counts_for_the_rest_of_the_episode_even_if_the_uav_fli
     np.testing.assert_allclose(res["E"][0], 100 * np.sqrt(np.mean(res["series"]["scored"][:, 0] ** 2, axis=0)))
 
 
-def test_uavtrack_tune_pd_returns_the_gains_that_flew_best():
-    # Re-fly the returned gains and their grid neighbours on the RP starts, one evaluate per gain set:
-    # the returned set must score no worse than any neighbour, with the search's own score.
-    kp_grid, kd_grid = (2.0, 4.0, 8.0, 16.0, 32.0), (2.0, 4.0, 8.0, 16.0)
-    best = ut.tune_pd(kp_grid=kp_grid, kd_grid=kd_grid)
-    starts, cfg = sc.rp_starts(), ut.EnvConfig()
-
-    def flown(kp, kd):
-        g = ut.PDGains(kp=(1.0, kp, kp), kd=(1.0, kd, kd))
-        return float(ut.evaluate(ut.pd_policy(g), sc.fixed_episodes(starts, cfg), cfg.max_epsd_stps, 0)["E"].mean())
-
-    kp, kd = best.kp[1], best.kd[1]
-    assert best.kp[1] == best.kp[2] and best.kd[1] == best.kd[2] and best.kp[0] == best.kd[0] == 1.0
-    i, j = kp_grid.index(kp), kd_grid.index(kd)
-    neighbours = [(kp_grid[a], kd_grid[b]) for a, b in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1))
-                  if 0 <= a < len(kp_grid) and 0 <= b < len(kd_grid)]
-    assert neighbours
-    mine = flown(kp, kd)
-    assert all(mine <= flown(a, b) for a, b in neighbours)
-
-
 def test_uavtrack_tracking_env_refuses_non_finite_and_wrong_shape_actions():
     env = ut.TrackingEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()))
     env.reset(seed=0)
@@ -938,12 +918,12 @@ def test_fidelity_constant_wind_gives_the_pd_its_offset_a_over_kp_and_the_pid_re
                                         record=True)["series"]["true_rel"][-50:, :, 0].mean()
     assert abs(offset(ut.pd_policy(ut.PDGains())) - (-0.3 / 1.0)) < 0.01
     assert abs(offset(ut.pd_policy(ut.PDGains(kp=(1, 16, 16), kd=(1, 8, 8)))) - (-0.3 / 16)) < 0.005
-    pid = ut.PIDPolicy(ut.PIDGains(kp=(1.0, 1.0), ki=(0.5, 0.5), kd=(1.0, 1.0)))
+    pid = baselines.PIDPolicy(baselines.PIDGains(kp=(1.0, 1.0), ki=(0.5, 0.5), kd=(1.0, 1.0)))
     assert abs(offset(pid)) < 0.01
 
 
 def test_fidelity_pid_resets_with_each_evaluation_and_is_bounded():
-    pid = ut.PIDPolicy(ut.PIDGains(kp=(1.0, 1.0), ki=(2.0, 2.0), kd=(1.0, 1.0), integral_max_mps2=0.5))
+    pid = baselines.PIDPolicy(baselines.PIDGains(kp=(1.0, 1.0), ki=(2.0, 2.0), kd=(1.0, 1.0), integral_max_mps2=0.5))
     eps = sc.paper_test_episodes("fixed", 4, ut.EnvConfig())
     first = ut.evaluate(pid, eps, 50, seed=1)["E"]
     assert np.all(np.abs(pid.ki * pid.integral) <= 0.5 + 1e-12)
@@ -1021,6 +1001,31 @@ def test_fidelity_action_history_appends_the_last_actions_newest_first():
     s = env.step(a2)[0]
     np.testing.assert_allclose(s[:, 4:], np.c_[a2, a1], atol=1e-6)
     assert ut.TrackingEnv(2, sc.paper_test_episodes("fixed", 2, cfg)).reset(seed=0)[0].shape == (2, 4)
+
+
+# =============================================================================
+# baselines
+# =============================================================================
+
+def test_baselines_tune_pd_returns_the_gains_that_flew_best():
+    # Re-fly the returned gains and their grid neighbours on the RP starts, one evaluate per gain set:
+    # the returned set must score no worse than any neighbour, with the search's own score.
+    kp_grid, kd_grid = (2.0, 4.0, 8.0, 16.0, 32.0), (2.0, 4.0, 8.0, 16.0)
+    best = baselines.tune_pd(kp_grid=kp_grid, kd_grid=kd_grid)
+    starts, cfg = sc.rp_starts(), ut.EnvConfig()
+
+    def flown(kp, kd):
+        g = ut.PDGains(kp=(1.0, kp, kp), kd=(1.0, kd, kd))
+        return float(ut.evaluate(ut.pd_policy(g), sc.fixed_episodes(starts, cfg), cfg.max_epsd_stps, 0)["E"].mean())
+
+    kp, kd = best.kp[1], best.kd[1]
+    assert best.kp[1] == best.kp[2] and best.kd[1] == best.kd[2] and best.kp[0] == best.kd[0] == 1.0
+    i, j = kp_grid.index(kp), kd_grid.index(kd)
+    neighbours = [(kp_grid[a], kd_grid[b]) for a, b in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1))
+                  if 0 <= a < len(kp_grid) and 0 <= b < len(kd_grid)]
+    assert neighbours
+    mine = flown(kp, kd)
+    assert all(mine <= flown(a, b) for a, b in neighbours)
 
 
 # =============================================================================
@@ -2461,7 +2466,7 @@ def test_run_experiments_checkpoints_from_tests_another_folders_runs_on_more_epi
 LAYERS = {
     "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "fidelity": 1, "uavtrack": 2,   # the world
     "nets": 3, "td3": 4,                                                                        # the learner
-    "training": 5, "paper_tests": 6, "uavtrack_gym": 7,                                         # composed
+    "baselines": 3, "training": 5, "paper_tests": 6, "uavtrack_gym": 7,                                         # composed
     "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.provenance": 8,
     "experiments.reference_td3": 8, "experiments.benchmark": 9, "experiments.animate": 9,
     "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,

@@ -15,7 +15,7 @@ import numpy as np
 import fidelity as fd
 import quad_dynamics as qd
 import rewards as rw
-from scenarios import EpisodeSet, EpisodeSource, fixed_episodes, rp_starts
+from scenarios import EpisodeSet, EpisodeSource
 from tag_camera import CameraConfig, TagDetector, tag_corner_pixels
 
 
@@ -370,84 +370,3 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
 
 def pd_policy(gains: PDGains, cfg: EnvConfig = EnvConfig()):
     return lambda s, O: pd_action(O, gains, cfg)
-
-
-@dataclass(frozen=True)
-class PIDGains:
-    """y-z PID on the measured relative state: a = Kp e + Ki integral(e) + Kd de/dt per axis (y, z)."""
-    kp: tuple = (1.0, 1.0)                # 1/s^2
-    ki: tuple = (0.0, 0.0)                # 1/s^3
-    kd: tuple = (1.0, 1.0)                # 1/s
-    integral_max_mps2: float = 1.0        # decision: anti-windup clamp |Ki integral(e)| <= this (half the action range)
-
-
-class PIDPolicy:
-    """A y-z PID as a policy of `evaluate` (the PD still flies x and yaw, as for every agent).
-
-    The integrator is state: `reset(n)` (called by `evaluate`) zeroes it for n episodes.  Anti-windup
-    by conditional integration (the error is not integrated while the command is saturated in its
-    direction) and a clamp of the integral term.  kp, ki, kd may be (N, 2) arrays (the gain search)."""
-
-    def __init__(self, gains: PIDGains, cfg: EnvConfig = EnvConfig(), kp=None, ki=None, kd=None):
-        self.gains, self.cfg = gains, cfg
-        self.kp = np.asarray(gains.kp if kp is None else kp, float)
-        self.ki = np.asarray(gains.ki if ki is None else ki, float)
-        self.kd = np.asarray(gains.kd if kd is None else kd, float)
-        self.integral = None
-
-    def reset(self, n: int) -> None:
-        self.integral = np.zeros((n, 2))                               # integral of e, m s
-
-    def __call__(self, s: np.ndarray, O: np.ndarray) -> np.ndarray:
-        if self.integral is None or len(self.integral) != len(O):
-            self.reset(len(O))
-        e, de = O[:, 1:3], O[:, 4:6]
-        u = self.kp * e + self.ki * self.integral + self.kd * de       # commanded acceleration, m/s^2
-        a_max = self.cfg.max_accel_mps2
-        saturated = (np.abs(u) >= a_max) & (np.sign(u) == np.sign(e))
-        self.integral = np.where(saturated, self.integral, self.integral + e * self.cfg.dt_s)
-        i_max = self.gains.integral_max_mps2 / np.maximum(self.ki, 1e-12)
-        self.integral = np.clip(self.integral, -i_max, i_max)
-        return np.clip(u / a_max, -1.0, 1.0)
-
-
-def _tuning_batch(cfg: EnvConfig, n_gains: int, fidelity) -> tuple:
-    """The gain searches' episodes: the RP starts, once for the nominal world (today's search); four
-    times under a perturbed one (its draws vary per episode), each gain flying the same draws (keys)."""
-    starts = rp_starts()
-    replicas = 1 if fd.resolve(fidelity) == fd.NOMINAL else 4
-    per_gain = np.tile(starts, (replicas, 1))
-    episodes = fixed_episodes(np.tile(per_gain, (n_gains, 1)), cfg)
-    keys = np.tile(np.arange(len(per_gain)), n_gains)
-    return episodes, len(per_gain), ({} if replicas == 1 else {"fidelity": fidelity, "fidelity_keys": keys})
-
-
-def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),
-            seed: int = 0, fidelity=fd.NOMINAL) -> PDGains:
-    """The tuned classical baseline: y-z PD gains by grid search on the RP starts
-    (fixed target), all (kp, kd, start) combinations flown as one vectorised batch.  With `fidelity`
-    (a rung) the search is flown in that world: the PD re-tuned for it, as an engineer would on the UAV."""
-    grid = np.array([(kp, kd) for kp in kp_grid for kd in kd_grid])       # (G, 2)
-    episodes, per_gain, fid_kwargs = _tuning_batch(cfg, len(grid), fidelity)
-    g_idx = np.repeat(np.arange(len(grid)), per_gain)
-    base = PDGains()
-    kp = np.c_[np.full(len(g_idx), base.kp[0]), grid[g_idx, 0], grid[g_idx, 0]]
-    kd = np.c_[np.full(len(g_idx), base.kd[0]), grid[g_idx, 1], grid[g_idx, 1]]
-    res = evaluate(lambda s, O: pd_action(O, base, cfg, kp, kd), episodes, cfg.max_epsd_stps, seed, **fid_kwargs)
-    score = res["E"].mean(axis=1).reshape(len(grid), per_gain).mean(axis=1)
-    kp_best, kd_best = grid[int(np.argmin(score))]
-    return PDGains(kp=(base.kp[0], kp_best, kp_best), kd=(base.kd[0], kd_best, kd_best), kp_yaw=base.kp_yaw)
-
-
-def tune_pid(cfg: EnvConfig = EnvConfig(), kp_grid=(1, 2, 4, 8, 16, 32), kd_grid=(1, 2, 4, 8),
-             ki_grid=(0.5, 1, 2, 4, 8), seed: int = 0, fidelity=fd.NOMINAL) -> PIDGains:
-    """The tuned PID baseline: (kp, ki, kd) for y and z by the same search as tune_pd (RP starts, fixed
-    target, one vectorised batch; under `fidelity`, in that world)."""
-    grid = np.array([(kp, ki, kd) for kp in kp_grid for ki in ki_grid for kd in kd_grid])    # (G, 3)
-    episodes, per_gain, fid_kwargs = _tuning_batch(cfg, len(grid), fidelity)
-    g = grid[np.repeat(np.arange(len(grid)), per_gain)]
-    policy = PIDPolicy(PIDGains(), cfg, kp=g[:, [0, 0]], ki=g[:, [1, 1]], kd=g[:, [2, 2]])
-    res = evaluate(policy, episodes, cfg.max_epsd_stps, seed, **fid_kwargs)
-    score = res["E"].mean(axis=1).reshape(len(grid), per_gain).mean(axis=1)
-    kp, ki, kd = (float(v) for v in grid[int(np.argmin(score))])
-    return PIDGains(kp=(kp, kp), ki=(ki, ki), kd=(kd, kd))

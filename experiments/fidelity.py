@@ -7,8 +7,8 @@ rung of the fidelity ladder (fidelity.RUNGS), and every claim judged again at ea
 For each rung: each run's selected actor (runs/<run>/actor.pt) flies the rung's test episodes
 (paper_tests.score: >= 32 per scenario, the test seeds seeding the rung's draws too, so every agent
 meets the same wind, bias and misses), and so do four baselines: the paper's PD, the tuned PD of
-the grid (tuned in the nominal world), the PD re-tuned in the rung (uavtrack.tune_pd(fidelity=),
-as an engineer would tune it on the real UAV) and a PID tuned in the rung (uavtrack.tune_pid).
+the grid (tuned in the nominal world), the PD re-tuned in the rung (baselines.tune_pd(fidelity=),
+as an engineer would tune it on the real UAV) and a PID tuned in the rung (baselines.tune_pid).
 Written resumably, one file per rung x run (a finished file is skipped):
   <out>/<rung>/runs/<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json,
   <out>/<rung>/results.csv (the rung's rows merged, store.RESULT_FIELDS),
@@ -25,6 +25,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import baselines
 import fidelity as fd
 import paper_tests
 import training as trn
@@ -59,8 +60,8 @@ def retest_run(run: RunDir, rung: str, n_test: int) -> list:
 def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
     """(rows, gains) of the four baselines on a rung: the paper's PD, the grid's tuned PD, and the PD
     and PID tuned in the rung."""
-    retuned, pid = ut.tune_pd(fidelity=rung), ut.tune_pid(fidelity=rung)
-    policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), ut.PIDPolicy(pid))
+    retuned, pid = baselines.tune_pd(fidelity=rung), baselines.tune_pid(fidelity=rung)
+    policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), baselines.PIDPolicy(pid))
     rows = []
     for label, policy in zip(BASELINE_LABELS, policies):
         rows += paper_tests.score(policy, n_test, label, "-", 0, fidelity=rung)
@@ -74,7 +75,7 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
     tuned_json = Path(grids[0]) / "runs" / "baselines" / "tuned_pd.json"
     tuned = ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v
                           for k, v in json.loads(tuned_json.read_text()).items()}) if tuned_json.exists() \
-        else ut.tune_pd()
+        else baselines.tune_pd()
     for rung in rungs:
         fd.resolve(rung)                          # a bad name stops before anything is flown
         d = out / rung

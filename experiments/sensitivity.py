@@ -46,7 +46,7 @@ GUESS = (1.0, 0.5)                                     # our guess at the paper'
 
 def pd_gains(omega: float, zeta: float) -> ut.PDGains:
     """y-z gains of a PD loop a = Kp e + Kd de/dt with natural frequency omega and damping zeta
-    (Kp = omega^2, Kd = 2 zeta omega; x and yaw keep the paper-PD guess, as in tune_pd)."""
+    (Kp = omega^2, Kd = 2 zeta omega; x and yaw keep the paper-PD guess, as in baselines.tune_pd)."""
     base = ut.PDGains()
     kp, kd = omega ** 2, 2 * zeta * omega
     return ut.PDGains(kp=(base.kp[0], kp, kp), kd=(base.kd[0], kd, kd), kp_yaw=base.kp_yaw)
