@@ -1,4 +1,4 @@
-"""Fidelity: how the world departs from the idealised simulator (issue 17's ladder), as configuration.
+"""Fidelity: how the world departs from the idealised simulator (the fidelity ladder), as configuration.
 
 Today's simulator has no delay between the camera frame and the command, exact UAV velocity as
 odometry, no wind, an autopilot that is exactly the model, a tag pose with small Gaussian noise and
@@ -31,7 +31,7 @@ FIDELITY_STREAM = 17                       # seed word that keeps these generato
 class Fidelity:
     """The world's perturbations; every default is today's simulator (no perturbation)."""
     # R1 perception.  PX4's EKF2_EV_DELAY (vision-to-IMU delay) defaults to 175 ms (ekf2_params);
-    # AprilTag detection runs at 2-15 Hz on small onboard computers (issue 17's survey), 10 Hz here.
+    # AprilTag detection runs at 2-15 Hz on small onboard computers, 10 Hz here.
     latency_s: float = 0.0                 # camera frame -> applied command; a multiple of the 0.01 s physics substep
     detection_rate_hz: float = 10.0        # camera frames per second; must divide the 10 Hz control rate
     # R2 odometry: the UAV's own velocity the tracker predicts with (TrackingEnv._estimate).
@@ -41,7 +41,7 @@ class Fidelity:
     wind_mean_mps: float = 0.0             # horizontal mean wind (light air to light breeze: 0-1.5 m/s)
     wind_direction_rad: float | None = None   # None: uniform per episode; 0 = +x, pi/2 = +y (lateral)
     gust_sigma_mps: float = 0.0            # Ornstein-Uhlenbeck gusts: stationary std per horizontal axis
-    gust_tau_s: float = 1.0                # their correlation time (issue 17: 0.3-1 s)
+    gust_tau_s: float = 1.0                # their correlation time (a 0.3-1 s range)
     gust_vertical_ratio: float = 0.5       # MIL-F-8785C low altitude: sigma_w/sigma_u = (0.177 + 0.000823 h_ft)^0.4 = 0.5 at 1 m
     # R4 autopilot mismatch: the true airframe differs from the model the controllers were made on.
     tau_attitude_s: float | None = None    # roll/pitch lag (model 0.15 s; ArduCopter input TC 0.15 s, Crazyflie 0.12-0.2 s)

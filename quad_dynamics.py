@@ -93,15 +93,16 @@ def body_z_axis(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndar
 def rotation_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """ZYX Euler rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll), shape (N, 3, 3).
 
-    Its columns are the body axes in the world frame; the third is body_z_axis."""
+    Its columns are the body axes in the world frame; the third is body_z_axis, written out here
+    with the camera's own order of the products ((cy sp) cr, not cy (sp cr)): the two round
+    differently in the last bit, and every committed result was made with each as it stands."""
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
     R = np.empty(np.shape(roll) + (3, 3))
-    R[..., 0, 0], R[..., 0, 1] = cy * cp, cy * sp * sr - sy * cr
-    R[..., 1, 0], R[..., 1, 1] = sy * cp, sy * sp * sr + cy * cr
-    R[..., 2, 0], R[..., 2, 1] = -sp, cp * sr
-    R[..., :, 2] = body_z_axis(roll, pitch, yaw)
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -sp, cp * sr, cp * cr
     return R
 
 

@@ -182,7 +182,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, nargs="+", help="explicit train seeds (instead of --seeds)")
     p.add_argument("--steps", type=int, help=f"env steps per training run (default: {trn.TrainConfig().total_steps})")
     p.add_argument("--reward-scale", type=float, default=rw.RewardConfig().reward_scale,
-                   help="uniform reward scale for every agent (default: %(default)s; see README)")
+                   help="uniform reward scale for every agent (default: %(default)s; see docs/decisions.md)")
     p.add_argument("--penalty-scale", type=float, default=1.0,
                    help="multiply the penalty weights w_p, w_v, w_a (sensitivity study; default: %(default)s)")
     p.add_argument("--exit-price-factor", type=float, default=1.0,
@@ -203,7 +203,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "of retraining them, e.g. to test a finished grid on more --test-episodes; a checkpoint "
                         "made with other settings is refused")
     p.add_argument("--bf16", action="store_true",
-                   help="hidden-layer matmuls in bfloat16 (opt-in, faster on CPUs with AMX; see README, performance)")
+                   help="hidden-layer matmuls in bfloat16 (opt-in, faster on CPUs with AMX; see docs/performance.md)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="training processes side by side")
     p.add_argument("--out", help="output folder (default: results/, or results/quick with --quick)")
     p.add_argument("--quick", action="store_true", help="smoke run: tiny budget, same code path")

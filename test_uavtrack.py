@@ -11,14 +11,18 @@ One file, as the layout fixes it, in sections that follow the modules in the
 order of their layers (the world, the learner, training, the public faces, the
 experiments package, the command line, and last the layers of the import graph
 themselves); each test is named test_<module>_<behaviour>.  Shared helpers and
-the one tiny training configuration (TINY) are at the top.
+the tiny training configuration TINY are at the top (the training section adds
+SMALL_RUN, whose stage boundaries its tests read).
 """
 
 from __future__ import annotations
+
+import ast
 import copy
 import csv
-import json
 import dataclasses
+import hashlib
+import json
 import math
 import os
 import shutil
@@ -26,37 +30,33 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 from statistics import NormalDist
+
+import gymnasium
 import numpy as np
 import pytest
 import torch
+from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings, strategies as st
+
 import baselines
 import fidelity as fd
+import paper_tests
 import quad_dynamics as qd
-import tag_camera as camera
-from experiments import claims, design, store
-from experiments import report
-from experiments import verdicts
 import rewards as rw
+import run_experiments as rx
 import scenarios as sc
+import tag_camera as camera
+import td3 as td3_module
 import training as trn
 import uavtrack as ut
-import td3 as td3_module
-from td3 import TD3, TD3Config
-import run_experiments as rx
-import warnings
-import gymnasium
-from gymnasium.utils.env_checker import check_env
-import paper_tests
-import run_experiments
 import uavtrack_gym as ug
-from td3 import ReplayBuffer
-
-# =============================================================================
-# shared helpers and configurations
-# =============================================================================
+from experiments import benchmark, budget, claims, design, provenance, report, sensitivity, stability, store, verdicts
+from experiments.reference_td3 import ReferenceTD3, load_stacked
+from nets import Adam, StackedMLP
+from td3 import ReplayBuffer, TD3, TD3Config
 
 HERE = Path(__file__).resolve().parent
 
@@ -922,14 +922,6 @@ def test_fidelity_constant_wind_gives_the_pd_its_offset_a_over_kp_and_the_pid_re
     assert abs(offset(pid)) < 0.01
 
 
-def test_fidelity_pid_resets_with_each_evaluation_and_is_bounded():
-    pid = baselines.PIDPolicy(baselines.PIDGains(kp=(1.0, 1.0), ki=(2.0, 2.0), kd=(1.0, 1.0), integral_max_mps2=0.5))
-    eps = sc.paper_test_episodes("fixed", 4, ut.EnvConfig())
-    first = ut.evaluate(pid, eps, 50, seed=1)["E"]
-    assert np.all(np.abs(pid.ki * pid.integral) <= 0.5 + 1e-12)
-    np.testing.assert_array_equal(ut.evaluate(pid, eps, 50, seed=1)["E"], first)   # reset: the same again
-
-
 def test_fidelity_odometry_bias_is_a_random_walk_with_variance_proportional_to_t():
     walk = 0.02                                                          # m/s per sqrt(s)
     p = fd.Perturbations(fd.Fidelity(odometry_bias_walk_mps_sqrt_s=walk), 8000, fd.generators((0,)), dt_s=0.1)
@@ -1007,9 +999,17 @@ def test_fidelity_action_history_appends_the_last_actions_newest_first():
 # baselines
 # =============================================================================
 
+def test_baselines_pid_resets_with_each_evaluation_and_is_bounded():
+    pid = baselines.PIDPolicy(baselines.PIDGains(kp=(1.0, 1.0), ki=(2.0, 2.0), kd=(1.0, 1.0), integral_max_mps2=0.5))
+    eps = sc.paper_test_episodes("fixed", 4, ut.EnvConfig())
+    first = ut.evaluate(pid, eps, 50, seed=1)["E"]
+    assert np.all(np.abs(pid.ki * pid.integral) <= 0.5 + 1e-12)
+    np.testing.assert_array_equal(ut.evaluate(pid, eps, 50, seed=1)["E"], first)   # reset: the same again
+
+
 def test_baselines_tune_pd_returns_the_gains_that_flew_best():
     # Re-fly the returned gains and their grid neighbours on the RP starts, one evaluate per gain set:
-    # the returned set must score no worse than any neighbour, with the search's own score.
+    # the returned set must score no worse than any neighbour (re-flown here, one gain set at a time).
     kp_grid, kd_grid = (2.0, 4.0, 8.0, 16.0, 32.0), (2.0, 4.0, 8.0, 16.0)
     best = baselines.tune_pd(kp_grid=kp_grid, kd_grid=kd_grid)
     starts, cfg = sc.rp_starts(), ut.EnvConfig()
@@ -1044,7 +1044,6 @@ def _autograd_mlp(params, x, n_layers):
 
 @pytest.mark.parametrize("nets", [2, 1])
 def test_nets_hand_written_backward_matches_autograd(nets):
-    from nets import StackedMLP
     net = StackedMLP([6, 32, 16, 3], 2, torch.Generator().manual_seed(0))
     gen = torch.Generator().manual_seed(2)
     x = torch.randn(nets, 11, 6, generator=gen)
@@ -1072,7 +1071,6 @@ def test_nets_hand_written_backward_matches_autograd(nets):
 def test_nets_bf16_hidden_layers_stay_close_to_fp32():
     # The opt-in bfloat16 path rounds the hidden matmul to 8 mantissa bits: outputs agree with fp32 to
     # ~0.2 % and the whole gradient vector to 2-4 % (measured over 8 seeds); bounds with a 2x margin.
-    from nets import StackedMLP
     fp32 = StackedMLP([6, 64, 64, 1], 2, torch.Generator().manual_seed(0))
     bf16 = StackedMLP([6, 64, 64, 1], 2, torch.Generator().manual_seed(0), bf16_hidden=True)
     assert torch.equal(fp32.flat, bf16.flat)
@@ -1088,7 +1086,6 @@ def test_nets_bf16_hidden_layers_stay_close_to_fp32():
 
 
 def test_nets_flat_adam_matches_torch_optim_adam():
-    from nets import Adam
     rng = torch.Generator().manual_seed(0)
     p_mine = torch.randn(50, generator=rng)
     p_ref = p_mine.clone().requires_grad_()
@@ -1107,7 +1104,6 @@ def test_nets_flat_adam_matches_torch_optim_adam():
 
 def test_nets_backward_after_another_forward_raises():
     # forward A, forward B, backward of A: the activations kept are B's, so A's gradients cannot be had.
-    from nets import StackedMLP
     net = StackedMLP([6, 32, 16, 3], 2, torch.Generator().manual_seed(0))
     gen = torch.Generator().manual_seed(2)
     x, y, g = torch.randn(2, 11, 6, generator=gen), torch.randn(2, 11, 6, generator=gen), torch.ones(2, 11, 3)
@@ -1303,7 +1299,6 @@ def test_td3_train_matches_the_autograd_reference():
     # (torch.nn, autograd, torch.optim.Adam) started from the same weights, sharing the replay buffer, with a
     # copy of the agent's generator: the same minibatches and target noise.  Six iterations at policy_delay 2:
     # three critic-only steps and three with the delayed actor step and the soft target updates.
-    from experiments.reference_td3 import ReferenceTD3, load_stacked
     cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, discount=0.9, tau=0.05, policy_noise=0.3,
                     noise_clip=0.4, actor_lr=1e-3, critic_lr=2e-3)   # not the defaults: each is read from cfg
     agent = TD3(4, 2, 2.0, cfg, seed=0)                               # max_action 2: the noise scales with it
@@ -1548,7 +1543,6 @@ def test_training_non_finite_loss_is_caught(monkeypatch):
 # =============================================================================
 
 def test_paper_tests_score_refuses_a_policy_that_returns_nan_or_the_wrong_shape():
-    import paper_tests
     with pytest.raises(ValueError, match="nan"):
         paper_tests.score(lambda s, O: np.full((len(s), 2), np.nan), 2)
     with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
@@ -1698,7 +1692,7 @@ def test_uavtrack_gym_batch_samples_n_training_episodes_and_matches_tracking_env
     actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))
     (sg, ig), (sn, inn) = batch.reset(seed=4), native.reset()
     assert len({tuple(p) for p in native.episodes.drone_start}) == 6                 # n episodes, not one
-    assert sg.tobytes() == sn.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
+    assert sg.tobytes() == sensitivity.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
     k, stored = 0, 0
     while not batch.done:
         g, n = batch.step(actions[k]), native.step(actions[k])
@@ -1977,7 +1971,6 @@ def quantile_grid(n_seeds, means=(10.0, 12.0), seed_sd=2.0, episode_sd=0.3, n_ep
 
 
 def test_stability_projection_splits_the_noises_and_predicts_a_larger_grid():
-    from experiments import stability
     claim = claims.Claim("A beats B", "s", "less", (("A", "F", "fixed", "mean"), ("B", "F", "fixed", "mean")))
     key = ("A", "F", "fixed", "y")
     views = stability.noise_views(quantile_grid(4))
@@ -1996,7 +1989,6 @@ def test_stability_projection_splits_the_noises_and_predicts_a_larger_grid():
 
 
 def test_stability_fresh_seeds_count_reversals_and_confirmations():
-    from experiments import stability
     # A beats B on seeds 0-3, B beats A on seeds 4-7 (a reversal on fresh seeds); C = D throughout.
     rows = []
     for s in range(8):
@@ -2085,7 +2077,6 @@ def test_report_pooled_rows_renumber_the_second_grid_and_keep_one_baseline():
 # =============================================================================
 
 def test_sensitivity_arm_replaces_only_the_cells_it_trained():
-    from experiments import sensitivity
     base = synthetic_rows({"C": 10.0, "CA": 4.0, "PD": 6.0}, n_episodes=4)
     arm = [r for r in synthetic_rows({"CA": 9.0}, n_episodes=4) if r["training"] == "F"]
     mixed = sensitivity.with_cells_of(base, arm)
@@ -2142,7 +2133,6 @@ def design_arm(folder: Path, effects: dict, seeds=range(5)):
 
 
 def test_design_effects_and_difference_in_differences(tmp_path):
-    from experiments import sensitivity as sn
     ach, cls = design.ACHIEVEMENT, design.CLASSICAL
     # baseline: achievement 4 cm, classical 8 cm (effect 4 / 8 - 1 = -50 %); x100: achievement 10, classical 5
     # (+100 %); scale 1: achievement 2.5 (against the x100 classical runs, 5: -50 %).
@@ -2174,7 +2164,6 @@ def test_design_effects_and_difference_in_differences(tmp_path):
 # =============================================================================
 
 def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
-    from experiments import budget
     best = {20_000: 10.0, 25_000: 6.0, 30_000: 5.1, 40_000: 5.0, 50_000: 4.95, 60_000: 4.9}
     rows = [{"run": f"CA-F-s{s}", "step": step, "val_E_cm": e + 0.01 * s} for s in range(3)
             for step, e in best.items()]
@@ -2190,7 +2179,6 @@ def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
 # =============================================================================
 
 def test_provenance_committed_summaries_match_their_committed_inputs():
-    from experiments import provenance
     root = Path(__file__).parent / "results"
     must = [root / "sensitivity" / "summary.md", root / "budget" / "summary.md"]
     for summary in must:
@@ -2201,12 +2189,10 @@ def test_provenance_committed_summaries_match_their_committed_inputs():
 
 
 def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
-    from experiments import provenance
     (tmp_path / "a.csv").write_text("x\n1\n")
     (tmp_path / "out").mkdir()
     line = provenance.inputs_line([tmp_path / "a.csv"], tmp_path / "out")
     # sha256 of b"x\n1\n", worked out with hashlib here
-    import hashlib
     assert f"`../a.csv` {hashlib.sha256(b'x' + bytes([10]) + b'1' + bytes([10])).hexdigest()}" in line
     (tmp_path / "out" / "summary.md").write_text("# s\n\n" + line + "\n")
     assert provenance.stale_inputs(tmp_path / "out" / "summary.md") == []
@@ -2220,7 +2206,6 @@ def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
 # =============================================================================
 
 def test_benchmark_quick_writes_the_table(tmp_path):
-    from experiments import benchmark
     p = run_cli("--bench", "--quick", "--out", str(tmp_path))
     assert p.returncode == 0, p.stderr
     table = json.loads((tmp_path / "bench.json").read_text())
@@ -2478,7 +2463,6 @@ LAYERS = {
 
 def repository_imports() -> dict:
     """{module: the repository's modules it imports}, from the source of every non-test .py file."""
-    import ast
     files = [p for p in HERE.rglob("*.py") if not p.name.startswith("test_") and "results" not in p.parts
              and not any(part.startswith(".") for part in p.relative_to(HERE).parts)]
     name = lambda p: ".".join(p.relative_to(HERE).with_suffix("").parts).removesuffix(".__init__")

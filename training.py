@@ -37,7 +37,7 @@ def parse_run_name(name: str) -> tuple[str, str, int]:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    total_steps: int = 20_000             # decision: env steps per training run (both phases); see README (budget)
+    total_steps: int = 20_000             # decision: env steps per training run (both phases); see docs/results.md (budget)
     pd_explr_stps: int = 5_000            # decision (Table 2 lost): PDExplrStps, PD flies y, z
     pd_explr_noise: float = 0.3           # decision: Gaussian noise on the PD's action, in action units
     fm_fixed_fraction: float = 0.5        # decision: FM = fixed phase for this share of steps, then squares

@@ -34,7 +34,7 @@ class EnvConfig:
     discount: float = 0.99                # must equal TD3Config.discount: prices the terminal endings
     exit_horizon_steps: int | None = None  # decision: leaving the area pays the worst step reward for this
                                            # many steps; None = for ever, r_worst / (1 - gamma) (README)
-    action_history: int = 0               # decision (issue 17, arm c): the last k actions appended to s_t, the
+    action_history: int = 0               # decision (the delay remedy): the last k actions appended to s_t, the
                                           # standard remedy for delay; state 4 + 2k values; 0 = the paper's s_t
 
 
@@ -157,7 +157,7 @@ class TrackingEnv:
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, float)
-        if action.size != 2 * self.n or not np.isfinite(action).all():
+        if action.shape not in ((self.n, 2), (2,) * (self.n == 1)) or not np.isfinite(action).all():
             raise ValueError(f"an action must be {self.n} finite (c_y, c_z) pair(s), shape ({self.n}, 2); got "
                              f"shape {action.shape}: {np.array2string(action.ravel()[:6], precision=3)}")
         action = np.minimum(np.maximum(action.reshape(self.n, 2), -1.0), 1.0)

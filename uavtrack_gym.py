@@ -152,6 +152,11 @@ class _Task:
         self._high = observation_high(reward_cfg, env_cfg.action_history)
         self._warned = False
 
+    def _fidelity_generators(self, seed: int):
+        """The perturbations' own generators for a seeded reset, exactly as TrackingEnv.reset(seed=) makes
+        them (none in the nominal world, which draws nothing)."""
+        return None if self.tracking_env.fidelity == fd.NOMINAL else fd.generators((seed,))
+
     @property
     def env_steps(self) -> int:
         """The curriculum's clock: transitions since construction."""
@@ -233,8 +238,8 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self.tracking_env.rng = self.np_random          # one generator: Gymnasium's, seeded by reset(seed=)
-        if seed is not None:                            # the fidelity's generators are spawned from it anew
-            self.tracking_env.fidelity_rngs = None
+        if seed is not None:                            # the fidelity's generators as TrackingEnv.reset(seed=) seeds them
+            self.tracking_env.fidelity_rngs = self._fidelity_generators(seed)
         s, info = self.tracking_env.reset()
         self._ended = False
         self._trail = []
@@ -298,7 +303,7 @@ class UAVTrackBatch(_Task):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         if seed is not None or self.np_random is None:
             self.np_random = np.random.default_rng(seed)     # the same stream as Gymnasium's seeding
-            self.tracking_env.fidelity_rngs = None
+            self.tracking_env.fidelity_rngs = None if seed is None else self._fidelity_generators(seed)
         self.tracking_env.rng = self.np_random
         s, info = self.tracking_env.reset()
         self._active = np.ones(self.num_envs, bool)

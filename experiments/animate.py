@@ -2,7 +2,7 @@
 UAVTrack-v0 renders it (uavtrack_gym.frame: the camera image with the detection flag, and the
 y-z view of UAV and tag).
 
-    python -m experiments.animate results/paper/runs/MLAE-F-s0/actor.pt --scenario square --out docs/task.gif
+    python -m experiments.animate results/paper20/runs/MLAE-F-s0/actor.pt --scenario square --out docs/task.gif
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ import uavtrack_gym as ug
 from experiments import store
 
 
-def fly(policy, scenario: str) -> list:
+def fly(policy, scenario: str, env_cfg: ut.EnvConfig = ut.EnvConfig()) -> list:
     """The frames of a scenario's one-episode test set (its test seed, as figures.time_series flies)."""
-    env = ut.TrackingEnv(1, paper_tests.episodes(scenario, 1), max_steps=sc.TEST_STEPS[scenario])
+    env = ut.TrackingEnv(1, paper_tests.episodes(scenario, 1), env_cfg=env_cfg, max_steps=sc.TEST_STEPS[scenario])
     s, info = env.reset(seed=sc.TEST_SEEDS[scenario])
     frames, trail = [ug.frame(env)], []
     for _ in range(sc.TEST_STEPS[scenario]):
@@ -62,7 +62,7 @@ def animate(rows: list, titles: list, path: Path, command: str, fps: int = 10, e
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="Animate one test episode of a trained agent beside the paper's PD.")
-    p.add_argument("actor", help="a run's selected actor, e.g. results/paper/runs/MLAE-F-s0/actor.pt")
+    p.add_argument("actor", help="a run's selected actor, e.g. results/paper20/runs/MLAE-F-s0/actor.pt")
     p.add_argument("--scenario", default="square", choices=sc.SCENARIOS)
     p.add_argument("--out", default="docs/task.gif")
     a = p.parse_args(argv)
@@ -71,11 +71,11 @@ def main(argv=None) -> int:
     except (store.UsageError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    _, _, _, td3_cfg = store.configs(ckpt["settings"])
-    agent = trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg))
+    _, _, env_cfg, td3_cfg = store.configs(ckpt["settings"])
+    agent = trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg, env_cfg))
     name = trn.run_name(ckpt["agent"], ckpt["training"], ckpt["seed"])
     command = "python -m experiments.animate " + " ".join(argv if argv is not None else sys.argv[1:])
-    rows = [fly(agent, a.scenario), fly(ut.pd_policy(ut.PDGains()), a.scenario)]
+    rows = [fly(agent, a.scenario, env_cfg), fly(ut.pd_policy(ut.PDGains()), a.scenario)]
     print(animate(rows, [f"{name}, {a.scenario} target: camera (green: tag detected) | y-z plane",
                          "the paper's PD, the same episode"], Path(a.out), command))
     return 0

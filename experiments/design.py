@@ -26,7 +26,7 @@ DESIGN = {
 
 def design_rows(root: Path) -> tuple:
     """The F rows of every cell of DESIGN present under `root`, relabelled agent@arm (one label per
-    run, so a run shared by two cells is resampled once), the baseline's PD rows, and the cells present."""
+    run, so a run shared by two cells is resampled once) and the cells present."""
     rows, present, have = [], [], {}
     for cell, arms in DESIGN.items():
         paths = {fam: root / arm / "results.csv" for fam, arm in arms.items()}

@@ -1,8 +1,8 @@
-"""The fidelity study (issue 17): every stored actor and the classical baselines re-tested on every
+"""The fidelity study: every stored actor and the classical baselines re-tested on every
 rung of the fidelity ladder (fidelity.RUNGS), and every claim judged again at each rung.
 
-    python -m experiments.fidelity                        # results/paper's actors, every rung
-    python -m experiments.fidelity --grid results/paper --rungs nominal latency_100ms --out /tmp/f
+    python -m experiments.fidelity                        # results/paper20's actors, every rung
+    python -m experiments.fidelity --grid results/paper20 --rungs nominal latency_100ms --out /tmp/f
 
 For each rung: each run's selected actor (runs/<run>/actor.pt) flies the rung's test episodes
 (paper_tests.score: >= 32 per scenario, the test seeds seeding the rung's draws too, so every agent
@@ -33,7 +33,7 @@ import uavtrack as ut
 from experiments import claims, store, verdicts
 from experiments.store import RESULT_FIELDS, RunDir
 
-BASELINE_LABELS = ("PD", "PD-tuned", "PD-retuned", "PID-tuned")
+BASELINE_LABELS = (*paper_tests.BASELINES, "PD-retuned", "PID-tuned")
 # The paper's median errors (cm, Y / Z) that survived in our copy (Tables 5-7, quoted in claims.py).
 PAPER_CELLS = {("MLAE", "F", "fixed"): (39.5, 51.4), ("MLAE", "FM", "fixed"): (125.4, 122.8),
                ("MLA", "FM", "fixed"): (64.9, 114.0), ("MLAE", "F", "square"): (43.3, 54.4),
@@ -72,6 +72,9 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
     """Every rung x (run with an actor in `grids`) x baselines, skipping the files already written."""
     found = [RunDir(p.parent) for g in grids for p in sorted((Path(g) / "runs").glob("*/actor.pt"))
              if runs is None or p.parent.name in runs]
+    if not found:
+        raise store.UsageError(f"no runs/*/actor.pt in {' '.join(map(str, grids))}: nothing to re-test "
+                               "(train the grid first, or give --grid a results folder with actors)")
     tuned_json = Path(grids[0]) / "runs" / "baselines" / "tuned_pd.json"
     tuned = ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v
                           for k, v in json.loads(tuned_json.read_text()).items()}) if tuned_json.exists() \
@@ -106,7 +109,7 @@ def verdict_of(cells: verdicts.Cells, claim) -> str:
     judged = verdicts.judge(cells, claim)
     if judged is None:
         return "n/a"
-    return getattr(judged, "verdict", None) or judged[2]
+    return judged.verdict
 
 
 def cell_text(cells: verdicts.Cells, agent: str, training: str, scenario: str) -> str:
@@ -173,7 +176,7 @@ def figure(cells: dict, path: Path, command: str) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--grid", nargs="+", default=["results/paper"], help="results folders whose runs/*/actor.pt to re-test")
+    p.add_argument("--grid", nargs="+", default=["results/paper20"], help="results folders whose runs/*/actor.pt to re-test (default: %(default)s)")
     p.add_argument("--rungs", nargs="+", default=list(fd.RUNGS), help="rungs (fidelity.RUNGS; default: all)")
     p.add_argument("--runs", nargs="+", help="only these runs (e.g. MLAE-F-s0)")
     p.add_argument("--n-test", type=int, default=32, help="test episodes per scenario (default: 32)")
@@ -191,7 +194,11 @@ def main(argv=None) -> int:
     out = Path(a.out)
     command = "python -m experiments.fidelity " + " ".join(argv if argv is not None else sys.argv[1:])
     if not a.summary_only:
-        retest(a.grid, a.rungs, out, a.n_test, a.runs)
+        try:
+            retest(a.grid, a.rungs, out, a.n_test, a.runs)
+        except store.UsageError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     print(summary(out, a.rungs, command))
     return 0
 

@@ -288,7 +288,7 @@ def main(argv=None) -> None:
                                             "subset of its trainings and seeds (tables.md to stdout).")
     p.add_argument("results", nargs="+", help="one or two results.csv files")
     p.add_argument("--pooled", action="store_true", help="two grids reported as one of more seeds")
-    p.add_argument("--training", nargs="+", choices=("F", "FM"), help="one file: keep these trainings")
+    p.add_argument("--training", nargs="+", choices=TRAININGS, help="one file: keep these trainings")
     p.add_argument("--seed", nargs="+", type=int, help="one file: keep these training seeds")
     p.add_argument("--add", nargs="+", default=[], metavar="CSV",
                    help="one file: more rows of other training seeds on the same test episodes (e.g. runs/*/episodes.csv)")
@@ -322,7 +322,7 @@ def main(argv=None) -> None:
     if not runs:
         p.error("no runs left after --training / --seed")
     agents, trainings, n_seeds = labels_present(runs)
-    n_test = sum(r["scenario"] == "fixed" and r["agent"] == "PD" for r in rows)
+    n_test = sum(r["scenario"] == "fixed" and r["agent"] == BASELINES[0] for r in rows)
     command = "python -m experiments.report " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
     seeds = {int(r["seed"]) for r in rows if r["training"] != "-"}
     first = None if a.fresh_from is None else {s for s in seeds if s < a.fresh_from}

@@ -1,8 +1,8 @@
 """The sensitivity study: which verdicts hinge on a choice that the paper's lost tables forced on us.
 
 Each arm is a folder under results/sensitivity/ made by run_experiments.py (the commands are in the
-README, "Sensitivity"), with its results.csv, tables.md, curves.csv and figures:
-  baseline       the current code and the README's decisions: 8 agents, F and FM, 5 seeds
+README, "Layout and how to run the studies"), with its results.csv, tables.md, curves.csv and figures:
+  baseline       the current code and the README's decisions: 8 agents, F, 5 seeds
   weights_x100   penalty weights x100 (w_p, w_v, w_a = 100, 50, 25): penalties of the bonuses' order
   stale_buffer   the multistage agents without relabelling: stored rewards keep their own stage
   exit_10_steps  the classical agents with leaving the area priced as 10 steps of the worst reward
@@ -296,7 +296,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     root = Path(a.root)
     if not (root / "baseline" / "results.csv").exists():
-        print(f"error: {root}/baseline/results.csv is missing: make the baseline arm first (README, Sensitivity)",
+        print(f"error: {root}/baseline/results.csv is missing: make the baseline arm first (the README's study commands)",
               file=sys.stderr)
         return 2
     command = "python -m experiments.sensitivity" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()

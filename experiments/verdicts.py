@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from experiments.claims import Claim
+from training import TRAININGS
 
 LEVEL = 0.05                   # every verdict, interval and p-value: two-sided 95 %, each side at 2.5 %
 N_BOOT = 4000                  # replicates (a multiple of 40, so LEVEL / 2 * N_BOOT is a whole replicate)
@@ -102,7 +103,7 @@ class Cells:
         for r in rows:
             e = {"y": float(r["E_y"]), "z": float(r["E_z"])}
             e["mean"] = 0.5 * (e["y"] + e["z"])
-            trainings = ("F", "FM") if r["training"] == "-" else (r["training"],)   # baselines: both columns
+            trainings = TRAININGS if r["training"] == "-" else (r["training"],)   # baselines: both columns
             for t in trainings:
                 for axis, v in e.items():
                     key = (r["agent"], t, r["scenario"], axis)
