@@ -780,7 +780,7 @@ def test_uavtrack_tracking_env_refuses_non_finite_and_wrong_shape_actions():
     env = ut.TrackingEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()))
     env.reset(seed=0)
     for bad, word in ((np.array([[0.1, np.nan], [0.0, 0.0]]), "nan"), (np.array([[np.inf, 0.0], [0.0, 0.0]]), "inf"),
-                      (np.zeros(3), r"shape \(3,\)")):
+                      (np.zeros(3), r"shape \(3,\)"), (np.zeros(4), r"shape \(4,\)"), (np.zeros((2, 2, 1)), "shape")):
         with pytest.raises(ValueError, match=word):
             env.step(bad)
     s, *_ = env.step(np.zeros((2, 2)))                     # nothing was flown on the bad actions

@@ -126,6 +126,7 @@ class TrackingEnv:
         self.pd_gains = pd_gains
         self.max_steps = max_steps or env_cfg.max_epsd_stps
         self.stage = 3                                  # Algorithm 2 stage; the source sets it at reset
+        self._action_shapes = ((n, ACTION_DIM),) + (((ACTION_DIM,),) if n == 1 else ())
         self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
         self._r_worst, self._r_best = rw.reward_bounds(self.agent, reward_cfg)
         self.fidelity, self.fidelity_keys = fd.resolve(fidelity), fidelity_keys
@@ -157,7 +158,7 @@ class TrackingEnv:
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, float)
-        if action.shape not in ((self.n, 2), (2,) * (self.n == 1)) or not np.isfinite(action).all():
+        if action.shape not in self._action_shapes or not np.isfinite(action).all():
             raise ValueError(f"an action must be {self.n} finite (c_y, c_z) pair(s), shape ({self.n}, 2); got "
                              f"shape {action.shape}: {np.array2string(action.ravel()[:6], precision=3)}")
         action = np.minimum(np.maximum(action.reshape(self.n, 2), -1.0), 1.0)
