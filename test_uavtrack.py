@@ -1692,7 +1692,7 @@ def test_uavtrack_gym_batch_samples_n_training_episodes_and_matches_tracking_env
     actions = 0.3 * np.random.default_rng(1).uniform(-1, 1, (250, 6, 2))
     (sg, ig), (sn, inn) = batch.reset(seed=4), native.reset()
     assert len({tuple(p) for p in native.episodes.drone_start}) == 6                 # n episodes, not one
-    assert sg.tobytes() == sensitivity.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
+    assert sg.tobytes() == sn.tobytes() and ig["O"].tobytes() == inn["O"].tobytes()
     k, stored = 0, 0
     while not batch.done:
         g, n = batch.step(actions[k]), native.step(actions[k])
@@ -2436,7 +2436,7 @@ def test_run_experiments_checkpoints_from_tests_another_folders_runs_on_more_epi
     # a checkpoint trained with other settings is refused, not tested under the new ones
     code, err = cli_in_process(["--quick", "--training", "F", "--checkpoints-from", str(src), "--penalty-scale",
                                 "2", "--no-report", "--out", str(tmp_path / "other")], capsys)
-    assert code == 2 and "other settings" in err and "w_p: 1.0 -> 2.0" in err and len(err.strip().splitlines()) == 1
+    assert code == 2 and "made differently" in err and "w_p: 1.0 -> 2.0" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "other" / "runs" / "MLAE-F-s0").exists()                 # nothing copied
     code, err = cli_in_process(["--quick", "--checkpoints-from", str(tmp_path / "none"), "--out", str(out)], capsys)
     assert code == 2 and "no runs/ folder" in err
