@@ -7,9 +7,12 @@ README, "Layout and how to run the studies"), with its results.csv, tables.md, c
   stale_buffer   the multistage agents without relabelling: stored rewards keep their own stage
   exit_10_steps  the classical agents with leaving the area priced as 10 steps of the worst reward
                  instead of for ever (the classical-reward conditioning question)
+  exit_price_held  the achievement agents at penalty weights x100 with --exit-price-factor 0.01: the exit
+                 price held at the baseline's ratio to the success value (does the x100 arm's reversal
+                 come from the exit price or from the bonus/penalty ratio?)
   pd_gains       the paper's PD replaced by a sweep of gains (omega_n, zeta): evaluation only, made here
   scale_1        the achievement agents at reward scale 1 (penalty x1): with the baseline and weights_x100
-                 the 2 x 2 design of reward scale x penalty scale (`DESIGN`, `design_effects`)
+                 the 2 x 2 design of reward scale x penalty scale (experiments.design)
 An arm's grid is the baseline's with the cells the arm trained replaced by the arm's own runs, so
 its verdicts differ from the baseline's only through the arm's change.
 
@@ -38,6 +41,7 @@ ARMS = {  # folder: (column title, what changed)
     "weights_x100": ("weights ×100", "w_p, w_v, w_a ×100"),
     "stale_buffer": ("stale buffer", "multistage rewards not relabelled"),
     "exit_10_steps": ("exit 10 steps", "exit pays 10 steps of the worst reward"),
+    "exit_price_held": ("weights ×100, exit held", "w ×100 with the exit price at the baseline's ratio to success"),
 }
 OMEGAS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)     # rad/s: natural frequency of the y-z PD loop
 ZETAS = (0.5, 0.7, 1.0, 1.4)                           # damping ratio
