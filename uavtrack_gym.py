@@ -63,10 +63,6 @@ SKY, TAG, HUD, UAV, AREA = (205, 222, 240), (25, 25, 25), (250, 250, 250), (31, 
 SEEN, MISSED = (44, 160, 44), (214, 39, 40)
 
 
-def _fill(img: np.ndarray, inside: np.ndarray, color) -> None:
-    img[inside] = color
-
-
 def _convex_mask(shape: tuple, corners: np.ndarray) -> np.ndarray:
     """Pixels (rows, cols) inside the convex polygon `corners` (K, 2) of (col, row) points."""
     rows, cols = np.mgrid[0:shape[0], 0:shape[1]] + 0.5
@@ -90,7 +86,7 @@ def frame(env: ut.TrackingEnv, i: int = 0, trail: np.ndarray | None = None) -> n
     uv, front = tag_camera.tag_corner_pixels(q.pos[i:i + 1], q.roll[i:i + 1], q.pitch[i:i + 1], q.yaw[i:i + 1],
                                              tag[i:i + 1], env.camera_cfg)
     if front.all():
-        _fill(cam, _convex_mask((h, w), uv[0] * (w / env.camera_cfg.image_w_px)), TAG)
+        cam[_convex_mask((h, w), uv[0] * (w / env.camera_cfg.image_w_px))] = TAG
     cam[h // 2, w // 2 - 8:w // 2 + 9] = HUD
     cam[h // 2 - 8:h // 2 + 9, w // 2] = HUD
     cam[6:20, 6:20] = SEEN if env.last_detected[i] else MISSED
@@ -106,13 +102,13 @@ def frame(env: ut.TrackingEnv, i: int = 0, trail: np.ndarray | None = None) -> n
     view[r0, c0:c1 + 1] = view[r1, c0:c1 + 1] = AREA
     view[r0:r1 + 1, c0] = view[r0:r1 + 1, c1] = AREA
     half = 0.5 * env.camera_cfg.tag_side_m
-    _fill(view, _convex_mask(view.shape[:2], px(tag[i, 1:] + half * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]))), TAG)
+    view[_convex_mask(view.shape[:2], px(tag[i, 1:] + half * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]])))] = TAG
     rows, cols = np.mgrid[0:VIEW_PANEL_PX, 0:VIEW_PANEL_PX] + 0.5
-    for k, yz in enumerate([] if trail is None else trail):
+    for yz in [] if trail is None else trail:
         c, r = px(np.asarray(yz))
-        _fill(view, (cols - c) ** 2 + (rows - r) ** 2 <= 2.0, tuple(int(v + (255 - v) * 0.6) for v in UAV))
+        view[(cols - c) ** 2 + (rows - r) ** 2 <= 2.0] = tuple(int(v + (255 - v) * 0.6) for v in UAV)
     c, r = px(q.pos[i, 1:])
-    _fill(view, (cols - c) ** 2 + (rows - r) ** 2 <= 36.0, UAV)
+    view[(cols - c) ** 2 + (rows - r) ** 2 <= 36.0] = UAV
     return np.concatenate([cam, view], axis=1)
 
 
