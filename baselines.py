@@ -55,13 +55,14 @@ class PIDPolicy:
 
 def _tuning_batch(cfg: EnvConfig, n_gains: int, fidelity) -> tuple:
     """The gain searches' episodes: the RP starts, once for the nominal world (today's search); four
-    times under a perturbed one (its draws vary per episode), each gain flying the same draws (keys)."""
+    times under a perturbed one (its draws vary per episode), each gain flying the same draws (keys:
+    the perturbations and the camera's noise and misses)."""
     starts = rp_starts()
     replicas = 1 if fd.resolve(fidelity) == fd.NOMINAL else 4
     per_gain = np.tile(starts, (replicas, 1))
     episodes = fixed_episodes(np.tile(per_gain, (n_gains, 1)), cfg)
     keys = np.tile(np.arange(len(per_gain)), n_gains)
-    return episodes, len(per_gain), ({} if replicas == 1 else {"fidelity": fidelity, "fidelity_keys": keys})
+    return episodes, len(per_gain), ({} if replicas == 1 else {"fidelity": fidelity, "draw_keys": keys})
 
 
 def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),

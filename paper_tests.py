@@ -48,16 +48,57 @@ def score(policy: Policy, n_episodes: int = 32, agent: str = "policy", training:
     (latency, wind, ...), its draws seeded by the test seeds too, so every policy meets the same
     ones; a bad name raises ValueError.  `env_cfg` is the agent's (its action_history sets the state
     the policy is given)."""
+    return score_batch([policy], [(agent, training, seed)], n_episodes, fidelity, env_cfg)[0]
+
+
+def score_batch(policies: list, labels: list, n_episodes: int = 32, fidelity="nominal",
+                env_cfg: ut.EnvConfig = ut.EnvConfig()) -> list[list[dict]]:
+    """`score` for K policies at once, labelled by `labels` ((agent, training, seed) each): K copies
+    of each scenario's episodes fly side by side in one environment, copy i flown by policy i, every
+    copy meeting the draws (camera, perturbations) the episode meets alone (TrackingEnv draw_keys),
+    so each policy's rows are those `score` gives it, bit for bit, in a fraction of the time."""
     if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes <= 0:
         raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
+    if len(policies) != len(labels) or not policies:
+        raise ValueError(f"score_batch needs one (agent, training, seed) label per policy; got "
+                         f"{len(policies)} policies and {len(labels)} labels")
     fidelity = fd.resolve(fidelity)
-    rows = []
+    k, n = len(policies), n_episodes
+    batch = {} if k == 1 else {"draw_keys": np.tile(np.arange(n), k)}
+    out = [[] for _ in policies]
     for scenario in SCENARIOS:
-        res = ut.evaluate(policy, episodes(scenario, n_episodes), sc.TEST_STEPS[scenario],
-                          seed=sc.TEST_SEEDS[scenario], fidelity=fidelity, env_cfg=env_cfg)
-        for i in range(n_episodes):
-            rows.append({"agent": agent, "training": training, "seed": seed, "scenario": scenario,
-                         "episode": i, "E_y": f"{res['E'][i, 0]:.4f}", "E_z": f"{res['E'][i, 1]:.4f}",
-                         "E_y_meas": f"{res['E_meas'][i, 0]:.4f}", "E_z_meas": f"{res['E_meas'][i, 1]:.4f}",
-                         "exited": int(res["exited"][i])})
-    return rows
+        eps = episodes(scenario, n)
+        res = ut.evaluate(policies[0] if k == 1 else _SideBySide(policies, labels, n),
+                          eps if k == 1 else sc.concat_episodes([eps] * k), sc.TEST_STEPS[scenario],
+                          seed=sc.TEST_SEEDS[scenario], fidelity=fidelity, env_cfg=env_cfg, **batch)
+        for j, (agent, training, seed) in enumerate(labels):
+            for i in range(n):
+                r = j * n + i
+                out[j].append({"agent": agent, "training": training, "seed": seed, "scenario": scenario,
+                               "episode": i, "E_y": f"{res['E'][r, 0]:.4f}", "E_z": f"{res['E'][r, 1]:.4f}",
+                               "E_y_meas": f"{res['E_meas'][r, 0]:.4f}", "E_z_meas": f"{res['E_meas'][r, 1]:.4f}",
+                               "exited": int(res["exited"][r])})
+    return out
+
+
+class _SideBySide:
+    """K policies as one policy of uavtrack.evaluate: policy i flies rows i*n ... (i+1)*n - 1."""
+
+    def __init__(self, policies: list, labels: list, n: int):
+        self.policies, self.labels, self.n = policies, labels, n
+
+    def reset(self, n_total: int) -> None:
+        for p in self.policies:
+            if hasattr(p, "reset"):
+                p.reset(self.n)
+
+    def __call__(self, s: np.ndarray, O: np.ndarray) -> np.ndarray:
+        n, actions = self.n, []
+        for i, (policy, label) in enumerate(zip(self.policies, self.labels)):
+            a = np.asarray(policy(s[i * n:(i + 1) * n], O[i * n:(i + 1) * n]), float)
+            a = a.reshape(1, 2) if a.shape == (2,) and n == 1 else a
+            if a.shape != (n, 2) or not np.isfinite(a).all():
+                raise ValueError(f"the policy of {label} must return {n} finite (c_y, c_z) pairs, shape "
+                                 f"({n}, 2); got shape {a.shape}: {np.array2string(a.ravel()[:6], precision=3)}")
+            actions.append(a)
+        return np.concatenate(actions)

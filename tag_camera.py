@@ -116,10 +116,16 @@ def _norm3(p: np.ndarray) -> np.ndarray:
 
 
 class TagDetector:
-    """Tag detection for N vehicles with bursty dropout and held measurements."""
+    """Tag detection for N vehicles with bursty dropout and held measurements.
 
-    def __init__(self, n: int, cfg: CameraConfig, rng: np.random.Generator):
+    `keys` (N,) ints: vehicles with equal keys meet equal random draws (the channel's and the
+    noise's), so K copies of m episodes (keys = tile(arange(m), K)) fly K policies on exactly the
+    draws one policy meets alone; default each vehicle its own."""
+
+    def __init__(self, n: int, cfg: CameraConfig, rng: np.random.Generator, keys=None):
         self.cfg, self.rng = cfg, rng
+        self.keys = None if keys is None else np.asarray(keys, int)
+        self.m = n if keys is None else int(self.keys.max()) + 1
         self.channel_bad = np.zeros(n, dtype=bool)   # Gilbert-Elliott state per vehicle
         self.held = np.zeros((n, 3))                 # last measured relative position
 
@@ -137,7 +143,7 @@ class TagDetector:
         an error added to the pose of a detection (fidelity R5), heading frame.
         """
         cfg, n = self.cfg, drone_pos.shape[0]
-        u = self.rng.random(n)
+        u = self._draw(self.rng.random(self.m))
         self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
         rel_world = tag_center - drone_pos
         dist = _norm3(rel_world)
@@ -149,8 +155,11 @@ class TagDetector:
         rel_heading[:, 0] = cy * rel_world[:, 0] + sy * rel_world[:, 1]
         rel_heading[:, 1] = -sy * rel_world[:, 0] + cy * rel_world[:, 1]
         sigma = cfg.noise_base_m + cfg.noise_per_m * dist
-        noisy = rel_heading + sigma[:, None] * self.rng.standard_normal((n, 3))
+        noisy = rel_heading + sigma[:, None] * self._draw(self.rng.standard_normal((self.m, 3)))
         if pose_error_m is not None:
             noisy = noisy + pose_error_m
         self.held = np.where(detected[:, None], noisy, self.held)
         return self.held.copy(), detected
+
+    def _draw(self, values: np.ndarray) -> np.ndarray:
+        return values if self.keys is None else values[self.keys]

@@ -1569,6 +1569,20 @@ def test_paper_tests_give_the_rows_of_results_csv():
     assert paper_tests.episodes("blinking", 4).drone_start.tobytes() == eps.drone_start.tobytes()
 
 
+@pytest.mark.parametrize("rung", ["nominal", "realistic"])
+def test_paper_tests_score_batch_gives_each_policy_the_rows_it_gets_alone(rung):
+    # three different policies, one of them stateful (the PID's integrator), flown side by side
+    policies = [ut.pd_policy(ut.PDGains()), baselines.PIDPolicy(baselines.PIDGains()),
+                lambda s, O: np.tanh(3.0 * s[:, :2] - 0.5 * s[:, 2:4])]
+    labels = [("PD", "-", 0), ("PID", "-", 0), ("P", "F", 7)]
+    batch = paper_tests.score_batch(policies, labels, 3, fidelity=rung)
+    assert batch == [paper_tests.score(p, 3, *label, fidelity=rung) for p, label in zip(policies, labels)]
+    assert batch[0] != batch[2]                     # the copies did fly different policies
+    with pytest.raises(ValueError, match=r"policy of \('bad', 'F', 1\).*shape \(3, 3\)"):
+        paper_tests.score_batch([policies[0], lambda s, O: np.zeros((len(s), 3))],
+                                [("PD", "-", 0), ("bad", "F", 1)], 3)
+
+
 # =============================================================================
 # uavtrack_gym
 # =============================================================================

@@ -110,15 +110,16 @@ class TrackingEnv:
     `fidelity` (fidelity.py: a Fidelity, a rung name or a Randomised) perturbs the world: latency,
     detection rate, odometry, wind, autopilot mismatch, tag pose, flight-driven dropout; the default
     is today's simulator, bit for bit.  Its draws come from generators of its own, seeded by
-    reset(seed=) (or the constructor's seed); `fidelity_keys` (N,) makes episodes with equal keys
-    meet equal perturbations (fidelity.Perturbations).
+    reset(seed=) (or the constructor's seed).  `draw_keys` (N,) ints make vehicles with equal keys meet
+    equal random draws, the camera's (TagDetector) and the perturbations (fidelity.Perturbations):
+    the gain searches fly every gain, and paper_tests.score_batch every policy, on the same draws.
     """
 
     def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
                  pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None,
-                 fidelity=fd.NOMINAL, fidelity_keys=None):
+                 fidelity=fd.NOMINAL, draw_keys=None):
         self.n, self.source = n, source
         self.env_steps = 0                              # steps since construction: the curriculum's clock
         self.agent = agent or rw.AGENTS["C"]
@@ -129,7 +130,10 @@ class TrackingEnv:
         self._action_shapes = ((n, ACTION_DIM),) + (((ACTION_DIM,),) if n == 1 else ())
         self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
         self._r_worst, self._r_best = rw.reward_bounds(self.agent, reward_cfg)
-        self.fidelity, self.fidelity_keys = fd.resolve(fidelity), fidelity_keys
+        self.fidelity, self.draw_keys = fd.resolve(fidelity), None if draw_keys is None else np.asarray(draw_keys)
+        if draw_keys is not None and (self.draw_keys.shape != (n,) or self.draw_keys.dtype.kind not in "iu"):
+            raise ValueError(f"draw_keys must be one int per UAV, shape ({n},); got {self.draw_keys.dtype} "
+                             f"{self.draw_keys.shape}")
         self.fidelity_rngs = None if seed is None or self.fidelity == fd.NOMINAL else fd.generators((seed, 1))
         self.perturb = None                             # fidelity.Perturbations of the episodes; None: nominal
 
@@ -143,7 +147,7 @@ class TrackingEnv:
             raise ValueError(f"the episode source gave {len(self.episodes)} episodes for {self.n} UAVs")
         self.quad = qd.QuadState.hover(self.episodes.drone_start)
         self.t_s, self.steps = 0.0, 0
-        self.camera = TagDetector(self.n, self.camera_cfg, self.rng)
+        self.camera = TagDetector(self.n, self.camera_cfg, self.rng, self.draw_keys)
         tag = self.episodes.targets.position(0.0)
         self.camera.reset(np.arange(self.n), tag - self.quad.pos)
         self.rel_pos = tag - self.quad.pos                # measured (first fix is exact)
@@ -226,7 +230,7 @@ class TrackingEnv:
         if fid.nominal:
             self.perturb = None
             return
-        self.perturb = fd.Perturbations(fid, self.n, self.fidelity_rngs, self.cfg.dt_s, self.fidelity_keys)
+        self.perturb = fd.Perturbations(fid, self.n, self.fidelity_rngs, self.cfg.dt_s, self.draw_keys)
         self.plant_cfg = fid.plant(self.quad_cfg)
         fd.frame_period_steps(fid.detection_rate_hz, self.cfg.dt_s)       # raises on a rate that does not divide
         lag_steps, self.latency_substeps = fd.latency_split(fid.latency_s, self.cfg.dt_s, self.quad_cfg.physics_dt_s)

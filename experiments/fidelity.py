@@ -34,6 +34,7 @@ from experiments import claims, store, verdicts
 from experiments.store import RESULT_FIELDS, RunDir
 
 BASELINE_LABELS = (*paper_tests.BASELINES, "PD-retuned", "PID-tuned")
+BATCH_RUNS = 64           # actors flown side by side (paper_tests.score_batch); a file per run is written after each batch
 # The paper's median errors (cm, Y / Z) that survived in our copy (Tables 5-7, quoted in claims.py).
 PAPER_CELLS = {("MLAE", "F", "fixed"): (39.5, 51.4), ("MLAE", "FM", "fixed"): (125.4, 122.8),
                ("MLA", "FM", "fixed"): (64.9, 114.0), ("MLAE", "F", "square"): (43.3, 54.4),
@@ -48,13 +49,26 @@ def arm_label(agent: str, tc: trn.TrainConfig, env_cfg: ut.EnvConfig) -> str:
     return label + (f"+h{env_cfg.action_history}" if env_cfg.action_history else "")
 
 
-def retest_run(run: RunDir, rung: str, n_test: int) -> list:
-    """A stored run's selected actor flown on a rung's test episodes: rows of results.csv."""
+def actor_of(run: RunDir) -> tuple:
+    """A stored run's selected actor as a policy: (policy, (label, training, seed), its env_cfg)."""
     ckpt = run.load_checkpoint()
     tc, _, env_cfg, td3_cfg = store.configs(ckpt["settings"])
     policy = trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg, env_cfg))
-    return paper_tests.score(policy, n_test, arm_label(ckpt["agent"], tc, env_cfg), ckpt["training"],
-                             ckpt["seed"], fidelity=rung, env_cfg=env_cfg)
+    return policy, (arm_label(ckpt["agent"], tc, env_cfg), ckpt["training"], ckpt["seed"]), env_cfg
+
+
+def retest_runs(runs: list, rung: str, n_test: int) -> list:
+    """Stored runs' selected actors flown on a rung's test episodes, side by side (paper_tests.score_batch,
+    one batch per state layout): one list of results.csv rows per run, each what paper_tests.score gives."""
+    actors = [actor_of(run) for run in runs]
+    rows = [None] * len(runs)
+    for cfg in {a[2] for a in actors}:
+        idx = [i for i, a in enumerate(actors) if a[2] == cfg]
+        batch = paper_tests.score_batch([actors[i][0] for i in idx], [actors[i][1] for i in idx], n_test,
+                                        fidelity=rung, env_cfg=cfg)
+        for i, r in zip(idx, batch):
+            rows[i] = r
+    return rows
 
 
 def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
@@ -62,10 +76,9 @@ def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
     and PID tuned in the rung."""
     retuned, pid = baselines.tune_pd(fidelity=rung), baselines.tune_pid(fidelity=rung)
     policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), baselines.PIDPolicy(pid))
-    rows = []
-    for label, policy in zip(BASELINE_LABELS, policies):
-        rows += paper_tests.score(policy, n_test, label, "-", 0, fidelity=rung)
-    return rows, {"PD-tuned": asdict(tuned), "PD-retuned": asdict(retuned), "PID-tuned": asdict(pid)}
+    batch = paper_tests.score_batch(list(policies), [(label, "-", 0) for label in BASELINE_LABELS], n_test,
+                                    fidelity=rung)
+    return [row for rows in batch for row in rows], {"PD-tuned": asdict(tuned), "PD-retuned": asdict(retuned), "PID-tuned": asdict(pid)}
 
 
 def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None = None) -> None:
@@ -88,11 +101,14 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
             rows, gains = baseline_rows(rung, n_test, tuned)
             store.write_json(d / "tuned.json", gains)
             store.write_csv(d / "baselines.csv", rows, RESULT_FIELDS)
-        for run in found:
-            path = d / "runs" / f"{run.path.parent.parent.name}__{run.name}.csv"
-            if not path.exists():
-                store.write_csv(path, retest_run(run, rung, n_test), RESULT_FIELDS)
-                done += 1
+        todo = [(run, d / "runs" / f"{run.path.parent.parent.name}__{run.name}.csv") for run in found]
+        todo = [(run, path) for run, path in todo if not path.exists()]
+        for i in range(0, len(todo), BATCH_RUNS):
+            chunk = todo[i:i + BATCH_RUNS]
+            for (run, path), rows in zip(chunk, retest_runs([run for run, _ in chunk], rung, n_test)):
+                store.write_csv(path, rows, RESULT_FIELDS)
+            done += len(chunk)
+            print(f"[{rung}] {done}/{len(todo)} runs re-tested, {time.perf_counter() - t0:.0f} s", flush=True)
         rows = store.read_rows(d / "baselines.csv")
         for p in sorted((d / "runs").glob("*.csv")):
             rows += store.read_rows(p)
@@ -191,6 +207,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    import torch
+    torch.set_num_threads(1)                  # small matmuls: one thread is fastest, and leaves a core free
     out = Path(a.out)
     command = "python -m experiments.fidelity " + " ".join(argv if argv is not None else sys.argv[1:])
     if not a.summary_only:
