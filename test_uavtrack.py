@@ -2456,6 +2456,28 @@ def test_run_experiments_checkpoints_from_tests_another_folders_runs_on_more_epi
     assert code == 2 and "no runs/ folder" in err
 
 
+
+def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_rungs(quick_run, tmp_path, capsys):
+    from experiments import fidelity as xf
+    src, out = quick_run[0], tmp_path / "fid"
+    args = ["--grid", str(src), "--rungs", "nominal", "latency_100ms", "--n-test", "4", "--out", str(out)]
+    assert xf.main(args) == 0
+    # the nominal re-test of each actor is its run's own test, row for row
+    rows = store.read_rows(out / "nominal" / "results.csv")
+    for run in ("MLAE-F-s0", "MLAE-FM-s0"):
+        ref = store.read_rows(src / "runs" / run / "episodes.csv")
+        mine = [r for r in rows if f"{r['agent']}-{r['training']}-s{r['seed']}" == run]
+        assert [(r["E_y"], r["E_z"], r["exited"]) for r in mine] == [(r["E_y"], r["E_z"], r["exited"]) for r in ref]
+    assert {r["agent"] for r in rows} == {"MLAE", *xf.BASELINE_LABELS}
+    delayed = store.read_rows(out / "latency_100ms" / "results.csv")
+    assert [r["E_y"] for r in delayed if r["agent"] == "PD"] != [r["E_y"] for r in rows if r["agent"] == "PD"]
+    md = (out / "summary.md").read_text()
+    assert "| latency_100ms |" in md and "## What becomes of the nominal verdicts" in md
+    capsys.readouterr()
+    assert xf.main(args) == 0 and "0 run(s) re-tested, 2 earlier" in capsys.readouterr().out      # resumed
+    assert xf.main(["--rungs", "latency_99ms", "--out", str(out)]) == 2
+    assert "latency_99ms" in capsys.readouterr().err
+
 # =============================================================================
 # the layers of the import graph
 # =============================================================================

@@ -28,6 +28,7 @@ from pathlib import Path
 import baselines
 import fidelity as fd
 import paper_tests
+import rewards as rw
 import training as trn
 import uavtrack as ut
 from experiments import claims, store, verdicts
@@ -120,6 +121,13 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
 
 # --------------------------------------------------------------------------- summary
 
+SHORT = {"holds": "H", "does not hold": "✗", "equivalent": "≈", "inconclusive": "?", "n/a": "–"}
+ORDERED = ("holds", "does not hold")
+# The retrained arms' claims (issue 17 item 4): the paper's central orderings and the control
+# engineer's references, each for agents trained in the arm's world; and whether retraining in it helps.
+ARM_PAIRS = (("MLAE", "C"), ("CA", "C"), ("MLAE", "PD"), ("MLAE", "PD-retuned"), ("MLAE", "PID-tuned"))
+
+
 def verdict_of(cells: verdicts.Cells, claim) -> str:
     """A claim's verdict at one rung: the one place that reads verdicts.judge's answer."""
     judged = verdicts.judge(cells, claim)
@@ -128,32 +136,93 @@ def verdict_of(cells: verdicts.Cells, claim) -> str:
     return judged.verdict
 
 
+def arm_claims(labels: set) -> list:
+    """Claims about the retrained arms (agent labels "X@rung[+hK]") present in `labels`."""
+    arms = sorted({a.split("@", 1)[1] for a in labels if "@" in a})
+    out = []
+    for arm in arms:
+        lab = lambda a: f"{a}@{arm}" if a in rw.AGENTS else a
+        pairs = [(lab(x), lab(y)) for x, y in ARM_PAIRS] + [(lab("MLAE"), "MLAE")]
+        for x, y in pairs:
+            for sc in paper_tests.SCENARIOS:
+                out.append(claims.Claim(f"{x}-F beats {y}{'-F' if y in rw.AGENTS or '@' in y else ''} "
+                                        f"on the {sc} target", "retrained arm (beyond the paper)", "less",
+                                        ((x, "F", sc, "mean"), (y, "F", sc, "mean")), ours=True))
+    return out
+
+
+def survival(at: dict, rungs: list) -> list:
+    """Per rung, what became of the verdicts decided in the nominal world: lines of a markdown table."""
+    base = at["nominal"]
+    lines = ["| rung | decided at nominal | same verdict | now inconclusive | reversed (holds ↔ does not hold) | "
+             "other change | newly decided |", "|---|---|---|---|---|---|---|"]
+    for r in rungs:
+        v = at[r]
+        decided = [t for t, b in base.items() if b not in ("inconclusive", "n/a")]
+        same = sum(v[t] == base[t] for t in decided)
+        lost = sum(v[t] == "inconclusive" for t in decided)
+        rev = sum({v[t], base[t]} == set(ORDERED) for t in decided)
+        new = sum(base[t] == "inconclusive" and v[t] not in ("inconclusive", "n/a") for t in base)
+        lines.append(f"| {r} | {len(decided)} | {same} | {lost} | {rev} | {len(decided) - same - lost - rev} | {new} |")
+    return lines
+
+
+def verdict_table(claim_list: list, cells: dict, rungs: list) -> list:
+    """One row per claim, one short verdict per rung (bold where it differs from the nominal one)."""
+    lines = ["| claim | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    for claim in claim_list:
+        vs = [verdict_of(cells[r], claim) for r in rungs]
+        if all(v == "n/a" for v in vs):
+            continue
+        ref = vs[rungs.index("nominal")] if "nominal" in rungs else None
+        cell = lambda v: SHORT[v] if ref is None or v == ref else f"**{SHORT[v]}**"
+        lines.append(f"| {claim.text} | " + " | ".join(cell(v) for v in vs) + " |")
+    return lines
+
+
 def cell_text(cells: verdicts.Cells, agent: str, training: str, scenario: str) -> str:
     keys = [(agent, training, scenario, ax) for ax in ("y", "z")]
     return " / ".join(f"{cells.point(k):.1f}" if k in cells else "-" for k in keys)
 
 
 def summary(out: Path, rungs: list, command: str) -> str:
-    """summary.md: the claims at each rung, the calibration cells beside the paper's, the figure."""
+    """summary.md: what survives each rung, the claims at each rung (frozen agents, then the retrained
+    arms), the calibration cells beside the paper's, the baselines, the figure."""
     cells = {r: verdicts.Cells(store.read_rows(out / r / "results.csv")) for r in rungs
              if (out / r / "results.csv").exists()}
     rungs = list(cells)
+    paper = claims.paper_claims()
+    at = {r: {c.text: verdict_of(cells[r], c) for c in paper} for r in rungs}
+    runs = sorted({(k[0], k[1]) for c in cells.values() for k in c.data if k[0] not in BASELINE_LABELS})
+    seeds = {r: {f"{a}-{t}": c.data[(a, t, "fixed", "y")].shape[0] for a, t in runs if (a, t, "fixed", "y") in c.data}
+             for r, c in cells.items()}
+    n_seeds = sorted(set(seeds[rungs[0]].values())) if rungs else []
     lines = [f"# Fidelity ladder: verdicts at each rung\n\nMade by `{command}` (experiments/fidelity.py). "
-             "Rungs: fidelity.RUNGS; verdicts: experiments.verdicts.judge on each rung's rows.\n",
-             "| claim | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
-    for claim in claims.paper_claims():
-        lines.append(f"| {claim.text} | " + " | ".join(verdict_of(cells[r], claim) for r in rungs) + " |")
+             "Rungs: fidelity.RUNGS; verdicts: experiments.verdicts.judge on each rung's rows, the rule of "
+             f"the grid's tables.md. Seeds per agent: {', '.join(map(str, n_seeds))}. "
+             "H holds, ✗ does not hold, ≈ equivalent, ? inconclusive; bold: not the nominal verdict.\n",
+             "## What becomes of the nominal verdicts (the paper's claims and ours, frozen agents)\n"]
+    if "nominal" in at:
+        lines += survival(at, rungs)
+    lines += ["", "## The claims at each rung, frozen agents (trained in the nominal world)", ""]
+    lines += verdict_table(paper, cells, rungs)
+    arm = arm_claims({k[0] for c in cells.values() for k in c.data})
+    if arm:
+        lines += ["", "## Retrained arms (agent@rung: trained and selected in that rung; +hK: the last K actions "
+                  "in the state)", ""] + verdict_table(arm, cells, rungs)
     lines += ["", "## Calibration: our cells (E_y / E_z, cm; median over seeds of per-seed medians) beside the "
               "paper's Tables 5-7", "", "| cell | paper | " + " | ".join(rungs) + " |", "|---|---|" + "---|" * len(rungs)]
     for (agent, training, scenario), (py, pz) in PAPER_CELLS.items():
-        paper = " / ".join("-" if v is None else f"{v:.1f}" for v in (py, pz))
-        lines.append(f"| {agent}-{training} {scenario} | {paper} | "
+        paper_cell = " / ".join("-" if v is None else f"{v:.1f}" for v in (py, pz))
+        lines.append(f"| {agent}-{training} {scenario} | {paper_cell} | "
                      + " | ".join(cell_text(cells[r], agent, training, scenario) for r in rungs) + " |")
-    lines += ["", "## Baselines (E_y / E_z cells, cm)", "",
-              "| baseline, scenario | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
-    for b in BASELINE_LABELS:
+    lines += ["", "## Baselines and arms (E_y / E_z cells, cm)", "",
+              "| agent, scenario | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    extra = sorted({k[0] for c in cells.values() for k in c.data if "@" in k[0]})
+    for b in (*BASELINE_LABELS, "C", "CA", "MLAE", *extra):
         for scenario in paper_tests.SCENARIOS:
-            lines.append(f"| {b}, {scenario} | " + " | ".join(cell_text(cells[r], b, "F", scenario) for r in rungs)
+            name = b if b in BASELINE_LABELS else f"{b}-F"
+            lines.append(f"| {name}, {scenario} | " + " | ".join(cell_text(cells[r], b, "F", scenario) for r in rungs)
                          + " |")
     lines += ["", f"Figure: `error_vs_level.png` (mean E over the three scenarios, per agent family and "
               "baseline, against each perturbation's level)."]
