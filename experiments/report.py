@@ -130,6 +130,33 @@ def fresh_seeds_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def robust_table(cells: Cells, claims: list, stable: dict, mc: dict | None, fresh: dict,
+                 recur: float = 0.9) -> str:
+    """The verdicts a conclusion may rest on: decided at all seeds, surviving Holm across the table,
+    repeated by >= `recur` of the seed resamples, the same on the first and on the fresh seeds
+    alone, and not changed by the bootstrap's random seed."""
+    judged = [(c, j) for c in claims if (j := judge(cells, c)) is not None]
+    survives = dict(zip([c.text for c, _ in judged], holm([j.p_value for _, j in judged])))
+    checks = {"decided": lambda c, j: j.verdict != "inconclusive",
+              "Holm": lambda c, j: bool(survives[c.text]),
+              f"≥ {100 * recur:.0f} % of seed resamples": lambda c, j: stable.get(c.text, 0) >= recur,
+              "first and fresh seeds agree": lambda c, j: c.text in fresh["claims"]
+              and fresh["claims"][c.text]["first"] == fresh["claims"][c.text]["second"] == j.verdict,
+              "Monte-Carlo stable": lambda c, j: mc is None or len(set(mc.get(c.text, [j.verdict]))) == 1}
+    passed, counts = [], []
+    remaining = judged
+    for name, check in checks.items():
+        remaining = [(c, j) for c, j in remaining if check(c, j)]
+        counts.append(f"{name}: {len(remaining)}")
+    lines = ["### Verdicts that pass every check", "",
+             "What a conclusion may rest on. Claims left after each check in turn: " + "; ".join(counts) + ".", "",
+             "| claim | verdict | here | seed resamples |", "|---|---|---|---|"]
+    for c, j in remaining:
+        lines.append(f"| {c.text}{' *(ours)*' if c.ours else ''} | {j.verdict} | {j.numbers} | "
+                     f"{100 * stable[c.text]:.0f} % |")
+    return "\n".join(lines)
+
+
 def projection_table(views: dict, n_seeds: int, n_test: int, claims: list, margin: float = MARGIN,
                      plan=(20, 40), episode_factor: int = 4) -> str:
     """`stability.decide_probability` for the undecided claims: the chance each is decided at the
@@ -224,7 +251,10 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
     if first_seeds is None and len(rl_seeds) >= 4:
         first_seeds = set(rl_seeds[:len(rl_seeds) // 2])
     if first_seeds and set(rl_seeds) - set(first_seeds):
-        parts.append(fresh_seeds_table(fresh_seeds(rows, claims, set(first_seeds), cells)) + "\n")
+        fresh = fresh_seeds(rows, claims, set(first_seeds), cells)
+        parts.append(fresh_seeds_table(fresh) + "\n")
+        if stable:
+            parts.append(robust_table(cells, claims, stable, mc, fresh) + "\n")
     if n_seeds > 1:
         undecided = [c for c in claims if (j := judge(cells, c)) is not None and j.verdict == "inconclusive"]
         parts.append(projection_table(noise_views(rows, cells), n_seeds, n_test, undecided) + "\n")
