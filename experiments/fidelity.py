@@ -232,30 +232,57 @@ def summary(out: Path, rungs: list, command: str) -> str:
     return md
 
 
+FAMILIES = {"classical": ("C", "CE", "ML", "MLE"), "achievement": ("CA", "CAE", "MLA", "MLAE")}
+
+
+def curves(cells: dict, rungs: list) -> dict:
+    """{line label: mean E per rung} for the figure: each reward family (the mean of its agents' cells,
+    F and FM apart), each baseline, each retrained arm; mean E = the mean of the three scenarios'
+    cells of (E_y + E_z) / 2; NaN where a rung lacks a cell."""
+    def mean_e(c, agent, training):
+        keys = [(agent, training, s, "mean") for s in paper_tests.SCENARIOS]
+        return sum(c.point(k) for k in keys) / 3 if all(k in c for k in keys) else float("nan")
+    out = {}
+    for family, agents in FAMILIES.items():
+        for training in ("F", "FM"):
+            per_agent = {a: [mean_e(cells[r], a, training) for r in rungs] for a in agents}
+            have = [a for a, ys in per_agent.items() if all(y == y for y in ys)]
+            label = f"{family} {training}" + ("" if len(have) == len(agents) else f" ({', '.join(have)})")
+            if have:
+                out[label] = [sum(per_agent[a][i] for a in have) / len(have) for i in range(len(rungs))]
+    arms = sorted({k[0] for c in cells.values() for k in c.data if "@" in k[0]})
+    for label in (*BASELINE_LABELS, *arms):
+        out[label if label in BASELINE_LABELS else f"{label}-F"] = [mean_e(cells[r], label, "F") for r in rungs]
+    return {k: v for k, v in out.items() if any(x == x for x in v)}
+
+
 def figure(cells: dict, path: Path, command: str) -> None:
-    """Mean E (the three scenarios' mean cells) against the level of each perturbation (fidelity.LADDER)."""
+    """Mean E against the level of each perturbation (fidelity.LADDER), per family, baseline and arm."""
     from experiments.figures import plt, save
-    families = sorted({k[:2] for c in cells.values() for k in c.data})
     ladders = {name: [r for r in rungs if r in cells] for name, rungs in fd.LADDER.items()}
     ladders = {k: v for k, v in ladders.items() if len(v) > 1}
     if not ladders:
         return
-    fig, axes = plt.subplots(1, len(ladders), figsize=(3.2 * len(ladders), 3.6), squeeze=False)
-    for ax, (name, rungs) in zip(axes[0], ladders.items()):
-        for agent, training in families:
-            if agent in BASELINE_LABELS and training == "FM":
-                continue
-            keys = [(agent, training, s, "mean") for s in paper_tests.SCENARIOS]
-            ys = [sum(cells[r].point(k) for k in keys) / 3 if all(k in cells[r] for k in keys) else float("nan")
-                  for r in rungs]
-            label = agent if agent in BASELINE_LABELS else f"{agent}-{training}"
-            ax.plot(range(len(rungs)), ys, marker="o", ls="--" if agent in BASELINE_LABELS else "-", label=label)
-        ax.set_xticks(range(len(rungs)), [r.replace(f"{name}_", "") for r in rungs], rotation=45, fontsize=7)
-        ax.set_title(name)
+    cols = min(4, len(ladders))
+    rows = -(-len(ladders) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.2 * rows), squeeze=False)
+    for ax, (name, rungs) in zip(axes.flat, ladders.items()):
+        for label, ys in curves(cells, rungs).items():
+            style = "--" if label in BASELINE_LABELS else (":" if "@" in label else "-")
+            ax.plot(range(len(rungs)), ys, marker="o", ms=3, ls=style, label=label)
+        ax.set_xticks(range(len(rungs)), [r.replace(f"{name}_", "") for r in rungs], rotation=30, fontsize=7)
+        ax.set_title(name, fontsize=9)
         ax.set_yscale("log")
-    axes[0][0].set_ylabel("mean E, cm")
-    axes[0][-1].legend(fontsize=6)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+        ax.set_ylabel("mean E, cm", fontsize=8)
+    for ax in list(axes.flat)[len(ladders):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    spare = list(axes.flat)[len(ladders):]
+    (spare[0].legend(handles, labels, loc="center", fontsize=7) if spare
+     else fig.legend(handles, labels, loc="lower right", fontsize=7, ncol=2))
+    fig.suptitle("Error against the level of each perturbation (frozen agents by reward family; "
+                 "baselines dashed; retrained arms dotted)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.96))
     save(fig, path, command)
 
 
