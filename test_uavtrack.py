@@ -1826,6 +1826,14 @@ def test_claims_verdicts_follow_the_data():
     assert by_text["MLAE-F beats the tuned PD on the fixed target"] == "holds"
 
 
+def test_claims_paper_cells_are_the_numbers_the_claims_cite():
+    sources = " ".join(c.source for c in claims.paper_claims())
+    for cell, values in claims.PAPER_CELLS.items():
+        for v in values:
+            if v is not None:
+                assert f"{v:.1f}" in sources or f"{v:.0f}" in sources, (cell, v)
+
+
 def test_claims_counted_once_cited_and_as_the_paper_states_them():
     all_claims = claims.paper_claims()
     texts = [c.text for c in all_claims]

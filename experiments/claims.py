@@ -8,6 +8,16 @@ import rewards as rw
 from scenarios import SCENARIOS
 
 TABLE = {"fixed": 5, "square": 6, "blinking": 7}      # the paper's table of each target
+# The paper's median errors (cm, Y / Z; None: not in our copy) that the claims below quote from
+# Tables 5-7, for setting our magnitudes beside the paper's (experiments/fidelity.py).
+PAPER_CELLS = {("C", "F", "fixed"): (169.6, 151.4), ("CE", "F", "fixed"): (270.6, 150.6),
+               ("MLAE", "F", "fixed"): (39.5, 51.4), ("MLAE", "FM", "fixed"): (125.4, 122.8),
+               ("MLA", "FM", "fixed"): (64.9, 114.0),
+               ("MLAE", "F", "square"): (43.3, 54.4), ("MLAE", "FM", "square"): (164.2, 151.1),
+               ("MLA", "FM", "square"): (80.0, 118.1), ("PD", "F", "square"): (300.0, 319.0),
+               ("CA", "F", "blinking"): (52.7, 76.7), ("CAE", "F", "blinking"): (51.6, 67.3),
+               ("MLA", "F", "blinking"): (77.3, 74.1), ("MLE", "F", "blinking"): (None, 52.8),
+               ("CAE", "FM", "blinking"): (60.6, 62.2), ("CE", "FM", "blinking"): (None, 56.1)}
 
 
 @dataclass(frozen=True)

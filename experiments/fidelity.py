@@ -36,12 +36,6 @@ from experiments.store import RESULT_FIELDS, RunDir
 
 BASELINE_LABELS = (*paper_tests.BASELINES, "PD-retuned", "PID-tuned")
 BATCH_RUNS = 64           # actors flown side by side (paper_tests.score_batch); a file per run is written after each batch
-# The paper's median errors (cm, Y / Z) that survived in our copy (Tables 5-7, quoted in claims.py).
-PAPER_CELLS = {("MLAE", "F", "fixed"): (39.5, 51.4), ("MLAE", "FM", "fixed"): (125.4, 122.8),
-               ("MLA", "FM", "fixed"): (64.9, 114.0), ("MLAE", "F", "square"): (43.3, 54.4),
-               ("MLA", "FM", "square"): (80.0, 118.1), ("PD", "F", "square"): (300.0, 319.0),
-               ("CAE", "F", "blinking"): (51.6, None), ("MLE", "F", "blinking"): (None, 52.8),
-               ("CAE", "FM", "blinking"): (60.6, None), ("CE", "FM", "blinking"): (None, 56.1)}
 
 
 def arm_label(agent: str, tc: trn.TrainConfig, env_cfg: ut.EnvConfig) -> str:
@@ -212,7 +206,7 @@ def summary(out: Path, rungs: list, command: str) -> str:
                   "in the state)", ""] + verdict_table(arm, cells, rungs)
     lines += ["", "## Calibration: our cells (E_y / E_z, cm; median over seeds of per-seed medians) beside the "
               "paper's Tables 5-7", "", "| cell | paper | " + " | ".join(rungs) + " |", "|---|---|" + "---|" * len(rungs)]
-    for (agent, training, scenario), (py, pz) in PAPER_CELLS.items():
+    for (agent, training, scenario), (py, pz) in claims.PAPER_CELLS.items():
         paper_cell = " / ".join("-" if v is None else f"{v:.1f}" for v in (py, pz))
         lines.append(f"| {agent}-{training} {scenario} | {paper_cell} | "
                      + " | ".join(cell_text(cells[r], agent, training, scenario) for r in rungs) + " |")
