@@ -145,6 +145,14 @@ def arm_claims(labels: set) -> list:
     return out
 
 
+def engineer_claims() -> list:
+    """The frozen agents against the baselines tuned in each rung (issue 17 item 3): what a control
+    engineer on the perturbed UAV would compare them with."""
+    return [claims.Claim(f"{a}-F beats the {b} on the {sc} target", "a baseline tuned in the rung (beyond the paper)",
+                         "less", ((a, "F", sc, "mean"), (b, "F", sc, "mean")), ours=True)
+            for a in ("MLAE", "CA", "C") for b in ("PD-retuned", "PID-tuned") for sc in paper_tests.SCENARIOS]
+
+
 def survival(at: dict, rungs: list) -> list:
     """Per rung, what became of the verdicts decided in the nominal world: lines of a markdown table."""
     base = at["nominal"]
@@ -200,6 +208,8 @@ def summary(out: Path, rungs: list, command: str) -> str:
         lines += survival(at, rungs)
     lines += ["", "## The claims at each rung, frozen agents (trained in the nominal world)", ""]
     lines += verdict_table(paper, cells, rungs)
+    lines += ["", "## Frozen agents against the PD and the PID tuned in each rung", ""]
+    lines += verdict_table(engineer_claims(), cells, rungs)
     arm = arm_claims({k[0] for c in cells.values() for k in c.data})
     if arm:
         lines += ["", "## Retrained arms (agent@rung: trained and selected in that rung; +hK: the last K actions "
