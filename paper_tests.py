@@ -41,8 +41,8 @@ def score(policy: Policy, n_episodes: int = 32, agent: str = "policy", training:
     true error, cm; an exit counts at the area bound from then on, see uavtrack.evaluate), the
     measured errors, and whether the UAV left the area.  `agent`, `training` and `seed` only
     label the rows (the training seed of the agent, not a test seed).  A policy that returns an
-    action of the wrong shape or a non-finite one raises ValueError (TrackingEnv.step): nothing
-    NaN is ever scored.
+    action of the wrong shape or a non-finite one raises ValueError naming its label: nothing NaN
+    is ever scored.
 
     `fidelity` (a fidelity.RUNGS name or a fidelity.Fidelity) scores the policy in a perturbed world
     (latency, wind, ...), its draws seeded by the test seeds too, so every policy meets the same
@@ -64,13 +64,12 @@ def score_batch(policies: list, labels: list, n_episodes: int = 32, fidelity="no
                          f"{len(policies)} policies and {len(labels)} labels")
     fidelity = fd.resolve(fidelity)
     k, n = len(policies), n_episodes
-    batch = {} if k == 1 else {"draw_keys": np.tile(np.arange(n), k)}
     out = [[] for _ in policies]
     for scenario in SCENARIOS:
         eps = episodes(scenario, n)
-        res = ut.evaluate(policies[0] if k == 1 else _SideBySide(policies, labels, n),
-                          eps if k == 1 else sc.concat_episodes([eps] * k), sc.TEST_STEPS[scenario],
-                          seed=sc.TEST_SEEDS[scenario], fidelity=fidelity, env_cfg=env_cfg, **batch)
+        res = ut.evaluate(_SideBySide(policies, labels, n), sc.concat_episodes([eps] * k), sc.TEST_STEPS[scenario],
+                          seed=sc.TEST_SEEDS[scenario], fidelity=fidelity, env_cfg=env_cfg,
+                          draw_keys=np.tile(np.arange(n), k))
         for j, (agent, training, seed) in enumerate(labels):
             for i in range(n):
                 r = j * n + i

@@ -32,6 +32,7 @@ import rewards as rw
 import training as trn
 import uavtrack as ut
 from experiments import claims, store, verdicts
+from experiments.stability import ORDERED
 from experiments.store import RESULT_FIELDS, RunDir
 
 BASELINE_LABELS = (*paper_tests.BASELINES, "PD-retuned", "PID-tuned")
@@ -116,7 +117,6 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
 # --------------------------------------------------------------------------- summary
 
 SHORT = {"holds": "H", "does not hold": "✗", "equivalent": "≈", "inconclusive": "?", "n/a": "–"}
-ORDERED = ("holds", "does not hold")
 # The retrained arms' claims (issue 17 item 4): the paper's central orderings and the control
 # engineer's references, each for agents trained in the arm's world; and whether retraining in it helps.
 ARM_PAIRS = (("MLAE", "C"), ("CA", "C"), ("MLAE", "PD"), ("MLAE", "PD-retuned"), ("MLAE", "PID-tuned"))
@@ -130,9 +130,14 @@ def verdict_of(cells: verdicts.Cells, claim) -> str:
     return judged.verdict
 
 
-def arm_claims(labels: set) -> list:
-    """Claims about the retrained arms (agent labels "X@rung[+hK]") present in `labels`."""
-    arms = sorted({a.split("@", 1)[1] for a in labels if "@" in a})
+def arm_labels(cells: dict) -> list:
+    """The retrained arms' agent labels ("X@rung[+hK]") in the rungs' Cells."""
+    return sorted({k[0] for c in cells.values() for k in c.data if "@" in k[0]})
+
+
+def arm_claims(labels: list) -> list:
+    """Claims about the retrained arms whose agent labels ("X@rung[+hK]") are `labels`."""
+    arms = sorted({a.split("@", 1)[1] for a in labels})
     out = []
     for arm in arms:
         lab = lambda a: f"{a}@{arm}" if a in rw.AGENTS else a
@@ -156,11 +161,11 @@ def engineer_claims() -> list:
 def survival(at: dict, rungs: list) -> list:
     """Per rung, what became of the verdicts decided in the nominal world: lines of a markdown table."""
     base = at["nominal"]
+    decided = [t for t, b in base.items() if b not in ("inconclusive", "n/a")]
     lines = ["| rung | decided at nominal | same verdict | now inconclusive | reversed (holds ↔ does not hold) | "
              "other change | newly decided |", "|---|---|---|---|---|---|---|"]
     for r in rungs:
         v = at[r]
-        decided = [t for t, b in base.items() if b not in ("inconclusive", "n/a")]
         same = sum(v[t] == base[t] for t in decided)
         lost = sum(v[t] == "inconclusive" for t in decided)
         rev = sum({v[t], base[t]} == set(ORDERED) for t in decided)
@@ -170,15 +175,21 @@ def survival(at: dict, rungs: list) -> list:
 
 
 def verdict_table(claim_list: list, cells: dict, rungs: list) -> list:
-    """One row per claim, one short verdict per rung (bold where it differs from the nominal one)."""
+    """One row per claim, one short verdict per rung (bold where it differs from the nominal one),
+    then the count of each verdict over the table's claim x rung cells."""
     lines = ["| claim | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    counts = {}
     for claim in claim_list:
         vs = [verdict_of(cells[r], claim) for r in rungs]
         if all(v == "n/a" for v in vs):
             continue
+        for v in vs:
+            counts[v] = counts.get(v, 0) + 1
         ref = vs[rungs.index("nominal")] if "nominal" in rungs else None
         cell = lambda v: SHORT[v] if ref is None or v == ref else f"**{SHORT[v]}**"
         lines.append(f"| {claim.text} | " + " | ".join(cell(v) for v in vs) + " |")
+    lines += ["", f"Over its {sum(counts.values())} claim × rung cells: "
+              + ", ".join(f"{v} {counts[v]}" for v in SHORT if v in counts) + "."]
     return lines
 
 
@@ -195,10 +206,8 @@ def summary(out: Path, rungs: list, command: str) -> str:
     rungs = list(cells)
     paper = claims.paper_claims()
     at = {r: {c.text: verdict_of(cells[r], c) for c in paper} for r in rungs}
-    runs = sorted({(k[0], k[1]) for c in cells.values() for k in c.data if k[0] not in BASELINE_LABELS})
-    seeds = {r: {f"{a}-{t}": c.data[(a, t, "fixed", "y")].shape[0] for a, t in runs if (a, t, "fixed", "y") in c.data}
-             for r, c in cells.items()}
-    n_seeds = sorted(set(seeds[rungs[0]].values())) if rungs else []
+    first = cells[rungs[0]].data if rungs else {}
+    n_seeds = sorted({d.shape[0] for k, d in first.items() if k[0] not in BASELINE_LABELS})
     lines = [f"# Fidelity ladder: verdicts at each rung\n\nMade by `{command}` (experiments/fidelity.py). "
              "Rungs: fidelity.RUNGS; verdicts: experiments.verdicts.judge on each rung's rows, the rule of "
              f"the grid's tables.md. Seeds per agent: {', '.join(map(str, n_seeds))}. "
@@ -210,7 +219,8 @@ def summary(out: Path, rungs: list, command: str) -> str:
     lines += verdict_table(paper, cells, rungs)
     lines += ["", "## Frozen agents against the PD and the PID tuned in each rung", ""]
     lines += verdict_table(engineer_claims(), cells, rungs)
-    arm = arm_claims({k[0] for c in cells.values() for k in c.data})
+    arms = arm_labels(cells)
+    arm = arm_claims(arms)
     if arm:
         lines += ["", "## Retrained arms (agent@rung: trained and selected in that rung; +hK: the last K actions "
                   "in the state)", ""] + verdict_table(arm, cells, rungs)
@@ -222,8 +232,7 @@ def summary(out: Path, rungs: list, command: str) -> str:
                      + " | ".join(cell_text(cells[r], agent, training, scenario) for r in rungs) + " |")
     lines += ["", "## Baselines and arms (E_y / E_z cells, cm)", "",
               "| agent, scenario | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
-    extra = sorted({k[0] for c in cells.values() for k in c.data if "@" in k[0]})
-    for b in (*BASELINE_LABELS, "C", "CA", "MLAE", *extra):
+    for b in (*BASELINE_LABELS, "C", "CA", "MLAE", *arms):
         for scenario in paper_tests.SCENARIOS:
             name = b if b in BASELINE_LABELS else f"{b}-F"
             lines.append(f"| {name}, {scenario} | " + " | ".join(cell_text(cells[r], b, "F", scenario) for r in rungs)
@@ -254,8 +263,7 @@ def curves(cells: dict, rungs: list) -> dict:
             label = f"{family} {training}" + ("" if len(have) == len(agents) else f" ({', '.join(have)})")
             if have:
                 out[label] = [sum(per_agent[a][i] for a in have) / len(have) for i in range(len(rungs))]
-    arms = sorted({k[0] for c in cells.values() for k in c.data if "@" in k[0]})
-    for label in (*BASELINE_LABELS, *arms):
+    for label in (*BASELINE_LABELS, *arm_labels(cells)):
         out[label if label in BASELINE_LABELS else f"{label}-F"] = [mean_e(cells[r], label, "F") for r in rungs]
     return {k: v for k, v in out.items() if any(x == x for x in v)}
 

@@ -56,16 +56,22 @@ def pct(x: float, margin: float = MARGIN) -> str:
     return f"{100 * x:+.4f} %"
 
 
+def judged_with_holm(cells: Cells, claims: list, margin: float = MARGIN) -> tuple:
+    """([(claim, Verdict)] of the claims whose runs are present, [Holm: rejected?] for each): every
+    judged claim is a test in the family."""
+    judged = [(c, j) for c in claims if (j := judge(cells, c, margin)) is not None]
+    return judged, holm([j.p_value for _, j in judged])
+
+
 def claims_table(cells: Cells, n_seeds: int, margin: float = MARGIN, mc: dict | None = None,
                  stable: dict | None = None) -> str:
     """The claims with their verdicts (`verdicts.judge`), Holm across the table, and given `mc`
     ({claim: verdicts at several bootstrap random seeds}) and `stable` ({claim: share of seed
     resamples with the same verdict}) those columns; followed by the counts."""
-    judged = [(c, judge(cells, c, margin)) for c in paper_claims()]
-    skipped = sum(j is None for _, j in judged)
-    judged = [(c, j) for c, j in judged if j is not None]
+    claims = paper_claims()
+    judged, survives = judged_with_holm(cells, claims, margin)
+    skipped = len(claims) - len(judged)
     decided = [j.verdict != "inconclusive" for _, j in judged]
-    survives = holm([j.p_value for _, j in judged])                # every claim is a test in the family
     lines = ["### The paper's claims", "",
              "| claim | paper | here | rel. diff. [95 %] | verdict | p | Holm | bootstrap seeds | seed resamples |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -135,16 +141,15 @@ def robust_table(cells: Cells, claims: list, stable: dict, mc: dict | None, fres
     """The verdicts a conclusion may rest on: decided at all seeds, surviving Holm across the table,
     repeated by >= `recur` of the seed resamples, the same on the first and on the fresh seeds
     alone, and not changed by the bootstrap's random seed."""
-    judged = [(c, j) for c in claims if (j := judge(cells, c)) is not None]
-    survives = dict(zip([c.text for c, _ in judged], holm([j.p_value for _, j in judged])))
+    judged, rejected = judged_with_holm(cells, claims)
+    survives = dict(zip([c.text for c, _ in judged], rejected))
     checks = {"decided": lambda c, j: j.verdict != "inconclusive",
               "Holm": lambda c, j: bool(survives[c.text]),
               f"≥ {100 * recur:.0f} % of seed resamples": lambda c, j: stable.get(c.text, 0) >= recur,
               "first and fresh seeds agree": lambda c, j: c.text in fresh["claims"]
               and fresh["claims"][c.text]["first"] == fresh["claims"][c.text]["second"] == j.verdict,
               "Monte-Carlo stable": lambda c, j: mc is None or len(set(mc.get(c.text, [j.verdict]))) == 1}
-    passed, counts = [], []
-    remaining = judged
+    counts, remaining = [], judged
     for name, check in checks.items():
         remaining = [(c, j) for c, j in remaining if check(c, j)]
         counts.append(f"{name}: {len(remaining)}")
