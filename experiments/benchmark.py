@@ -66,7 +66,7 @@ def updates_per_s(train, n: int) -> float:
 
 def matmul_gflops(dtype=torch.float32, size: int = 256, reps: int = 2000) -> float:
     a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
-    for _ in range(50):
+    for _ in range(min(50, reps)):
         a @ b
     t = time.perf_counter()
     for _ in range(reps):
@@ -114,10 +114,13 @@ TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", 
            ("one_run_update_share", ">=", 0.85), ("two_run_speedup", ">=", 1.8)]
 
 
-QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=300)   # `--bench --quick`: a smoke run
+# `--bench --quick`: a smoke run of every section (on a CPU without native bfloat16 a bf16 update is ~50x
+# slower, so the quick budgets stay tiny: 60 env steps = 48 TD3 updates per end-to-end run)
+QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=60, mm_reps=20)
 
 
-def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500) -> dict:
+def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500,
+         mm_reps: int = 2000) -> dict:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)             # as in training (training.train)
     torch.manual_seed(0)
@@ -130,8 +133,8 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
     for _ in range(repeats):                                   # interleaved, same conditions
         for k, train in trains.items():
             rates[k].append(updates_per_s(train, updates))
-        rates["mm32"].append(matmul_gflops(torch.float32))
-        rates["mm16"].append(matmul_gflops(torch.bfloat16))
+        rates["mm32"].append(matmul_gflops(torch.float32, reps=mm_reps))
+        rates["mm16"].append(matmul_gflops(torch.bfloat16, reps=mm_reps))
     ups = {k: float(np.median(v)) for k, v in rates.items()}
     ceiling32, ceiling16 = ups["mm32"] / update_gflop(), ups["mm16"] / update_gflop()
     e2e = end_to_end(e2e_steps, repeats=min(repeats, 3))
