@@ -278,10 +278,18 @@ def figure(cells: dict, path: Path, command: str) -> None:
     cols = min(4, len(ladders))
     rows = -(-len(ladders) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.2 * rows), squeeze=False)
+    arm_colour = dict(zip(sorted({a.split("@")[0] for a in arm_labels(cells)}), ("tab:olive", "tab:cyan", "k", "y")))
+    arm_world = {w: (ls, m) for w, ls, m in zip(sorted({a.split("@")[1] for a in arm_labels(cells)}),
+                                                 (":", "-.", (0, (5, 1)), (0, (1, 1))), "v^sD")}
     for ax, (name, rungs) in zip(axes.flat, ladders.items()):
-        for label, ys in curves(cells, rungs).items():
-            style = "--" if label in BASELINE_LABELS else (":" if "@" in label else "-")
-            ax.plot(range(len(rungs)), ys, marker="o", ms=3, ls=style, label=label)
+        for i, (label, ys) in enumerate(curves(cells, rungs).items()):
+            if "@" in label:           # a retrained arm: colour = agent, line and marker = training world
+                agent, world = label.removesuffix("-F").split("@")
+                ls, marker = arm_world[world]
+                ax.plot(range(len(rungs)), ys, marker=marker, ms=3, ls=ls, color=arm_colour[agent], label=label)
+            else:
+                ax.plot(range(len(rungs)), ys, marker="o", ms=3, ls="--" if label in BASELINE_LABELS else "-",
+                        color=f"C{i}", label=label)
         ax.set_xticks(range(len(rungs)), [r.replace(f"{name}_", "") for r in rungs], rotation=30, fontsize=7)
         ax.set_title(name, fontsize=9)
         ax.set_yscale("log")
@@ -293,7 +301,7 @@ def figure(cells: dict, path: Path, command: str) -> None:
     (spare[0].legend(handles, labels, loc="center", fontsize=7) if spare
      else fig.legend(handles, labels, loc="lower right", fontsize=7, ncol=2))
     fig.suptitle("Error against the level of each perturbation (frozen agents by reward family; "
-                 "baselines dashed; retrained arms dotted)", fontsize=9)
+                 "baselines dashed; retrained arms: colour = agent, line and marker = training world)", fontsize=9)
     fig.tight_layout(rect=(0, 0.04, 1, 0.96))
     save(fig, path, command)
 
