@@ -2189,8 +2189,13 @@ def test_design_effects_and_difference_in_differences(tmp_path):
     assert abs(did["(0.01, x100) -> (1, x1): bonus/penalty ratio x 100, the classical runs the same"]["d"] + 0.75) < 0.02
     own = e["own_scale"]["fixed"]                # achievement best at scale 1 (2.5), classical at product 1 (5)
     assert own["achievement_cell"] == (1, 1) and own["classical_cell"] == (1, 1) and abs(own["d"] + 0.5) < 0.02
+    # the scale's own effect at penalty x1: achievement 4 -> 2.5 (-37.5 %), classical 8 -> 5 (-37.5 %), every agent alike
+    assert abs(e["scale"][("achievement family", "fixed")]["d"] + 0.375) < 0.02
+    assert abs(e["scale"][("C", "fixed")]["d"] + 0.375) < 0.03 and e["scale"][("C", "fixed")]["verdict"] == "holds"
+    assert {n for n, sc in e["scale"] if sc == "fixed"} == {"achievement family", "classical family", *ach, *cls}
     md = "\n".join(design.render_design(e, present))
     assert "fixed: (0.01, ×1) achievement beats classical; (0.01, ×100) classical beats achievement" in md
+    assert "scale 0.01 -> 1 at penalty ×1: classical better (-38 %), achievement better (-38 %)" in md
 
 
 # =============================================================================

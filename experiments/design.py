@@ -63,10 +63,11 @@ def _summarise(boot: np.ndarray, point: float) -> dict:
 def design_effects(rows: list, present: list) -> dict:
     """The achievement-vs-classical effect per design cell and scenario (family mean of the four
     achievement agents' cells over the four classical ones, as a ratio - 1: < 0 = achievement
-    better), the differences-in-differences across the cells, and each family at its own better
-    scale (penalty x1), all from one hierarchical bootstrap (test episodes shared by every arm)."""
+    better), the differences-in-differences across the cells, the reward scale's own effect on each
+    family and agent at penalty x1, and each family at its own better scale (penalty x1), all from one
+    hierarchical bootstrap (test episodes shared by every arm)."""
     cells = Cells(rows)
-    out = {"cells": {}, "did": {}, "own_scale": {}}
+    out = {"cells": {}, "did": {}, "own_scale": {}, "scale": {}}
     fam = lambda cell, f: family_boot(cells, DESIGN[cell][f], ACHIEVEMENT if f == "achievement" else CLASSICAL, sc)
     for sc in SCENARIOS:
         eff = {}
@@ -82,6 +83,15 @@ def design_effects(rows: list, present: list) -> dict:
         for name, (u, v) in pairs.items():
             if u in eff and v in eff:
                 out["did"][(name, sc)] = _summarise(eff[v][0] - eff[u][0], eff[v][1] - eff[u][1])
+        # the reward scale's own effect at the README's ratio (penalty x1), per family and per agent:
+        # E at scale 1 / E at scale 0.01 - 1 (< 0: better at scale 1)
+        if (0.01, 1) in present and (1, 1) in present:
+            for f, agents in (("achievement", ACHIEVEMENT), ("classical", CLASSICAL)):
+                u, v = DESIGN[(0.01, 1)][f], DESIGN[(1, 1)][f]
+                for name, group in ((f"{f} family", agents), *((a, (a,)) for a in agents)):
+                    at1, at001 = family_boot(cells, v, group, sc), family_boot(cells, u, group, sc)
+                    if at1 is not None and at001 is not None:
+                        out["scale"][(name, sc)] = _summarise(at1[0] - at001[0], at1[1] - at001[1])
         # each family at its better scale (penalty x1, the paper's ratio): the scale whose family mean is lower
         own = {}
         for f in ("achievement", "classical"):
@@ -121,6 +131,13 @@ def render_design(effects: dict, present: list) -> list:
         for n in names:
             lines.append(f"| {n} | " + " | ".join(fmt(effects["did"][(n, sc)]) if (n, sc) in effects["did"] else "–"
                                                   for sc in SCENARIOS) + " |")
+    if effects["scale"]:
+        lines += ["", "The reward scale's own effect at penalty ×1 (E at scale 1 / E at scale 0.01 − 1; < 0 and "
+                  "\"holds\": better at scale 1; \"does not hold\": worse), per family and agent:", "",
+                  "| family or agent | " + " | ".join(SCENARIOS) + " |", "|---|" + "---|" * len(SCENARIOS)]
+        for n in dict.fromkeys(n for n, _ in effects["scale"]):
+            lines.append(f"| {n} | " + " | ".join(fmt(effects["scale"][(n, sc)]) if (n, sc) in effects["scale"]
+                                                  else "–" for sc in SCENARIOS) + " |")
     if effects["own_scale"]:
         lines += ["", "Each family at its own better reward scale (penalty ×1; the scale with the lower family mean, "
                   "chosen on these data, so slightly in each family's favour):", "",
@@ -135,6 +152,7 @@ def headline(effects: dict) -> str:
     """One sentence per question of the design, in the words of the verdicts."""
     say = {"holds": "achievement beats classical", "does not hold": "classical beats achievement",
            "equivalent": "the families are equivalent", "inconclusive": "undecided"}
+    moved = {"holds": "better", "does not hold": "worse", "equivalent": "unchanged", "inconclusive": "undecided"}
     parts = []
     for sc in SCENARIOS:
         cells = [(c, e) for (c, s), e in effects["cells"].items() if s == sc]
@@ -143,4 +161,9 @@ def headline(effects: dict) -> str:
         own = effects["own_scale"].get(sc)
         if own:
             parts[-1] += f"; each at its better scale {say[own['verdict']]} ({100 * own['d']:+.0f} %)"
+        scale = [(f, effects["scale"][(f"{f} family", sc)]) for f in ("classical", "achievement")
+                 if (f"{f} family", sc) in effects["scale"]]
+        if scale:
+            parts[-1] += "; scale 0.01 -> 1 at penalty ×1: " + ", ".join(
+                f"{f} {moved[e['verdict']]} ({100 * e['d']:+.0f} %)" for f, e in scale)
     return ". ".join(parts) + "." if parts else "no cell of the design is present."
