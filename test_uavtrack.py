@@ -2195,6 +2195,16 @@ def test_design_effects_and_difference_in_differences(tmp_path):
     assert {n for n, sc in e["scale"] if sc == "fixed"} == {"achievement family", "classical family", *ach, *cls}
     md = "\n".join(design.render_design(e, present))
     assert "fixed: (0.01, ×1) achievement beats classical; (0.01, ×100) classical beats achievement" in md
+    assert "exit price held" not in md                                      # the variant's arm is missing
+    # the exit-price variant of (0.01, x100): achievement 4 against the x100 classical runs (5): -20 %,
+    # against that cell's +100 %: (1 - 0.2) / (1 + 1.0) - 1 = -60 %
+    design_arm(tmp_path / "exit_price_held", {a: 4.0 for a in ach})
+    e = design.design_effects(*design.design_rows(tmp_path))
+    assert abs(e["variants"][("0.01, ×100, exit price held", "fixed")]["d"] + 0.2) < 0.02
+    assert abs(e["did"][("(0.01, x100) -> 0.01, ×100, exit price held", "fixed")]["d"] + 0.6) < 0.02
+    md = "\n".join(design.render_design(e, present))
+    assert "| 0.01, ×100, exit price held | exit_price_held / weights_x100 |" in md
+    assert "(0.01, ×100, exit price held) achievement beats classical" in md
     assert "scale 0.01 -> 1 at penalty ×1: classical better (-38 %), achievement better (-38 %)" in md
 
 

@@ -22,17 +22,22 @@ DESIGN = {
     (0.01, 100): {"achievement": "weights_x100", "classical": "weights_x100"},
     (1, 1): {"achievement": "scale_1", "classical": "weights_x100"},
 }
+# A variant of the (0.01, x100) cell: the achievement agents with the exit price held at the baseline's
+# ratio to the success value (--exit-price-factor 0.01), against the same classical runs; the difference
+# from (0.01, x100) says whether that cell's loss comes from the exit price or from the bonus/penalty ratio.
+VARIANTS = {"0.01, ×100, exit price held": ((0.01, 100), {"achievement": "exit_price_held", "classical": "weights_x100"})}
 
 
 def design_rows(root: Path) -> tuple:
     """The F rows of every cell of DESIGN present under `root`, relabelled agent@arm (one label per
     run, so a run shared by two cells is resampled once) and the cells present."""
     rows, present, have = [], [], {}
-    for cell, arms in DESIGN.items():
+    for cell, arms in [*DESIGN.items(), *((name, arms) for name, (_, arms) in VARIANTS.items())]:
         paths = {fam: root / arm / "results.csv" for fam, arm in arms.items()}
         if not all(p.exists() for p in paths.values()):
             continue
-        present.append(cell)
+        if cell in DESIGN:
+            present.append(cell)
         for fam, arm in arms.items():
             agents = ACHIEVEMENT if fam == "achievement" else CLASSICAL
             if (arm, fam) in have:
@@ -67,7 +72,7 @@ def design_effects(rows: list, present: list) -> dict:
     family and agent at penalty x1, and each family at its own better scale (penalty x1), all from one
     hierarchical bootstrap (test episodes shared by every arm)."""
     cells = Cells(rows)
-    out = {"cells": {}, "did": {}, "own_scale": {}, "scale": {}}
+    out = {"cells": {}, "did": {}, "own_scale": {}, "scale": {}, "variants": {}}
     fam = lambda cell, f: family_boot(cells, DESIGN[cell][f], ACHIEVEMENT if f == "achievement" else CLASSICAL, sc)
     for sc in SCENARIOS:
         eff = {}
@@ -83,6 +88,15 @@ def design_effects(rows: list, present: list) -> dict:
         for name, (u, v) in pairs.items():
             if u in eff and v in eff:
                 out["did"][(name, sc)] = _summarise(eff[v][0] - eff[u][0], eff[v][1] - eff[u][1])
+        for name, (base, arms) in VARIANTS.items():
+            a = family_boot(cells, arms["achievement"], ACHIEVEMENT, sc)
+            c = family_boot(cells, arms["classical"], CLASSICAL, sc)
+            if a is None or c is None:
+                continue
+            out["variants"][(name, sc)] = _summarise(a[0] - c[0], a[1] - c[1])
+            if base in eff:
+                out["did"][(f"({base[0]}, x{base[1]}) -> {name}", sc)] = _summarise(
+                    a[0] - c[0] - eff[base][0], a[1] - c[1] - eff[base][1])
         # the reward scale's own effect at the README's ratio (penalty x1), per family and per agent:
         # E at scale 1 / E at scale 0.01 - 1 (< 0: better at scale 1)
         if (0.01, 1) in present and (1, 1) in present:
@@ -123,6 +137,10 @@ def render_design(effects: dict, present: list) -> list:
         arms = f"{DESIGN[cell]['achievement']} / {DESIGN[cell]['classical']}"
         lines.append(f"| {cell[0]}, ×{cell[1]} | {arms} | " + " | ".join(
             fmt(effects["cells"][(cell, sc)]) if (cell, sc) in effects["cells"] else "–" for sc in SCENARIOS) + " |")
+    for name in dict.fromkeys(n for n, _ in effects["variants"]):
+        arms = VARIANTS[name][1]
+        lines.append(f"| {name} | {arms['achievement']} / {arms['classical']} | " + " | ".join(
+            fmt(effects["variants"][(name, sc)]) if (name, sc) in effects["variants"] else "–" for sc in SCENARIOS) + " |")
     names = sorted({n for n, _ in effects["did"]}, key=list(dict.fromkeys(n for n, _ in effects["did"])).index)
     if names:
         lines += ["", "Differences-in-differences (the effect's ratio between two cells − 1; < 0: the achievement "
@@ -155,9 +173,10 @@ def headline(effects: dict) -> str:
     moved = {"holds": "better", "does not hold": "worse", "equivalent": "unchanged", "inconclusive": "undecided"}
     parts = []
     for sc in SCENARIOS:
-        cells = [(c, e) for (c, s), e in effects["cells"].items() if s == sc]
+        cells = [(f"({c[0]}, ×{c[1]})", e) for (c, s), e in effects["cells"].items() if s == sc]
+        cells += [(f"({n})", e) for (n, s), e in effects["variants"].items() if s == sc]
         if cells:
-            parts.append(f"{sc}: " + "; ".join(f"({c[0]}, ×{c[1]}) {say[e['verdict']]}" for c, e in cells))
+            parts.append(f"{sc}: " + "; ".join(f"{c} {say[e['verdict']]}" for c, e in cells))
         own = effects["own_scale"].get(sc)
         if own:
             parts[-1] += f"; each at its better scale {say[own['verdict']]} ({100 * own['d']:+.0f} %)"
