@@ -74,14 +74,17 @@ def design_effects(rows: list, present: list) -> dict:
     cells = Cells(rows)
     out = {"cells": {}, "did": {}, "own_scale": {}, "scale": {}, "variants": {}}
     fam = lambda cell, f: family_boot(cells, DESIGN[cell][f], ACHIEVEMENT if f == "achievement" else CLASSICAL, sc)
+
+    def effect(arms: dict):
+        """(replicates, point) of log(achievement family / classical family) for these arms, or None."""
+        a = family_boot(cells, arms["achievement"], ACHIEVEMENT, sc)
+        c = family_boot(cells, arms["classical"], CLASSICAL, sc)
+        return None if a is None or c is None else (a[0] - c[0], a[1] - c[1])
+
     for sc in SCENARIOS:
-        eff = {}
-        for cell in present:
-            a, c = fam(cell, "achievement"), fam(cell, "classical")
-            if a is None or c is None:
-                continue
-            eff[cell] = (a[0] - c[0], a[1] - c[1])
-            out["cells"][(cell, sc)] = _summarise(*eff[cell])
+        eff = {cell: e for cell in present if (e := effect(DESIGN[cell])) is not None}
+        for cell, e in eff.items():
+            out["cells"][(cell, sc)] = _summarise(*e)
         pairs = {"penalty x1 -> x100 at scale 0.01 (bonus/penalty ratio / 100)": ((0.01, 1), (0.01, 100)),
                  "(0.01, x100) -> (1, x1): bonus/penalty ratio x 100, the classical runs the same": ((0.01, 100), (1, 1)),
                  "reward scale 0.01 -> 1 at ratio x1": ((0.01, 1), (1, 1))}
@@ -89,14 +92,13 @@ def design_effects(rows: list, present: list) -> dict:
             if u in eff and v in eff:
                 out["did"][(name, sc)] = _summarise(eff[v][0] - eff[u][0], eff[v][1] - eff[u][1])
         for name, (base, arms) in VARIANTS.items():
-            a = family_boot(cells, arms["achievement"], ACHIEVEMENT, sc)
-            c = family_boot(cells, arms["classical"], CLASSICAL, sc)
-            if a is None or c is None:
+            e = effect(arms)
+            if e is None:
                 continue
-            out["variants"][(name, sc)] = _summarise(a[0] - c[0], a[1] - c[1])
+            out["variants"][(name, sc)] = _summarise(*e)
             if base in eff:
                 out["did"][(f"({base[0]}, x{base[1]}) -> {name}", sc)] = _summarise(
-                    a[0] - c[0] - eff[base][0], a[1] - c[1] - eff[base][1])
+                    e[0] - eff[base][0], e[1] - eff[base][1])
         # the reward scale's own effect at the README's ratio (penalty x1), per family and per agent:
         # E at scale 1 / E at scale 0.01 - 1 (< 0: better at scale 1)
         if (0.01, 1) in present and (1, 1) in present:

@@ -19,6 +19,7 @@ EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with th
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -278,9 +279,10 @@ def figure(cells: dict, path: Path, command: str) -> None:
     cols = min(4, len(ladders))
     rows = -(-len(ladders) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.2 * rows), squeeze=False)
-    arm_colour = dict(zip(sorted({a.split("@")[0] for a in arm_labels(cells)}), ("tab:olive", "tab:cyan", "k", "y")))
-    arm_world = {w: (ls, m) for w, ls, m in zip(sorted({a.split("@")[1] for a in arm_labels(cells)}),
-                                                 (":", "-.", (0, (5, 1)), (0, (1, 1))), "v^sD")}
+    arm_colour = dict(zip(sorted({a.split("@")[0] for a in arm_labels(cells)}),
+                          itertools.cycle(("tab:olive", "tab:cyan", "k", "y"))))
+    arm_world = dict(zip(sorted({a.split("@")[1] for a in arm_labels(cells)}),
+                         itertools.cycle(zip((":", "-.", (0, (5, 1)), (0, (1, 1))), "v^sD"))))
     for ax, (name, rungs) in zip(axes.flat, ladders.items()):
         for i, (label, ys) in enumerate(curves(cells, rungs).items()):
             if "@" in label:           # a retrained arm: colour = agent, line and marker = training world
