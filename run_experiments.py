@@ -62,7 +62,8 @@ def train_and_test(job: dict) -> dict:
         store.write_csv(run.curve, [dict(zip(CURVE_FIELDS, c)) for c in result.curve], CURVE_FIELDS)
         store.write_json(run.meta, {
             "run": name, "agent": job["agent"], "training": job["training"], "seed": job["seed"],
-            "results_version": store.RESULTS_VERSION, "commit": store.git_commit(), "settings": settings,
+            "results_version": store.RESULTS_VERSION, "commit": store.git_commit(),
+            "machine": store.machine(), "settings": settings,
             "best_step": result.best_step, "best_val_E_cm": result.best_score,
             "updates_per_stage": result.updates_per_stage, "train_wall_s": round(result.wall_s, 1)})
         store.save_checkpoint(run, result.actor_state, job["agent"], job["training"], job["seed"],
@@ -110,7 +111,7 @@ def fly_baselines(base: RunDir, n_test: int) -> None:
         rows += paper_tests.score(ut.pd_policy(gains), n_test, label, "-", 0)
     store.write_json(base.path / "tuned_pd.json", asdict(tuned))
     store.write_json(base.meta, {"results_version": store.RESULTS_VERSION, "commit": store.git_commit(),
-                                 "n_test": n_test, "tuned_pd": asdict(tuned)})
+                                 "machine": store.machine(), "n_test": n_test, "tuned_pd": asdict(tuned)})
     store.write_csv(base.episodes, rows, RESULT_FIELDS)
 
 

@@ -2326,6 +2326,11 @@ def test_run_experiments_quick_writes_the_output_contract(quick_run):
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
         ckpt = torch.load(out / "runs" / run / "actor.pt", weights_only=True)
         assert ckpt["agent"] == "MLAE" and ckpt["format"] == store.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
+        # the machine the arithmetic ran on: results are bit-identical only on the same instruction-set path
+        made_on = json.loads((out / "runs" / run / "meta.json").read_text())["machine"]
+        assert made_on["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        assert made_on["numpy"] == np.__version__ and made_on["numpy_simd"] and made_on["cpu"]
+    assert json.loads((out / "runs" / "baselines" / "meta.json").read_text())["machine"] == made_on
     with open(out / "curves.csv", newline="") as f:
         assert {r["run"] for r in csv.DictReader(f)} == {"MLAE-F-s0", "MLAE-FM-s0"}
     assert not list(out.rglob("*.tmp*")), "no temporary file may be left behind"

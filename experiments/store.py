@@ -1,7 +1,7 @@
 """The run store: what a training run leaves on disk, and when a stored run may be reused.
 
 A results folder holds runs/<run>/ (run = training.run_name, e.g. MLAE-F-s0) with
-  meta.json     who made it: results version, git commit, the run's whole settings, selected step
+  meta.json     who made it: results version, git commit, machine, the run's whole settings, selected step
   curve.csv     the validation curve (agent selection)
   actor.pt      the selected actor (the checkpoint), committed with the results so any clone can re-test it
   episodes.csv  the test rows (paper_tests.FIELDS); written last: its presence marks the run finished
@@ -18,6 +18,7 @@ import copy
 import csv
 import json
 import os
+import platform
 import subprocess
 from dataclasses import asdict
 from pathlib import Path
@@ -154,6 +155,26 @@ def git_commit() -> str:
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
+def machine() -> dict:
+    """The instruction-set path the run's arithmetic took. Float results are bit-identical only on the
+    same path: numpy's SIMD kernels (sin, exp, reductions) and torch's CPU kernels differ in the last
+    bits between e.g. AVX2 and AVX-512 machines, and closed-loop flight amplifies those bits (a re-test
+    differs per episode, a retrain becomes another draw: docs/results.md, "Which code made which results")."""
+    import numpy as np
+    import torch
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as on, __cpu_baseline__, __cpu_dispatch__
+        simd = [f for f in [*__cpu_baseline__, *__cpu_dispatch__] if on.get(f)]
+    except ImportError:                        # a numpy without the runtime table
+        simd = []
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        cpu = platform.processor() or platform.machine()
+    return {"cpu": cpu, "numpy": np.__version__, "numpy_simd": simd,
+            "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 # --------------------------------------------------------------------------- one run's folder
