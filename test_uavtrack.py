@@ -53,7 +53,8 @@ import td3 as td3_module
 import training as trn
 import uavtrack as ut
 import uavtrack_gym as ug
-from experiments import benchmark, budget, claims, design, provenance, report, sensitivity, stability, store, verdicts
+from experiments import (benchmark, budget, claims, design, provenance, report, reproduce, sensitivity, stability, store,
+                         verdicts)
 from experiments.reference_td3 import ReferenceTD3, load_stacked
 from nets import Adam, StackedMLP
 from td3 import ReplayBuffer, TD3, TD3Config
@@ -2250,6 +2251,39 @@ def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
     assert provenance.stale_inputs(tmp_path / "a.csv") is None
 
 
+def _fake_run(folder: Path, name: str, e_y: list, machine=None) -> None:
+    run = folder / "runs" / name
+    run.mkdir(parents=True)
+    rows = [dict(zip(store.RESULT_FIELDS, ["C", "F", 0, scenario, i, e, 2 * e, e, 2 * e, 0]))
+            for scenario in ("fixed", "square") for i, e in enumerate(e_y)]
+    store.write_csv(run / "episodes.csv", rows, store.RESULT_FIELDS)
+    (run / "meta.json").write_text(json.dumps({"machine": machine} if machine else {}))
+
+
+def test_reproduce_counts_identical_rows_and_each_runs_median_shift(tmp_path):
+    a, b = tmp_path / "committed", tmp_path / "here"
+    m = {"cpu": "X", "numpy": "2", "numpy_simd": ["X86_V2", "X86_V3"], "torch_cpu_capability": "AVX2"}
+    _fake_run(a, "C-F-s0", [1.0, 2.0, 4.0])
+    _fake_run(b, "C-F-s0", [1.0, 2.2, 4.0], machine=m)     # one episode differs: the median 2.0 -> 2.2
+    _fake_run(a, "C-F-s1", [3.0])                          # only in one folder: not compared
+    got = reproduce.compare(a, b)
+    assert got["runs"] == ["C-F-s0"]
+    fixed = got["scenarios"]["fixed"]
+    assert (fixed["runs"], fixed["rows"], fixed["identical"]) == (1, 3, 2)
+    assert fixed["shifts"] == pytest.approx([0.1, 0.1])     # E_y and E_z (= 2 E_y) both +10 %
+    text = reproduce.render(got, a, b)
+    assert "| fixed | 1 | 3 | 2 (67%) | 10.00% | 2 of 2 |" in text
+    assert "not recorded (1)" in text and "X, numpy 2 X86_V2+X86_V3, torch AVX2 (1)" in text
+    with pytest.raises(store.UsageError, match="nowhere has no runs/ folder"):
+        reproduce.compare(a, tmp_path / "nowhere")
+    _fake_run(tmp_path / "other", "C-F-s9", [1.0])
+    with pytest.raises(store.UsageError, match="no finished run in common"):
+        reproduce.compare(a, tmp_path / "other")
+    _fake_run(tmp_path / "short", "C-F-s0", [1.0, 2.0])
+    with pytest.raises(store.UsageError, match="6 test rows in .* 4 in"):
+        reproduce.compare(a, tmp_path / "short")
+
+
 # =============================================================================
 # experiments.benchmark
 # =============================================================================
@@ -2529,7 +2563,7 @@ LAYERS = {
     "nets": 3, "td3": 4,                                                                        # the learner
     "baselines": 3, "training": 5, "paper_tests": 6, "uavtrack_gym": 7,                                         # composed
     "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.provenance": 8,
-    "experiments.reference_td3": 8, "experiments.benchmark": 9, "experiments.animate": 9,
+    "experiments.reference_td3": 8, "experiments.reproduce": 9, "experiments.benchmark": 9, "experiments.animate": 9,
     "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,
     "experiments.report": 11, "experiments.sensitivity": 12, "experiments.budget": 12,
     "experiments.fidelity": 12,
