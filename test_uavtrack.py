@@ -2481,8 +2481,11 @@ def test_run_experiments_ctrl_c_is_one_line_exit_130_and_resumes(quick_run, tmp_
     workers stopped, no temporary files; the same command then resumes to the uninterrupted results."""
     ref, _ = quick_run
     out = tmp_path / "interrupted"
+    # SIG_DFL in the child: a suite started in the background (`pytest &`) passes SIGINT down ignored, and a
+    # command started with SIGINT ignored rightly keeps ignoring it
     p = subprocess.Popen([sys.executable, str(HERE / "run_experiments.py"), "--quick", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while not list(out.glob("runs/MLAE-*/")) and time.monotonic() < deadline:     # wait until training runs
         time.sleep(0.2)
@@ -2547,6 +2550,9 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
     assert [r["E_y"] for r in delayed if r["agent"] == "PD"] != [r["E_y"] for r in rows if r["agent"] == "PD"]
     md = (out / "summary.md").read_text()
     assert "| latency_100ms |" in md and "## What becomes of the nominal verdicts" in md
+    # each claim row ends with its tally over the two rungs (H/✗/≈/?), which sums to the rungs
+    row = next(ln for ln in md.splitlines() if ln.startswith("| MLAE-F beats the PID-tuned on the fixed target |"))
+    assert sum(map(int, row.rstrip(" |").rsplit("| ", 1)[1].split("/"))) == 2
     capsys.readouterr()
     assert xf.main(args) == 0 and "0 run(s) re-tested, 2 earlier" in capsys.readouterr().out      # resumed
     assert xf.main(["--rungs", "latency_99ms", "--out", str(out)]) == 2

@@ -118,6 +118,7 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
 # --------------------------------------------------------------------------- summary
 
 SHORT = {"holds": "H", "does not hold": "✗", "equivalent": "≈", "inconclusive": "?", "n/a": "–"}
+ORDER_OF_COUNTS = ("holds", "does not hold", "equivalent", "inconclusive")     # a claim row's tally column
 # The retrained arms' claims (issue 17 item 4): the paper's central orderings and the control
 # engineer's references, each for agents trained in the arm's world; and whether retraining in it helps.
 ARM_PAIRS = (("MLAE", "C"), ("CA", "C"), ("MLAE", "PD"), ("MLAE", "PD-retuned"), ("MLAE", "PID-tuned"))
@@ -176,9 +177,10 @@ def survival(at: dict, rungs: list) -> list:
 
 
 def verdict_table(claim_list: list, cells: dict, rungs: list) -> list:
-    """One row per claim, one short verdict per rung (bold where it differs from the nominal one),
-    then the count of each verdict over the table's claim x rung cells."""
-    lines = ["| claim | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    """One row per claim, one short verdict per rung (bold where it differs from the nominal one) and
+    its count of each verdict over the rungs, then the counts over the table's claim x rung cells."""
+    tally = "/".join(SHORT[v] for v in ORDER_OF_COUNTS)
+    lines = ["| claim | " + " | ".join(rungs) + f" | rungs {tally} |", "|---|" + "---|" * (len(rungs) + 1)]
     counts = {}
     for claim in claim_list:
         vs = [verdict_of(cells[r], claim) for r in rungs]
@@ -188,7 +190,8 @@ def verdict_table(claim_list: list, cells: dict, rungs: list) -> list:
             counts[v] = counts.get(v, 0) + 1
         ref = vs[rungs.index("nominal")] if "nominal" in rungs else None
         cell = lambda v: SHORT[v] if ref is None or v == ref else f"**{SHORT[v]}**"
-        lines.append(f"| {claim.text} | " + " | ".join(cell(v) for v in vs) + " |")
+        lines.append(f"| {claim.text} | " + " | ".join(cell(v) for v in vs) + " | "
+                     + "/".join(str(vs.count(v)) for v in ORDER_OF_COUNTS) + " |")
     lines += ["", f"Over its {sum(counts.values())} claim × rung cells: "
               + ", ".join(f"{v} {counts[v]}" for v in SHORT if v in counts) + "."]
     return lines
