@@ -9,12 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
+import rewards as rw
 from experiments import store
 from experiments.verdicts import LEVEL, MARGIN, Cells, order_stat, verdict as rule
 from scenarios import SCENARIOS
 
 
-ACHIEVEMENT, CLASSICAL = ("CA", "CAE", "MLA", "MLAE"), ("C", "CE", "ML", "MLE")
+# the two reward families, from each agent's Eq. (7) flag: CA, CAE, MLA, MLAE and C, CE, ML, MLE
+ACHIEVEMENT = tuple(a for a, spec in rw.AGENTS.items() if spec.achievement)
+CLASSICAL = tuple(a for a, spec in rw.AGENTS.items() if not spec.achievement)
+FAMILIES = {"achievement": ACHIEVEMENT, "classical": CLASSICAL}
 # (reward scale, penalty scale) -> the arm whose runs fill the cell, per family.  The classical reward
 # has penalties only, so its runs depend on scale x penalty alone: its (1, x1) cell is its (0.01, x100) runs.
 DESIGN = {
@@ -39,7 +43,7 @@ def design_rows(root: Path) -> tuple:
         if cell in DESIGN:
             present.append(cell)
         for fam, arm in arms.items():
-            agents = ACHIEVEMENT if fam == "achievement" else CLASSICAL
+            agents = FAMILIES[fam]
             if (arm, fam) in have:
                 continue
             have[(arm, fam)] = True
@@ -73,12 +77,11 @@ def design_effects(rows: list, present: list) -> dict:
     hierarchical bootstrap (test episodes shared by every arm)."""
     cells = Cells(rows)
     out = {"cells": {}, "did": {}, "own_scale": {}, "scale": {}, "variants": {}}
-    fam = lambda cell, f: family_boot(cells, DESIGN[cell][f], ACHIEVEMENT if f == "achievement" else CLASSICAL, sc)
+    fam = lambda arms, f: family_boot(cells, arms[f], FAMILIES[f], sc)
 
     def effect(arms: dict):
         """(replicates, point) of log(achievement family / classical family) for these arms, or None."""
-        a = family_boot(cells, arms["achievement"], ACHIEVEMENT, sc)
-        c = family_boot(cells, arms["classical"], CLASSICAL, sc)
+        a, c = fam(arms, "achievement"), fam(arms, "classical")
         return None if a is None or c is None else (a[0] - c[0], a[1] - c[1])
 
     for sc in SCENARIOS:
@@ -102,7 +105,7 @@ def design_effects(rows: list, present: list) -> dict:
         # the reward scale's own effect at the README's ratio (penalty x1), per family and per agent:
         # E at scale 1 / E at scale 0.01 - 1 (< 0: better at scale 1)
         if (0.01, 1) in present and (1, 1) in present:
-            for f, agents in (("achievement", ACHIEVEMENT), ("classical", CLASSICAL)):
+            for f, agents in FAMILIES.items():
                 u, v = DESIGN[(0.01, 1)][f], DESIGN[(1, 1)][f]
                 for name, group in ((f"{f} family", agents), *((a, (a,)) for a in agents)):
                     at1, at001 = family_boot(cells, v, group, sc), family_boot(cells, u, group, sc)
@@ -111,7 +114,7 @@ def design_effects(rows: list, present: list) -> dict:
         # each family at its better scale (penalty x1, the paper's ratio): the scale whose family mean is lower
         own = {}
         for f in ("achievement", "classical"):
-            options = [(cell, fam(cell, f)) for cell in present if cell[1] == 1 or f == "classical"]
+            options = [(cell, fam(DESIGN[cell], f)) for cell in present if cell[1] == 1 or f == "classical"]
             options = [(cell, b) for cell, b in options if b is not None]
             if options:
                 own[f] = min(options, key=lambda cb: cb[1][1])
