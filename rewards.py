@@ -62,6 +62,9 @@ AGENTS = {a.label: a for a in [
     AgentType("ML", True, False, False), AgentType("MLE", True, False, True),
     AgentType("MLA", True, True, False), AgentType("MLAE", True, True, True),
 ]}
+# the two reward families, from each agent's Eq. (7) flag: CA, CAE, MLA, MLAE and C, CE, ML, MLE
+FAMILIES = {"achievement": tuple(a for a, spec in AGENTS.items() if spec.achievement),
+            "classical": tuple(a for a, spec in AGENTS.items() if not spec.achievement)}
 
 
 def _squared_norm(yz: np.ndarray) -> np.ndarray:

@@ -240,8 +240,8 @@ def check_args(a: argparse.Namespace) -> None:
         raise UsageError(f"--train-fidelity: {e}")
     if a.seed is not None and min(a.seed) < 0:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
-    if a.checkpoints_from is not None and not (Path(a.checkpoints_from) / "runs").is_dir():
-        raise UsageError(f"--checkpoints-from {a.checkpoints_from} has no runs/ folder: give a results folder")
+    if a.checkpoints_from is not None:
+        store.results_folder(a.checkpoints_from, "--checkpoints-from ")
     if a.quick and a.steps is not None:
         raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
     a.out = a.out or ("results/quick" if a.quick else "results")

@@ -25,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+import rewards as rw
+
 CONVERGED = 0.05
-STAGELESS = ("C", "CE", "CA", "CAE")
+STAGELESS = tuple(a for a, spec in rw.AGENTS.items() if not spec.multistage)     # C, CE, CA, CAE
 
 
 def best_so_far(curve_rows: list) -> dict:
@@ -100,7 +102,7 @@ def summary(curve_rows: list, command: str, short_rows: list | None = None, inpu
             cols += [f"{median_best(runs, c, b):.2f}", f"{100 * quarter_gain(runs, c, b):.1f} %",
                      f"{100 * gain(runs, c, b, longest):.1f} %"]
         lines.append(f"| {b} | " + " | ".join(cols) + " |")
-    achievement = [c for c in cells if "A" in c.split("-")[0]]
+    achievement = [c for c in cells if c.split("-")[0] in rw.FAMILIES["achievement"]]
     stageless = [c for c in achievement if c.split("-")[0] in STAGELESS]
     long_ok = bool(stageless) and all(quarter_gain(runs, c, longest) < CONVERGED for c in stageless)
     chosen = next((b for b in budgets if all(gain(runs, c, b, longest) < CONVERGED for c in stageless)), None) \

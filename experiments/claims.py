@@ -39,8 +39,7 @@ def paper_claims() -> list:
     """Every comparative claim of Sec. IV and V, each once, as the paper states it; then our
     extensions.  Claims about "the best/worst of the agents" need all eight agents, else skipped."""
     agents = list(rw.AGENTS)
-    achievement = ["CA", "CAE", "MLA", "MLAE"]
-    plain = ["C", "CE", "ML", "MLE"]
+    achievement, plain = rw.FAMILIES["achievement"], rw.FAMILIES["classical"]
     cell = lambda a, t, sc, ax="mean": (a, t, sc, ax)
     claims = []
     for sc, table, nums in (("fixed", 5, ("39.5", "51.4")), ("square", 6, ("43.3", "54.4"))):

@@ -15,10 +15,8 @@ from experiments.verdicts import LEVEL, MARGIN, Cells, order_stat, verdict as ru
 from scenarios import SCENARIOS
 
 
-# the two reward families, from each agent's Eq. (7) flag: CA, CAE, MLA, MLAE and C, CE, ML, MLE
-ACHIEVEMENT = tuple(a for a, spec in rw.AGENTS.items() if spec.achievement)
-CLASSICAL = tuple(a for a, spec in rw.AGENTS.items() if not spec.achievement)
-FAMILIES = {"achievement": ACHIEVEMENT, "classical": CLASSICAL}
+FAMILIES = rw.FAMILIES
+ACHIEVEMENT, CLASSICAL = FAMILIES["achievement"], FAMILIES["classical"]
 # (reward scale, penalty scale) -> the arm whose runs fill the cell, per family.  The classical reward
 # has penalties only, so its runs depend on scale x penalty alone: its (1, x1) cell is its (0.01, x100) runs.
 DESIGN = {

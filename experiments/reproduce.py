@@ -24,9 +24,8 @@ from experiments import store
 
 def run_rows(folder: Path) -> dict:
     """{run name: its episodes.csv rows as dicts} of the finished runs (baselines included) of a folder."""
-    if not (Path(folder) / "runs").is_dir():
-        raise store.UsageError(f"{folder} has no runs/ folder: give a results folder")
-    return {p.parent.name: store.read_rows(p) for p in sorted(Path(folder).glob("runs/*/episodes.csv"))}
+    folder = store.results_folder(folder, "")
+    return {p.parent.name: store.read_rows(p) for p in sorted(folder.glob("runs/*/episodes.csv"))}
 
 
 def compare(committed: Path, here: Path) -> dict:

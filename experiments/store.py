@@ -45,6 +45,13 @@ class UsageError(Exception):
 
 # --------------------------------------------------------------------------- atomic files
 
+def results_folder(folder, what: str) -> Path:
+    """`folder` as a Path, refused with one clear error unless it is a results folder (holds runs/)."""
+    if not (Path(folder) / "runs").is_dir():
+        raise UsageError(f"{what}{folder} has no runs/ folder: give a results folder")
+    return Path(folder)
+
+
 def atomic_write(path: Path, write) -> None:
     """Write via `write(tmp_path)` to a temporary sibling, then rename into place."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
