@@ -2,7 +2,7 @@
 UAVTrack-v0 renders it (uavtrack_gym.frame: the camera image with the detection flag, and the
 y-z view of UAV and tag).
 
-    python -m experiments.animate results/paper20/runs/MLAE-F-s0/actor.pt --scenario square --out docs/task.gif
+    python -m experiments.animate results/paper_128ep/runs/MLAE-F-s0/actor.pt --scenario square --out docs/task.gif
 """
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ def animate(rows: list, titles: list, path: Path, command: str, fps: int = 10, e
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="Animate one test episode of a trained agent beside the paper's PD.")
-    p.add_argument("actor", help="a run's selected actor, e.g. results/paper20/runs/MLAE-F-s0/actor.pt")
+    p.add_argument("actor", help="a run's selected actor, e.g. results/paper_128ep/runs/MLAE-F-s0/actor.pt")
     p.add_argument("--scenario", default="square", choices=sc.SCENARIOS)
     p.add_argument("--out", default="docs/task.gif")
     a = p.parse_args(argv)
