@@ -25,6 +25,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -2007,6 +2008,11 @@ def test_stability_projection_splits_the_noises_and_predicts_a_larger_grid():
     noisy = stability.noise_views(quantile_grid(4, means=(50.0, 60.0), seed_sd=0.0, episode_sd=40.0))
     assert stability.decide_probability(noisy, claim, 4, 400) < 0.05
     assert stability.decide_probability(noisy, claim, 4, 4, episode_factor=16) > 0.3
+    # The report's table projects to 40 seeds while there are fewer, and to twice and four times today's.
+    header = lambda n: report.projection_table(views, n, 32, [claim]).splitlines()[4]
+    assert [int(w) for w in re.findall(r"P\(decided\), (\d+) seeds", header(34))] == [40, 68, 136]
+    assert [int(w) for w in re.findall(r"P\(decided\), (\d+) seeds", header(4))] == [20, 40]
+    assert [int(w) for w in re.findall(r"P\(decided\), (\d+) seeds", header(50))] == [100, 200]
     with pytest.raises(ValueError):
         verdicts.Cells([], resample=("runs",))
 

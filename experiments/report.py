@@ -165,9 +165,9 @@ def robust_table(cells: Cells, claims: list, stable: dict, mc: dict | None, fres
 def projection_table(views: dict, n_seeds: int, n_test: int, claims: list, margin: float = MARGIN,
                      plan=None, episode_factor: int = 4) -> str:
     """`stability.decide_probability` for the undecided claims: the chance each is decided at the
-    seed counts of `plan` (default 20 and 40, or twice and four times today's seeds if more; with today's and
-    `episode_factor` times the test episodes), and the expected number decided."""
-    plan = plan or (max(20, 2 * n_seeds), max(40, 4 * n_seeds))
+    seed counts of `plan` (default 20 and 40, or twice and four times today's seeds if more, and 40 while
+    today's are fewer; with today's and `episode_factor` times the test episodes), and the expected number decided."""
+    plan = plan or tuple(sorted({n for n in (max(20, 2 * n_seeds), max(40, 4 * n_seeds), 40) if n > n_seeds}))
     lines = ["### What more seeds would buy", "",
              "Per undecided claim, the predictive probability that it is decided (`stability.decide_probability`): "
              "today's relative difference d, its variance split into training noise (bootstrap over seeds alone, "
