@@ -2174,7 +2174,7 @@ def design_arm(folder: Path, effects: dict, seeds=range(5)):
 
 
 def test_design_effects_and_difference_in_differences(tmp_path):
-    ach, cls = design.ACHIEVEMENT, design.CLASSICAL
+    ach, cls = rw.FAMILIES["achievement"], rw.FAMILIES["classical"]
     # baseline: achievement 4 cm, classical 8 cm (effect 4 / 8 - 1 = -50 %); x100: achievement 10, classical 5
     # (+100 %); scale 1: achievement 2.5 (against the x100 classical runs, 5: -50 %).
     design_arm(tmp_path / "baseline", {**{a: 4.0 for a in ach}, **{a: 8.0 for a in cls}, "PD": 9.0})

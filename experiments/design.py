@@ -15,8 +15,6 @@ from experiments.verdicts import LEVEL, MARGIN, Cells, order_stat, verdict as ru
 from scenarios import SCENARIOS
 
 
-FAMILIES = rw.FAMILIES
-ACHIEVEMENT, CLASSICAL = FAMILIES["achievement"], FAMILIES["classical"]
 # (reward scale, penalty scale) -> the arm whose runs fill the cell, per family.  The classical reward
 # has penalties only, so its runs depend on scale x penalty alone: its (1, x1) cell is its (0.01, x100) runs.
 DESIGN = {
@@ -41,7 +39,7 @@ def design_rows(root: Path) -> tuple:
         if cell in DESIGN:
             present.append(cell)
         for fam, arm in arms.items():
-            agents = FAMILIES[fam]
+            agents = rw.FAMILIES[fam]
             if (arm, fam) in have:
                 continue
             have[(arm, fam)] = True
@@ -75,7 +73,7 @@ def design_effects(rows: list, present: list) -> dict:
     hierarchical bootstrap (test episodes shared by every arm)."""
     cells = Cells(rows)
     out = {"cells": {}, "did": {}, "own_scale": {}, "scale": {}, "variants": {}}
-    fam = lambda arms, f: family_boot(cells, arms[f], FAMILIES[f], sc)
+    fam = lambda arms, f: family_boot(cells, arms[f], rw.FAMILIES[f], sc)
 
     def effect(arms: dict):
         """(replicates, point) of log(achievement family / classical family) for these arms, or None."""
@@ -103,7 +101,7 @@ def design_effects(rows: list, present: list) -> dict:
         # the reward scale's own effect at the README's ratio (penalty x1), per family and per agent:
         # E at scale 1 / E at scale 0.01 - 1 (< 0: better at scale 1)
         if (0.01, 1) in present and (1, 1) in present:
-            for f, agents in FAMILIES.items():
+            for f, agents in rw.FAMILIES.items():
                 u, v = DESIGN[(0.01, 1)][f], DESIGN[(1, 1)][f]
                 for name, group in ((f"{f} family", agents), *((a, (a,)) for a in agents)):
                     at1, at001 = family_boot(cells, v, group, sc), family_boot(cells, u, group, sc)

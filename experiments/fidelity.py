@@ -32,7 +32,7 @@ import paper_tests
 import rewards as rw
 import training as trn
 import uavtrack as ut
-from experiments import claims, design, store, verdicts
+from experiments import claims, store, verdicts
 from experiments.stability import ORDERED
 from experiments.store import RESULT_FIELDS, RunDir
 
@@ -249,7 +249,7 @@ def summary(out: Path, rungs: list, command: str) -> str:
     return md
 
 
-FAMILIES = {f: design.FAMILIES[f] for f in ("classical", "achievement")}     # the figure's order
+FAMILIES = {f: rw.FAMILIES[f] for f in ("classical", "achievement")}     # the figure's order
 
 
 def curves(cells: dict, rungs: list) -> dict:
