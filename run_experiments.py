@@ -117,7 +117,8 @@ def fly_baselines(base: RunDir, n_test: int) -> None:
 
 # --------------------------------------------------------------------------- merged outputs
 
-def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0) -> str:
+def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0,
+                  fresh_from: int | None = None) -> str:
     """Merge: results.csv, tables.md, curves.csv and figures/ from the finished runs under out/runs/."""
     from experiments import figures, provenance, report
     runs_dir = out / "runs"
@@ -129,7 +130,8 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     agents, trainings, n_seeds = report.labels_present(runs)
     md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused,
                                        compute=store.training_compute(runs_dir, runs),
-                                       inputs=provenance.inputs_line([out / "results.csv"], out))
+                                       inputs=provenance.inputs_line([out / "results.csv"], out),
+                                       fresh_from=fresh_from)
     store.atomic_write(out / "tables.md", lambda tmp: Path(tmp).write_text(md))
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
@@ -210,6 +212,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="smoke run: tiny budget, same code path")
     p.add_argument("--no-report", action="store_true",
                    help="train and test only (e.g. one task of a cluster job array); merge later without it")
+    p.add_argument("--fresh-from", type=int, metavar="SEED",
+                   help="in tables.md, the training seeds from SEED on check the verdicts of those below it "
+                        "(default: the upper half checks the lower)")
     p.add_argument("--bench", action="store_true", help="run the performance benchmark instead")
     return p.parse_args(argv)
 
@@ -244,6 +249,12 @@ def check_args(a: argparse.Namespace) -> None:
         store.results_folder(a.checkpoints_from, "--checkpoints-from ")
     if a.quick and a.steps is not None:
         raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
+    if a.fresh_from is not None:                 # refused now, not after hours of training
+        from experiments import report
+        try:
+            report.first_seeds_of(a.seed if a.seed is not None else range(a.seeds), a.fresh_from)
+        except ValueError as e:
+            raise UsageError(str(e))
     a.out = a.out or ("results/quick" if a.quick else "results")
     out = Path(a.out)
     if out.exists() and not out.is_dir():
@@ -349,7 +360,8 @@ def run(a: argparse.Namespace, argv) -> int:
         print(f"trained and tested {len(jobs)} run(s); --no-report: merge later by rerunning without it")
         return 0
     command = "python run_experiments.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    print(write_outputs(out, runs, n_test, time.perf_counter() - t0, command, reused=len(runs) - len(jobs)))
+    print(write_outputs(out, runs, n_test, time.perf_counter() - t0, command, reused=len(runs) - len(jobs),
+                        fresh_from=a.fresh_from))
     print(f"wrote {out}/results.csv, tables.md, figures/ in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 

@@ -2094,6 +2094,22 @@ def test_report_cli_reports_a_subset_of_trainings_and_seeds(tmp_path, capsys):
         report.main([str(path), "--pooled"])                       # --pooled needs two files
     with pytest.raises(SystemExit):
         report.main([str(path), str(path), "--seed", "0"])         # a subset is of one file
+    with pytest.raises(SystemExit):
+        report.main([str(path), "--fresh-from", "4"])              # seeds 0-3: nothing from 4 on
+
+
+def test_fresh_from_sets_which_seeds_check_the_others():
+    assert report.first_seeds_of(range(14, 34), None) is None                  # the default: the lower half
+    assert report.first_seeds_of(range(34), 14) == set(range(14))
+    for bad in (0, 34, 99):
+        with pytest.raises(ValueError, match="splits nothing"):
+            report.first_seeds_of(range(34), bad)
+    rows = synthetic_rows({"MLAE": 4.0, "C": 10.0, "PD": 8.0, "PD-tuned": 3.0}, seeds=range(6))
+    agents, trainings, n = report.labels_present(sorted({f"{r['agent']}-{r['training']}-s{r['seed']}"
+                                                         for r in rows if r["training"] != "-"}))
+    md = lambda **kw: report.tables_markdown(rows, agents, trainings, n, 4, "c", None, mc_seeds=1, **kw)[0]
+    assert "The verdicts of the first 3 training seeds alone and of the other 3" in md()
+    assert "The verdicts of the first 2 training seeds alone and of the other 4" in md(fresh_from=2)
 
 
 def test_report_versions_table_flags_a_real_change_only():
@@ -2401,6 +2417,8 @@ def test_run_experiments_rerun_skips_finished_runs(quick_run):
     (["--agent", "C", "MLAE", "C"], "given twice"),
     (["--penalty-scale", "0"], "--penalty-scale"),
     (["--exit-horizon", "0"], "--exit-horizon"),
+    (["--seeds", "4", "--fresh-from", "0"], "splits nothing"),       # no seed below 0: nothing to check
+    (["--seed", "5", "6", "--fresh-from", "9"], "splits nothing"),   # every seed below 9: nothing fresh
 ])
 def test_run_experiments_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, word):
     code, err = cli_in_process([*args, "--out", str(tmp_path / "o")], capsys)

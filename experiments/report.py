@@ -103,8 +103,7 @@ def claims_table(cells: Cells, n_seeds: int, margin: float = MARGIN, mc: dict | 
         lines += ["", f"Monte-Carlo error: with {cells.n_boot} replicates, {len(mc_changed)} of {len(mc)} verdicts "
                   f"change across {n_seeds_mc} bootstrap random seeds (same data). Re-judged: the {n_near} claims with "
                   "a test's p-value within 5 Monte-Carlo standard errors of 0.05; the others (\"far\") cannot "
-                  "plausibly change"
-                  + (f": {'; '.join(mc_changed)}." if mc_changed else ".")]
+                  "plausibly change." + (f" The verdicts that change: {'; '.join(mc_changed)}." if mc_changed else "")]
     if stable:
         rec = lambda vs: [stable[c.text] for c, j in judged if j.verdict in vs and c.text in stable]
         parts = [f"{v} {100 * np.mean(x):.0f} % (of {len(x)})" for v in VERDICTS if (x := rec((v,)))]
@@ -232,13 +231,26 @@ def episode_noise(cells: Cells, agent: str = "PD") -> str:
     return ", ".join(out) or "n/a"
 
 
+def first_seeds_of(seeds, fresh_from: int | None) -> set | None:
+    """The training seeds whose verdicts the others check: those below `fresh_from` (None: the
+    report's default, the lower half).  A `fresh_from` that leaves either side empty is refused."""
+    seeds = sorted(set(seeds))
+    if fresh_from is None:
+        return None
+    first = {s for s in seeds if s < fresh_from}
+    if not first or len(first) == len(seeds):
+        raise ValueError(f"--fresh-from {fresh_from} splits nothing: the training seeds are "
+                         f"{seeds[0]}-{seeds[-1]}; give a seed above {seeds[0]} and at most {seeds[-1]}")
+    return first
+
+
 def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_test: int,
                     command: str, wall_s: float, reused: int = 0, compute: str = "", inputs: str = "",
-                    first_seeds: set | None = None, mc_seeds: int = 5) -> tuple:
+                    fresh_from: int | None = None, mc_seeds: int = 5) -> tuple:
     """The whole tables.md, and the Cells it was computed from.  `inputs`: the provenance line
-    (`provenance.inputs_line`); `first_seeds`: the training seeds whose verdicts are checked on the
-    others (default: the lower half; none below 4 seeds); `mc_seeds`: bootstrap random seeds for the
-    Monte-Carlo check (1: none)."""
+    (`provenance.inputs_line`); `fresh_from`: the training seeds from this one on check the verdicts of
+    those below it (`first_seeds_of`; default: the upper half checks the lower; none below 4 seeds);
+    `mc_seeds`: bootstrap random seeds for the Monte-Carlo check (1: none)."""
     cells = Cells(rows)
     took = ("" if wall_s is None else f"(this command: {wall_s / 60:.1f} min before writing its outputs"
             + (f", reusing {reused} runs finished earlier)" if reused else ")"))
@@ -254,6 +266,7 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
     stable = seed_bootstrap(cells, claims) if n_seeds > 1 else None
     parts.append(claims_table(cells, n_seeds, mc=mc, stable=stable) + "\n")
     rl_seeds = sorted({int(r["seed"]) for r in rows if r["training"] != "-"})
+    first_seeds = first_seeds_of(rl_seeds, fresh_from)
     if first_seeds is None and len(rl_seeds) >= 4:
         first_seeds = set(rl_seeds[:len(rl_seeds) // 2])
     if first_seeds and set(rl_seeds) - set(first_seeds):
@@ -360,11 +373,13 @@ def main(argv=None) -> None:
     agents, trainings, n_seeds = labels_present(runs)
     n_test = sum(r["scenario"] == "fixed" and r["agent"] == BASELINES[0] for r in rows)
     command = "python -m experiments.report " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
-    seeds = {int(r["seed"]) for r in rows if r["training"] != "-"}
-    first = None if a.fresh_from is None else {s for s in seeds if s < a.fresh_from}
+    try:
+        first_seeds_of({int(r["seed"]) for r in rows if r["training"] != "-"}, a.fresh_from)
+    except ValueError as e:
+        p.error(str(e))
     inputs = provenance.inputs_line(a.results + a.add, Path(a.results[0]).parent)
     print(tables_markdown(rows, agents, trainings, n_seeds, n_test, command, None, inputs=inputs,
-                          first_seeds=first, mc_seeds=a.mc_seeds)[0])
+                          fresh_from=a.fresh_from, mc_seeds=a.mc_seeds)[0])
 
 
 if __name__ == "__main__":
