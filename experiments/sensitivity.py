@@ -143,7 +143,7 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
 def arm_columns(root: Path, main_grid: Path, base: list, claims: list) -> tuple:
     """({column title: {claim text: Verdict}}, {arm title: texts of the claims it touches}): the main
     grid, the baseline, and each arm of ARMS present (the baseline with the arm's cells replaced)."""
-    columns = {"main grid": verdicts(store.read_csv(main_grid / "results.csv"), claims)
+    columns = {"grid": verdicts(store.read_csv(main_grid / "results.csv"), claims)
                if (main_grid / "results.csv").exists() else {}, "baseline": verdicts(base, claims)}
     affected = {}
     for arm, (title, _) in ARMS.items():
@@ -217,16 +217,16 @@ def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     effects = design_effects(design, present) if present else None
     inst = instability(root, pd["agents"])
     inputs = provenance.inputs_line(summary_inputs(root, main_grid), root)
-    return render_summary(command, root, claims, columns, affected, pd, effects, present, inst, inputs)
+    return render_summary(command, root, main_grid, claims, columns, affected, pd, effects, present, inst, inputs)
 
 
-def render_summary(command: str, root: Path, claims: list, columns: dict, affected: dict, pd: dict,
-                   effects: dict | None, present: list, inst: dict, inputs: str) -> str:
+def render_summary(command: str, root: Path, main_grid: Path, claims: list, columns: dict, affected: dict,
+                   pd: dict, effects: dict | None, present: list, inst: dict, inputs: str) -> str:
     """The markdown of `summary` from its computed parts."""
     titles = list(columns) + ["PD gains"]
     lines = [f"# Sensitivity of the verdicts to the lost choices\n\nProduced by `{command}` from "
              f"`{root}/*/results.csv`; verdicts by the rule at the top of any `tables.md` (`verdicts.py`). "
-             "*main grid*: the committed `results/paper/`; *baseline*: the current code with the README's "
+             f"*grid*: the committed `{main_grid}/` (`--main`); *baseline*: the current code with the README's "
              "decisions; each other arm: the baseline with the cells it trained replaced by its own runs "
              "(\"·\": the claim reads none of them). **Bold**: differs from the baseline. "
              f"*PD gains*: the verdict under each of the {pd['n']} gain sets of the sweep "
