@@ -2564,13 +2564,13 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
     args = ["--grid", str(src), "--rungs", "nominal", "latency_100ms", "--n-test", "4", "--out", str(out)]
     assert xf.main(args) == 0
     # the nominal re-test of each actor is its run's own test, row for row
-    rows = store.read_rows(out / "nominal" / "results.csv")
+    rows = xf.rung_rows(out / "nominal")
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
         ref = store.read_rows(src / "runs" / run / "episodes.csv")
         mine = [r for r in rows if f"{r['agent']}-{r['training']}-s{r['seed']}" == run]
         assert [(r["E_y"], r["E_z"], r["exited"]) for r in mine] == [(r["E_y"], r["E_z"], r["exited"]) for r in ref]
     assert {r["agent"] for r in rows} == {"MLAE", *xf.BASELINE_LABELS}
-    delayed = store.read_rows(out / "latency_100ms" / "results.csv")
+    delayed = xf.rung_rows(out / "latency_100ms")
     assert [r["E_y"] for r in delayed if r["agent"] == "PD"] != [r["E_y"] for r in rows if r["agent"] == "PD"]
     md = (out / "summary.md").read_text()
     assert "| latency_100ms |" in md and "## What becomes of the nominal verdicts" in md
@@ -2579,6 +2579,11 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
     assert sum(map(int, row.rstrip(" |").rsplit("| ", 1)[1].split("/"))) == 2
     capsys.readouterr()
     assert xf.main(args) == 0 and "0 run(s) re-tested, 2 earlier" in capsys.readouterr().out      # resumed
+    assert not (out / "nominal" / "results.csv").exists()       # the rows live once, in runs/ and baselines.csv
+    one = next((out / "nominal" / "runs").glob("*.csv"))
+    (one.parent / ("copy__" + one.name.split("__")[1])).write_bytes(one.read_bytes())
+    with pytest.raises(store.UsageError, match="appears twice"):   # the same run under two names: refused
+        xf.rung_rows(out / "nominal")
     assert xf.main(["--rungs", "latency_99ms", "--out", str(out)]) == 2
     assert "latency_99ms" in capsys.readouterr().err
 

@@ -10,8 +10,8 @@ meets the same wind, bias and misses), and so do four baselines: the paper's PD,
 the grid (tuned in the nominal world), the PD re-tuned in the rung (baselines.tune_pd(fidelity=),
 as an engineer would tune it on the real UAV) and a PID tuned in the rung (baselines.tune_pid).
 Written resumably, one file per rung x run (a finished file is skipped):
-  <out>/<rung>/runs/<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json,
-  <out>/<rung>/results.csv (the rung's rows merged, store.RESULT_FIELDS),
+  <out>/<rung>/runs/<grid>__<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json
+(rows of results.csv, store.RESULT_FIELDS; `rung_rows` merges a rung's files, so no merged copy is kept),
 then <out>/summary.md (each claim's verdict at each rung; the cells beside the paper's Tables 5-7)
 and <out>/error_vs_level.png.  A run trained in another world (TrainConfig.fidelity, or
 EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with the frozen agents.
@@ -78,6 +78,15 @@ def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
     return [row for rows in batch for row in rows], {"PD-tuned": asdict(tuned), "PD-retuned": asdict(retuned), "PID-tuned": asdict(pid)}
 
 
+def rung_rows(d: Path) -> list:
+    """A rung's rows: its baselines' and every re-tested run's (each test episode once)."""
+    rows = store.read_rows(d / "baselines.csv")
+    for p in sorted((d / "runs").glob("*.csv")):
+        rows += store.read_rows(p)
+    store.check_unique_episodes(rows, d)
+    return rows
+
+
 def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None = None) -> None:
     """Every rung x (run with an actor in `grids`) x baselines, skipping the files already written."""
     found = [RunDir(p.parent) for g in grids for p in sorted((Path(g) / "runs").glob("*/actor.pt"))
@@ -106,11 +115,7 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
                 store.write_csv(path, rows, RESULT_FIELDS)
             done += len(chunk)
             print(f"[{rung}] {done}/{len(todo)} runs re-tested, {time.perf_counter() - t0:.0f} s", flush=True)
-        rows = store.read_rows(d / "baselines.csv")
-        for p in sorted((d / "runs").glob("*.csv")):
-            rows += store.read_rows(p)
-        store.check_unique_episodes(rows, d / "results.csv")
-        store.write_csv(d / "results.csv", rows, RESULT_FIELDS)
+        rung_rows(d)                              # a run merged twice stops here, not in the summary
         print(f"[{rung}] {done} run(s) re-tested, {len(found) - done} earlier, in {time.perf_counter() - t0:.1f} s",
               flush=True)
 
@@ -205,8 +210,7 @@ def cell_text(cells: verdicts.Cells, agent: str, training: str, scenario: str) -
 def summary(out: Path, rungs: list, command: str) -> str:
     """summary.md: what survives each rung, the claims at each rung (frozen agents, then the retrained
     arms), the calibration cells beside the paper's, the baselines, the figure."""
-    cells = {r: verdicts.Cells(store.read_rows(out / r / "results.csv")) for r in rungs
-             if (out / r / "results.csv").exists()}
+    cells = {r: verdicts.Cells(rung_rows(out / r)) for r in rungs if (out / r / "baselines.csv").exists()}
     rungs = list(cells)
     paper = claims.paper_claims()
     at = {r: {c.text: verdict_of(cells[r], c) for c in paper} for r in rungs}
