@@ -2052,7 +2052,7 @@ def test_report_lists_only_the_verdicts_that_pass_every_check():
     first = synthetic_rows({"C": 10.0, "CA": 4.0, "CAE": 4.0, "PD": 6.0, "PD-tuned": 3.0}, 12, seeds=(0, 1, 2))
     fresh = synthetic_rows({"C": 8.0, "CA": 3.0, "CAE": 12.0}, 12, seeds=(3, 4, 5))
     md, _ = report.tables_markdown(first + fresh, ["C", "CA", "CAE"], ["F", "FM"], 6, 12, "cmd", None,
-                                   first_seeds={0, 1, 2}, mc_seeds=1)
+                                   fresh_from=3, mc_seeds=1)
     robust = md.split("### Verdicts that pass every check")[1].split("###")[0]
     assert "| CA-F beats C on the fixed target | holds |" in robust
     assert "CAE-F beats C on the fixed target" not in robust          # the fresh seeds reverse it
