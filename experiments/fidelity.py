@@ -1,4 +1,4 @@
-"""The fidelity study: every stored actor and the classical baselines re-tested on every
+"""The fidelity study: every actor of the given grids and the classical baselines re-tested on every
 rung of the fidelity ladder (fidelity.RUNGS), and every claim judged again at each rung.
 
     python -m experiments.fidelity                        # results/paper20's actors, every rung
