@@ -11,7 +11,7 @@ the grid (tuned in the nominal world), the PD re-tuned in the rung (baselines.tu
 as an engineer would tune it on the real UAV) and a PID tuned in the rung (baselines.tune_pid).
 Written resumably, one file per rung x run (a finished file is skipped):
   <out>/<rung>/runs/<grid>__<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json
-(rows of results.csv, store.RESULT_FIELDS; `rung_rows` merges a rung's files, so no merged copy is kept),
+  (rows of results.csv, store.RESULT_FIELDS; `rung_rows` merges a rung's files: no merged copy is kept),
 then <out>/summary.md (each claim's verdict at each rung; the cells beside the paper's Tables 5-7)
 and <out>/error_vs_level.png.  A run trained in another world (TrainConfig.fidelity, or
 EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with the frozen agents.

@@ -251,6 +251,10 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
     (`provenance.inputs_line`); `fresh_from`: the training seeds from this one on check the verdicts of
     those below it (`first_seeds_of`; default: the upper half checks the lower; none below 4 seeds);
     `mc_seeds`: bootstrap random seeds for the Monte-Carlo check (1: none)."""
+    rl_seeds = sorted({int(r["seed"]) for r in rows if r["training"] != "-"})
+    first_seeds = first_seeds_of(rl_seeds, fresh_from)      # a bad split stops before the bootstraps
+    if first_seeds is None and len(rl_seeds) >= 4:
+        first_seeds = set(rl_seeds[:len(rl_seeds) // 2])
     cells = Cells(rows)
     took = ("" if wall_s is None else f"(this command: {wall_s / 60:.1f} min before writing its outputs"
             + (f", reusing {reused} runs finished earlier)" if reused else ")"))
@@ -265,10 +269,6 @@ def tables_markdown(rows: list, agents: list, trainings: list, n_seeds: int, n_t
     mc = bootstrap_seed_check(rows, claims, tuple(range(mc_seeds)), first=cells) if mc_seeds > 1 else None
     stable = seed_bootstrap(cells, claims) if n_seeds > 1 else None
     parts.append(claims_table(cells, n_seeds, mc=mc, stable=stable) + "\n")
-    rl_seeds = sorted({int(r["seed"]) for r in rows if r["training"] != "-"})
-    first_seeds = first_seeds_of(rl_seeds, fresh_from)
-    if first_seeds is None and len(rl_seeds) >= 4:
-        first_seeds = set(rl_seeds[:len(rl_seeds) // 2])
     if first_seeds and set(rl_seeds) - set(first_seeds):
         fresh = fresh_seeds(rows, claims, set(first_seeds), cells)
         parts.append(fresh_seeds_table(fresh) + "\n")
