@@ -27,13 +27,14 @@ from pathlib import Path
 
 import fidelity as fd
 import baselines
+import checkpoints
 import paper_tests
 import protocols as pr
 import rewards as rw
 import scenarios as sc
 import training as trn
 import uavtrack as ut
-from experiments import store
+from experiments import pack, store
 from experiments.store import RESULT_FIELDS, RunDir, UsageError
 
 QUICK = trn.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
@@ -128,10 +129,7 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     """Merge: results.csv, tables.md, curves.csv and figures/ from the finished runs under out/runs/."""
     from experiments import figures, provenance, report
     runs_dir = out / "runs"
-    rows = store.read_rows(runs_dir / "baselines" / "episodes.csv")
-    for r in runs:
-        rows += store.read_rows(RunDir(runs_dir / r).episodes)
-    store.check_unique_episodes(rows, out / "results.csv")
+    rows = merged_rows(out, runs)
     store.write_csv(out / "results.csv", rows, RESULT_FIELDS)
     agents, trainings, n_seeds = report.labels_present(runs)
     md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused,
@@ -144,7 +142,7 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     figures.boxplots(cells, agents, trainings, fig_dir, command)
-    curve_rows = [{"run": r, **c} for r in runs for c in store.read_csv(RunDir(runs_dir / r).curve)]
+    curve_rows = merged_curves(out, runs)
     store.write_csv(out / "curves.csv", curve_rows, ["run"] + CURVE_FIELDS)
     val = trn.validation_set("F", ut.EnvConfig(), trn.TrainConfig())
     tuned = ut.PDGains(**json.loads((runs_dir / "baselines" / "tuned_pd.json").read_text()))
@@ -160,13 +158,29 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
         if not run.actor.exists():
             print(f"timeseries_{scenario}.png not redrawn: {run.name}'s checkpoint is not here (retrain it to redraw)")
             continue
-        ckpt = run.load_checkpoint()
-        _, _, env_cfg, td3_cfg = store.configs(ckpt["settings"])
+        try:
+            best = checkpoints.load_agent(run.path)
+        except checkpoints.CheckpointError as e:
+            raise UsageError(f"{e}: delete {run.path} and rerun to retrain it") from None
         episodes = sc.scenario_episodes(scenario, 1, sc.TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(trn.actor_policy(trn.load_actor(ckpt["actor"], td3_cfg, env_cfg)), episodes,
-                          sc.TEST_STEPS[scenario], seed=sc.TEST_SEEDS[scenario], record=True, env_cfg=env_cfg)
+        res = ut.evaluate(best.policy, episodes, sc.TEST_STEPS[scenario], seed=sc.TEST_SEEDS[scenario], record=True,
+                          env_cfg=best.env_cfg)
         figures.time_series(res, run.name, scenario, fig_dir, command)
     return md
+
+
+def merged_rows(out: Path, runs: list) -> list:
+    """results.csv's rows: the baselines' episodes.csv, then each run's in `runs`' order (each episode once)."""
+    rows = store.read_rows(out / "runs" / "baselines" / "episodes.csv")
+    for r in runs:
+        rows += store.read_rows(RunDir(out / "runs" / r).episodes)
+    store.check_unique_episodes(rows, out / "results.csv")
+    return rows
+
+
+def merged_curves(out: Path, runs: list) -> list:
+    """curves.csv's rows: each run's curve.csv in `runs`' order, with its name in a leading `run` column."""
+    return [{"run": r, **c} for r in runs for c in store.read_csv(RunDir(out / "runs" / r).curve)]
 
 
 def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
@@ -265,6 +279,7 @@ def check_args(a: argparse.Namespace) -> None:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
     if a.checkpoints_from is not None:
         store.results_folder(a.checkpoints_from, "--checkpoints-from ")
+        pack.refuse_packed(a.checkpoints_from, "--checkpoints-from ")
     if a.quick and a.steps is not None:
         raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
     if a.fresh_from is not None:                 # refused now, not after hours of training
@@ -282,6 +297,7 @@ def check_args(a: argparse.Namespace) -> None:
     out = Path(a.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is a file: give a folder")
+    pack.refuse_packed(out, "--out ")
     try:
         (out / "runs").mkdir(parents=True, exist_ok=True)
         probe = out / f".write_test{os.getpid()}"

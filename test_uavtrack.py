@@ -57,7 +57,7 @@ import training as trn
 import uavtrack as ut
 import uavtrack_gym as ug
 from experiments import (benchmark, budget, calibration, claims, design, engine, engine_study, provenance, report,
-                         reproduce, sensitivity, stability, store, verdicts)
+                         pack, reproduce, sensitivity, stability, store, verdicts)
 from experiments.reference_td3 import ReferenceTD3, load_stacked
 from nets import Adam, StackedMLP
 from td3 import ReplayBuffer, TD3, TD3Config
@@ -2808,6 +2808,104 @@ def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
     assert provenance.stale_inputs(tmp_path / "a.csv") is None
 
 
+# =============================================================================
+# experiments.pack
+# =============================================================================
+
+def _grid(folder: Path, runs: dict, source: Path | None = None) -> None:
+    """A finished grid by hand: runs/<run>/ with episodes.csv, meta.json, curve.csv, actor.pt (a borrowed
+    one also under `source`), and results.csv / curves.csv as run_experiments.write_outputs merges them."""
+    base = folder / "runs" / "baselines"
+    base.mkdir(parents=True)
+    store.write_csv(base / "episodes.csv", [dict(zip(store.RESULT_FIELDS, ["PD", "-", 0, "fixed", 0, 9.5, 9, 9, 9, 0]))],
+                    store.RESULT_FIELDS)
+    store.write_json(base / "meta.json", {"results_version": 3})
+    (base / "tuned_pd.json").write_text('{"kp": [1.0, 2.0, 2.0]}')      # not as write_json writes: it stays
+    for name, (e_y, borrowed) in runs.items():
+        run = folder / "runs" / name
+        run.mkdir()
+        agent, training, seed = trn.parse_run_name(name)
+        store.write_csv(run / "episodes.csv", [dict(zip(store.RESULT_FIELDS, [agent, training, seed, "fixed", i, e, 1.5,
+                                                                              e, 1.5, 0])) for i, e in enumerate(e_y)],
+                        store.RESULT_FIELDS)
+        store.write_csv(run / "curve.csv", [{"step": 2500 * (i + 1), "phase": "F", "stage": 1, "E": e} for i, e in
+                                            enumerate(e_y)], ["step", "phase", "stage", "E"])
+        store.write_json(run / "meta.json", {"run": name, "settings": {"lr": 0.001}, "best_step": 2500})
+        (run / "actor.pt").write_bytes(f"weights of {name}".encode())
+        if borrowed:
+            (source / "runs" / name).mkdir(parents=True)
+            (source / "runs" / name / "actor.pt").write_bytes(f"weights of {name}".encode())
+    names = list(runs)
+    store.write_csv(folder / "results.csv", rx.merged_rows(folder, names), store.RESULT_FIELDS)
+    store.write_csv(folder / "curves.csv", rx.merged_curves(folder, names), ["run", "step", "phase", "stage", "E"])
+
+
+def _files(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_pack_grid_keeps_one_file_per_grid_and_unpacks_byte_for_byte(tmp_path):
+    grid, src = tmp_path / "grid", tmp_path / "src"
+    _grid(grid, {"MLAE-F-s1": ([3.25, 4.0], True), "C-F-s0": ([1.0, 2.0], False)}, src)   # results.csv: not in name order
+    before = _files(grid)
+    assert pack.pack_grid(grid, actors_from=src) == 9      # 2 + 4 + 3 files: tuned_pd.json and the owned actor stay
+    assert sorted(_files(grid)) == ["curves.csv", "results.csv", "runs.json", "runs/C-F-s0/actor.pt",
+                                    "runs/baselines/tuned_pd.json"]
+    index = json.loads((grid / "runs.json").read_text())["runs"]
+    assert index["MLAE-F-s1"]["episodes.csv"] == [1, 3] and index["C-F-s0"]["episodes.csv"] == [3, 5]
+    assert index["MLAE-F-s1"]["actor.pt"] == {"from": "../src/runs/MLAE-F-s1/actor.pt", "sha256":
+                                              hashlib.sha256(b"weights of MLAE-F-s1").hexdigest()}
+    assert pack.problems(grid) == []
+    rows = pack.run_rows(grid)
+    assert [r["E_y"] for r in rows["MLAE-F-s1"]] == ["3.25", "4.0"] and list(rows) == ["C-F-s0", "MLAE-F-s1", "baselines"]
+    assert pack.run_meta(grid, "C-F-s0")["best_step"] == 2500
+    with pytest.raises(store.UsageError, match="is packed"):
+        pack.refuse_packed(grid, "--out ")
+    pack.unpack_grid(grid)
+    assert _files(grid) == before                          # every file back, the borrowed actor copied from src
+    # what problems catches: a row given to another run, a changed borrowed actor
+    pack.pack_grid(grid, actors_from=src)
+    text = (grid / "results.csv").read_text()
+    (grid / "results.csv").write_text(text.replace("MLAE,F,1,fixed,1", "MLAE,F,2,fixed,1"))
+    (src / "runs" / "MLAE-F-s1" / "actor.pt").write_bytes(b"retrained")
+    assert pack.problems(grid) == ["MLAE-F-s1: its rows in results.csv are [('MLAE', 'F', '1'), ('MLAE', 'F', '2')]",
+                                   "MLAE-F-s1: its actor ../src/runs/MLAE-F-s1/actor.pt is missing or changed"]
+
+
+def test_pack_grid_refuses_a_grid_whose_runs_are_not_merged_and_removes_nothing(tmp_path):
+    grid = tmp_path / "grid"
+    _grid(grid, {"C-F-s0": ([1.0, 2.0], False)})
+    store.write_csv(grid / "runs" / "C-F-s0" / "episodes.csv", [dict(zip(store.RESULT_FIELDS, ["C", "F", 0, "fixed", 0,
+                                                                                         7, 1.5, 7, 1.5, 0]))],
+                    store.RESULT_FIELDS)                    # edited after the merge
+    before = _files(grid)
+    with pytest.raises(store.UsageError, match="not a block of the merged file"):
+        pack.pack_grid(grid)
+    assert _files(grid) == before
+
+
+def test_pack_rung_merges_its_run_files_and_the_study_reads_both_layouts(tmp_path):
+    from experiments import fidelity as xf
+    d = tmp_path / "nominal"
+    (d / "runs").mkdir(parents=True)
+    row = lambda agent, seed, e: dict(zip(store.RESULT_FIELDS, [agent, "F", seed, "fixed", 0, e, e, e, e, 0]))
+    store.write_csv(d / "baselines.csv", [row("PD", 0, 9.0)], store.RESULT_FIELDS)
+    store.write_csv(d / "runs" / "paper20__C-F-s1.csv", [row("C", 1, 1.5)], store.RESULT_FIELDS)
+    store.write_csv(d / "runs" / "arm__C-F-s0.csv", [row("C@arm", 0, 2.5)], store.RESULT_FIELDS)
+    before, rows = _files(d), xf.rung_rows(d)
+    assert pack.pack_rung(d) == 2
+    assert sorted(_files(d)) == ["baselines.csv", "runs.csv"]
+    assert (d / "runs.csv").read_text().splitlines()[1:] == ["arm__C-F-s0,C@arm,F,0,fixed,0,2.5,2.5,2.5,2.5,0",
+                                                             "paper20__C-F-s1,C,F,1,fixed,0,1.5,1.5,1.5,1.5,0"]
+    assert xf.rung_rows(d) == rows
+    store.write_csv((d / "runs").mkdir() or d / "runs" / "paper20__C-F-s1.csv", [row("C", 1, 1.5)], store.RESULT_FIELDS)
+    with pytest.raises(store.UsageError, match="also in"):  # a run re-tested again beside its packed rows
+        xf.rung_rows(d)
+    (d / "runs" / "paper20__C-F-s1.csv").unlink()
+    pack.unpack_rung(d)
+    assert _files(d) == before
+
+
 def _fake_run(folder: Path, name: str, e_y: list, machine=None) -> None:
     run = folder / "runs" / name
     run.mkdir(parents=True)
@@ -3054,6 +3152,16 @@ def test_run_experiments_out_that_is_a_file_is_refused(tmp_path, capsys):
     assert f.read_text() == "keep me"
 
 
+def test_run_experiments_refuses_a_packed_out_or_checkpoints_from(tmp_path, capsys):
+    packed = tmp_path / "packed"
+    (packed / "runs").mkdir(parents=True)
+    (packed / "runs.json").write_text("{}")
+    for args in (["--out", str(packed)], ["--checkpoints-from", str(packed), "--out", str(tmp_path / "o")]):
+        code, err = cli_in_process(["--quick", *args], capsys)
+        assert code == 2 and f"{packed} is packed (runs.json)" in err and "--unpack" in err
+    assert sorted(p.name for p in packed.iterdir()) == ["runs", "runs.json"]       # nothing written into it
+
+
 def test_run_experiments_out_not_writable_is_refused(tmp_path, capsys):
     ro = tmp_path / "ro"
     ro.mkdir()
@@ -3246,7 +3354,7 @@ LAYERS = {
     "nets": 3, "td3": 4,                                                                        # the learner
     "baselines": 4, "protocols": 4, "training": 5, "paper_tests": 6, "checkpoints": 6, "uavtrack_gym": 7,                                         # composed
     "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.provenance": 8,
-    "experiments.reference_td3": 8, "experiments.reproduce": 9, "experiments.benchmark": 9, "experiments.animate": 9,
+    "experiments.reference_td3": 8, "experiments.pack": 9, "experiments.reproduce": 10, "experiments.benchmark": 9, "experiments.animate": 9,
     "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,
     "experiments.report": 11, "experiments.sensitivity": 12, "experiments.budget": 12,
     "experiments.fidelity": 12, "experiments.calibration": 13, "experiments.detector": 9, "experiments.detector_grid": 10,

@@ -431,13 +431,11 @@ def retest_cells(out: Path, names: list) -> dict:
 def machine_check(nominal_csv: Path, fidelity_nominal: Path) -> str:
     """How many rows of the nominal re-test are byte for byte the fidelity study's nominal rung (the same
     actors, episodes and world; a row differs only where the arithmetic took another instruction-set path)."""
+    from experiments.fidelity import rung_rows
     if not (nominal_csv.exists() and (fidelity_nominal / "baselines.csv").exists()):
         return ""
     key = lambda r: (r["agent"], r["training"], r["seed"], r["scenario"], r["episode"])
-    theirs = store.read_csv(fidelity_nominal / "baselines.csv")
-    for p in sorted((fidelity_nominal / "runs").glob("*.csv")):
-        theirs += store.read_csv(p)
-    theirs = {key(r): [r[c] for c in RESULT_FIELDS] for r in theirs}
+    theirs = {key(r): [r[c] for c in RESULT_FIELDS] for r in rung_rows(fidelity_nominal)}
     ours = [r for r in store.read_csv(nominal_csv) if key(r) in theirs]
     same = sum([r[c] for c in RESULT_FIELDS] == theirs[key(r)] for r in ours)
     return (f"The nominal re-test gives {same} of the {len(ours)} rows it shares with the fidelity study's nominal "

@@ -12,7 +12,8 @@ paper's PD, the tuned PD of the grid (tuned in the nominal world), the PD re-tun
 the rung (baselines.tune_pid).
 Written resumably, one file per rung x run (a finished file is skipped):
   <out>/<rung>/runs/<grid>__<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json
-  (rows of results.csv, store.RESULT_FIELDS; `rung_rows` merges a rung's files: no merged copy is kept),
+  (rows of results.csv, store.RESULT_FIELDS); a finished rung packs its run files into <out>/<rung>/runs.csv
+  (experiments.pack: a leading `run` column, <grid>__<run>), and `rung_rows` reads both,
 then <out>/summary.md (each claim's verdict at each rung; the baselines' and arms' cells)
 and <out>/error_vs_level.png.  A run trained in another world (TrainConfig.fidelity, or
 EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with the frozen agents.
@@ -20,6 +21,7 @@ EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with th
 from __future__ import annotations
 
 import argparse
+import csv
 import itertools
 import json
 import sys
@@ -33,7 +35,7 @@ import fidelity as fd
 import paper_tests
 import rewards as rw
 import uavtrack as ut
-from experiments import claims, store, verdicts
+from experiments import claims, pack, provenance, store, verdicts
 from experiments.stability import ORDERED
 from experiments.store import RESULT_FIELDS, RunDir
 
@@ -78,8 +80,11 @@ def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
 def rung_rows(d: Path) -> list:
     """A rung's rows: its baselines' and every re-tested run's (each test episode once)."""
     rows = store.read_rows(d / "baselines.csv")
-    for p in sorted((d / "runs").glob("*.csv")):
-        rows += store.read_rows(p)
+    for stem, lines in pack.rung_files(d).items():
+        got = list(csv.DictReader(ln.decode() for ln in lines))
+        if not got or list(got[0]) != RESULT_FIELDS:
+            raise store.UsageError(f"{d}: the rows of {stem} were written by an incompatible version of uavtrack")
+        rows += got
     store.check_unique_episodes(rows, d)
     return rows
 
@@ -109,8 +114,9 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
             rows, gains = baseline_rows(rung, n_test, tuned)
             store.write_json(d / "tuned.json", gains)
             store.write_csv(d / "baselines.csv", rows, RESULT_FIELDS)
+        earlier = pack.rung_files(d)
         todo = [(run, d / "runs" / f"{run.path.parent.parent.name}__{run.name}.csv") for run in found]
-        todo = [(run, path) for run, path in todo if not path.exists()]
+        todo = [(run, path) for run, path in todo if path.stem not in earlier]
         for i in range(0, len(todo), BATCH_RUNS):
             chunk = todo[i:i + BATCH_RUNS]
             for (run, path), rows in zip(chunk, retest_runs([run for run, _ in chunk], rung, n_test)):
@@ -118,6 +124,7 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
             done += len(chunk)
             print(f"[{rung}] {done}/{len(todo)} runs re-tested, {time.perf_counter() - t0:.0f} s", flush=True)
         rung_rows(d)                              # a run merged twice stops here, not in the summary
+        pack.pack_rung(d)                         # the rung is finished: one file for its runs
         print(f"[{rung}] {done} run(s) re-tested, {len(found) - done} earlier, in {time.perf_counter() - t0:.1f} s",
               flush=True)
 
@@ -222,6 +229,9 @@ def summary(out: Path, rungs: list, command: str) -> str:
              "Rungs: fidelity.RUNGS; verdicts: experiments.verdicts.judge on each rung's rows, the rule of "
              f"the grid's tables.md. Seeds per agent: {', '.join(map(str, n_seeds))}. "
              "H holds, ✗ does not hold, ≈ equivalent, ? inconclusive; bold: not the nominal verdict.\n",
+             provenance.inputs_line([p for r in rungs for p in (out / r / "baselines.csv", out / r / pack.RUNG_ROWS,
+                                                                *sorted((out / r).glob("runs/*.csv"))) if p.exists()],
+                                    out) + "\n",
              "## What becomes of the nominal verdicts (the paper's claims and ours, frozen agents)\n"]
     if "nominal" in at:
         lines += survival(at, rungs)

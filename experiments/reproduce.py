@@ -14,24 +14,17 @@ The same comparison of a retrained run (no --checkpoints-from) says whether trai
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 from pathlib import Path
 
-from experiments import store
-
-
-def run_rows(folder: Path) -> dict:
-    """{run name: its episodes.csv rows as dicts} of the finished runs (baselines included) of a folder."""
-    folder = store.results_folder(folder, "")
-    return {p.parent.name: store.read_rows(p) for p in sorted(folder.glob("runs/*/episodes.csv"))}
+from experiments import pack, store
 
 
 def compare(committed: Path, here: Path) -> dict:
     """Per scenario over the runs both folders hold: rows, byte-identical rows, and the relative shift
     (here − committed) / committed of each run's median E_y and E_z (its largest |shift| and the runs)."""
-    a, b = run_rows(committed), run_rows(here)
+    a, b = pack.run_rows(committed), pack.run_rows(here)
     common = sorted(set(a) & set(b))
     if not common:
         raise store.UsageError(f"{committed} and {here} have no finished run in common")
@@ -58,7 +51,7 @@ def machines(folder: Path, runs: list) -> dict:
     """{machine description: number of runs} from the runs' meta.json ('not recorded' before it was)."""
     seen = {}
     for name in runs:
-        meta = json.loads((Path(folder) / "runs" / name / "meta.json").read_text())
+        meta = pack.run_meta(folder, name)
         m = meta.get("machine")
         key = (f"{m['cpu']}, numpy {m['numpy']} {'+'.join(m['numpy_simd'])}, torch {m['torch_cpu_capability']}"
                if m else "not recorded")
