@@ -2765,11 +2765,12 @@ def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
 # =============================================================================
 
 def test_provenance_committed_summaries_match_their_committed_inputs():
-    # end to end: each run's rows -> results.csv (unmerged_rows) -> tables.md (the hash it records)
+    # end to end: each run's rows -> results.csv (unmerged_rows; a packed grid's: the next test) -> tables.md
+    # (the hash it records); a fidelity rung's rows -> the study's summary.md
     root = Path(__file__).parent / "results"
     must = [root / "sensitivity" / "summary.md", root / "budget" / "summary.md", root / "calibration" / "summary.md",
             root / "paper20" / "tables.md", root / "paper" / "tables.md",
-            root / "fidelity" / "arms" / "latency_100ms" / "tables.md"]
+            root / "fidelity" / "arms" / "latency_100ms" / "tables.md", root / "fidelity" / "summary.md"]
     for summary in must:
         assert provenance.recorded_inputs(summary.read_text()), f"{summary} records no inputs"
     for summary in sorted({*must, *root.rglob("tables.md")}):
@@ -2777,7 +2778,9 @@ def test_provenance_committed_summaries_match_their_committed_inputs():
         assert not stale, f"{summary} no longer matches its inputs ({'; '.join(stale)}): regenerate it"
     merged = {p.parent: provenance.unmerged_rows(p.parent) for p in root.rglob("results.csv")}
     assert not {d: why for d, why in merged.items() if why}, "a results.csv is not the merge of its runs: merge again"
-    assert sum(why == [] for why in merged.values()) >= 13           # every grid, study arm and retrained arm
+    assert sum(why == [] for why in merged.values()) >= 5       # the grids kept per run (paper20, the retrained arms)
+    assert {d for d, why in merged.items() if why is None and not pack.is_packed(d)} == {root / "bf16",
+                                                                                         root / "sensitivity" / "pd_gains"}
 
 
 def test_provenance_unmerged_rows_name_the_run_whose_rows_changed(tmp_path):
@@ -2870,6 +2873,24 @@ def test_pack_grid_keeps_one_file_per_grid_and_unpacks_byte_for_byte(tmp_path):
     (src / "runs" / "MLAE-F-s1" / "actor.pt").write_bytes(b"retrained")
     assert pack.problems(grid) == ["MLAE-F-s1: its rows in results.csv are [('MLAE', 'F', '1'), ('MLAE', 'F', '2')]",
                                    "MLAE-F-s1: its actor ../src/runs/MLAE-F-s1/actor.pt is missing or changed"]
+
+
+def test_pack_committed_packed_grids_are_whole_and_their_runs_merge_to_their_results_byte_for_byte(tmp_path):
+    # a packed grid's tables regenerate from it: its runs unpacked and merged again by run_experiments'
+    # merge give its results.csv and curves.csv byte for byte (and tables.md records results.csv's hash)
+    root = Path(__file__).parent / "results"
+    packed = sorted(p.parent for p in root.rglob(pack.INDEX))
+    assert {root / "paper", root / "paper_128ep", root / "sensitivity" / "baseline"} <= set(packed)
+    for grid in packed:
+        assert pack.problems(grid) == [], grid
+        index = json.loads((grid / pack.INDEX).read_text())
+        dest = tmp_path / grid.relative_to(root)
+        pack.unpack_runs(grid, index, dest, actors=False)
+        runs = sorted((n for n in index["runs"] if n != "baselines"), key=lambda n: index["runs"][n]["episodes.csv"])
+        store.write_csv(dest / "results.csv", rx.merged_rows(dest, runs), store.RESULT_FIELDS)
+        store.write_csv(dest / "curves.csv", rx.merged_curves(dest, runs), ["run", *rx.CURVE_FIELDS])
+        for f in ("results.csv", "curves.csv"):
+            assert (dest / f).read_bytes() == (grid / f).read_bytes(), f"{grid / f} is not the merge of its runs"
 
 
 def test_pack_grid_refuses_a_grid_whose_runs_are_not_merged_and_removes_nothing(tmp_path):

@@ -108,7 +108,7 @@ def grid_index(folder: Path, actors_from: Path | None) -> tuple:
 
 def unpack_runs(folder: Path, index: dict, dest: Path, actors: bool = True) -> None:
     """Write runs/<run>/ of a packed grid under `dest` (actors=False: not the borrowed actors)."""
-    merged = {f: lines_of(folder / f) for f in ROW_FILES.values()}
+    merged = {f: lines_of(folder / f) for f in ROW_FILES.values()}       # header first: data line i is [i + 1]
     for name, entry in index["runs"].items():
         d = dest / "runs" / name
         d.mkdir(parents=True, exist_ok=True)
@@ -116,9 +116,10 @@ def unpack_runs(folder: Path, index: dict, dest: Path, actors: bool = True) -> N
             if f in JSON_FILES:
                 (d / f).write_bytes(json_text(value))
             elif f in ROW_FILES:
-                head, *data = merged[ROW_FILES[f]]
+                lines = merged[ROW_FILES[f]]
                 cut = len(f"{name},") if f == "curve.csv" else 0
-                (d / f).write_bytes(b"".join([head[4 if cut else 0:]] + [ln[cut:] for ln in data[value[0]:value[1]]]))
+                head = lines[0][len(b"run,"):] if cut else lines[0]
+                (d / f).write_bytes(head + b"".join(ln[cut:] for ln in lines[value[0] + 1:value[1] + 1]))
             elif actors:
                 src = folder / value["from"]
                 if provenance.sha256_of(src) != value["sha256"]:
@@ -248,15 +249,16 @@ def problems(folder) -> list:
         edges = [0] + [x for ab in blocks for x in ab] + [n]
         if any(edges[i] != edges[i + 1] for i in range(0, len(edges), 2)):
             out.append(f"{merged_name}: its {n} rows are not the runs' blocks one after the other")
-    rows = store.read_csv(folder / "results.csv")
-    curves = store.read_csv(folder / "curves.csv")
+    # the leading columns as written (agent, training, seed; run): names of ours, never quoted
+    rows = [tuple(ln.decode().split(",", 3)[:3]) for ln in lines_of(folder / "results.csv")[1:]]
+    curves = [ln.decode().split(",", 1)[0] for ln in lines_of(folder / "curves.csv")[1:]]
     for name, e in index["runs"].items():
         a, b = e.get("episodes.csv", (0, 0))
-        labels = {(r["agent"], r["training"], r["seed"]) for r in rows[a:b]}
+        labels = set(rows[a:b])
         if name != "baselines" and labels != {tuple(map(str, trn.parse_run_name(name)[:3]))}:
             out.append(f"{name}: its rows in results.csv are {sorted(labels)}")
         a, b = e.get("curve.csv", (0, 0))
-        if {r["run"] for r in curves[a:b]} - {name}:
+        if set(curves[a:b]) - {name}:
             out.append(f"{name}: its lines in curves.csv are another run's")
         actor = e.get(checkpoints.ACTOR_FILE)
         if actor and not ((folder / actor["from"]).is_file()
