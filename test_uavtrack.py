@@ -942,8 +942,8 @@ def _open_loop_y(env: ut.TrackingEnv, step_at: int, steps: int, action_y: float)
 
 
 def test_fidelity_nominal_is_todays_simulator():
-    # the committed PD rows (results/paper/runs/baselines, made before fidelity.py existed) are flown again
-    committed = [r for r in store.read_rows(HERE / "results/paper/runs/baselines/episodes.csv")
+    # the committed PD rows (results/paper's baselines, made before fidelity.py existed) are flown again
+    committed = [r for r in pack.run_rows(HERE / "results/paper")["baselines"]
                  if r["agent"] == "PD" and r["scenario"] == "fixed"]
     eps = sc.paper_test_episodes("fixed", len(committed), ut.EnvConfig())
     res = ut.evaluate(ut.pd_policy(ut.PDGains()), eps, sc.TEST_STEPS["fixed"], seed=sc.TEST_SEEDS["fixed"],
