@@ -57,7 +57,8 @@ import training as trn
 import uavtrack as ut
 import uavtrack_gym as ug
 from experiments import (benchmark, budget, calibration, claims, design, engine, engine_study, provenance, report,
-                         pack, reproduce, sensitivity, stability, store, verdicts)
+                         pack, protocol_search, reproduce, sensitivity, stability, store, verdict_checks,
+                         verdicts)
 from experiments.reference_td3 import ReferenceTD3, load_stacked
 from nets import Adam, StackedMLP
 from td3 import ReplayBuffer, TD3, TD3Config
@@ -2432,7 +2433,7 @@ def test_verdicts_paired_seeds_resample_the_same_seeds_for_every_agent():
     assert pick("A", 3) is pick("B", 3) and cells.seed_groups() == {("A", "F"): (0, 1, 2), ("B", "F"): (0, 1, 2),
                                                                     ("C", "F"): (0, 1)}
     assert np.array_equal(cells.boot(("B", "F", "fixed", "y")), 2 * cells.boot(("A", "F", "fixed", "y")))
-    assert "2 different sets of training seeds" in report.same_seeds(cells)      # what tables.md says of it
+    assert "2 different sets of training seeds" in verdict_checks.same_seeds(cells)      # what tables.md says of it
 
 
 def test_verdicts_group_less_compares_per_agent_ratios():
@@ -2483,7 +2484,7 @@ def test_stability_projection_splits_the_noises_and_predicts_a_larger_grid():
     assert stability.decide_probability(noisy, claim, 4, 400) < 0.05
     assert stability.decide_probability(noisy, claim, 4, 4, episode_factor=16) > 0.3
     # The report's table projects to 40 seeds while there are fewer, and to twice and four times today's.
-    header = lambda n: report.projection_table(views, n, 32, [claim]).splitlines()[4]
+    header = lambda n: verdict_checks.projection_table(views, n, 32, [claim]).splitlines()[4]
     assert [int(w) for w in re.findall(r"P\(decided\), (\d+) seeds", header(34))] == [40, 68, 136]
     assert [int(w) for w in re.findall(r"P\(decided\), (\d+) seeds", header(4))] == [20, 40]
     assert [int(w) for w in re.findall(r"P\(decided\), (\d+) seeds", header(50))] == [100, 200]
@@ -2505,7 +2506,7 @@ def test_stability_fresh_seeds_count_reversals_and_confirmations():
     assert got["seeds"] == (4, 4)
     same = stability.seed_bootstrap(verdicts.Cells(rows), cs, n_resamples=10)
     assert same["C<D"] == 1.0                                     # identical agents: equivalent in every resample
-    table = report.fresh_seeds_table(got)
+    table = verdict_checks.fresh_seeds_table(got)
     assert "Confirmation rate: of the 2 verdicts the first seeds decide, the fresh seeds confirm 1 (50 %)" in table
     assert "Reversals between holds and does not hold: 1, where at most 0.00 would be expected" in table
     assert stability.expected_null_reversals(54) == pytest.approx(54 * 2 * 0.025 ** 2)       # 0.0675
@@ -2581,14 +2582,14 @@ def test_report_margin_table_counts_the_verdicts_at_each_margin_and_at_the_task_
     cells = verdicts.Cells(per_seed_rows({"A": [1.0, 1.1], "B": [1.1, 1.0]}))
     claim = less_claim("A", "B")
     assert verdicts.judge(cells, claim).interval == pytest.approx((-0.1 / 1.0, 0.1 / 1.0), abs=1e-9)
-    assert report.better_cell(cells, claim) == pytest.approx(1.05)
-    table = report.margin_table(cells, [claim])
+    assert verdict_checks.better_cell(cells, claim) == pytest.approx(1.05)
+    table = verdict_checks.margin_table(cells, [claim])
     assert "| ±5 % | 0 | 0 | 0 | 1 |" in table and "| ±10 % (the rule) | 0 | 0 | 0 | 1 |" in table
     assert "| ±15 % | 0 | 0 | 1 | 0 |" in table and "| ±0.5 cm (the task) | 0 | 0 | 1 | 0 |" in table
     worst = claims.Claim("w", "s", "worst", ("A", "F", "fixed", "mean", ("A", "B")))
-    assert report.better_cell(verdicts.Cells(per_seed_rows({"A": [9.0], "B": [3.0], "C": [5.0]})),
+    assert verdict_checks.better_cell(verdicts.Cells(per_seed_rows({"A": [9.0], "B": [3.0], "C": [5.0]})),
                               claims.Claim("w", "s", "worst", ("A", "F", "fixed", "mean", ("A", "B", "C")))) == 5.0
-    assert report.better_cell(cells, worst) == pytest.approx(1.05)
+    assert verdict_checks.better_cell(cells, worst) == pytest.approx(1.05)
 
 
 def test_report_cli_reports_a_subset_of_trainings_and_seeds(tmp_path, capsys):
@@ -2905,6 +2906,15 @@ def test_pack_grid_refuses_a_grid_whose_runs_are_not_merged_and_removes_nothing(
     assert _files(grid) == before
 
 
+def test_pack_cli_bad_folders_are_one_line_and_exit_2(tmp_path, capsys):
+    (tmp_path / "unmerged" / "runs").mkdir(parents=True)
+    for args, word in ((["nowhere"], "nowhere has no runs/ folder"), ([str(tmp_path / "unmerged")], "has no results.csv"),
+                       (["--unpack", str(tmp_path / "unmerged")], "is not packed")):
+        assert pack.main(args) == 2
+        err = capsys.readouterr().err
+        assert word in err and len(err.strip().splitlines()) == 1
+
+
 def test_pack_rung_merges_its_run_files_and_the_study_reads_both_layouts(tmp_path):
     from experiments import fidelity as xf
     d = tmp_path / "nominal"
@@ -3004,7 +3014,7 @@ def test_calibration_kendall_tau_and_its_exact_p_value():
 
 def _cal_row(scenario, kp, ry, rz, **option):
     return {"scenario": scenario, "metric": "root_sum_sq", "error": "true", "pd_kp": kp, "pd_kd": 1.0,
-            "ratio_y": ry, "ratio_z": rz, "option": calibration.option_text(option), "_option": option}
+            "ratio_y": ry, "ratio_z": rz, "option": protocol_search.option_text(option), "_option": option}
 
 
 def test_calibration_best_under_finds_the_least_max_log_ratio_of_the_whole_product():
@@ -3015,42 +3025,42 @@ def test_calibration_best_under_finds_the_least_max_log_ratio_of_the_whole_produ
             _cal_row("blinking", 0.5, 1.0, 1.0, blink_period_s=1.5),
             _cal_row("fixed", 1.0, 1.0, 1.0, fixed_starts="offset"), _cal_row("square", 1.0, 2.0, 1.0, square_side_m=0.5),
             _cal_row("blinking", 1.0, 1.0, 1.0, blink_period_s=3.0)]
-    best = calibration.best_under(rows, lambda r: True)
+    best = protocol_search.best_under(rows, lambda r: True)
     assert best["max_abs_log_ratio"] == pytest.approx(math.log(1.1))
     p = best["_protocol"]
     assert (p.pd_kp, p.fixed_starts, p.blink_period_s) == (0.5, "rp", 1.5)
     # within the binding max (log 1.1), the square takes its option of least squared log ratios: side 1 m
     # (log 1.05^2 = 0.0024 < log 0.95^2 = 0.0026)
     assert p.square_side_m == 1.0
-    offset = calibration.best_under(rows, lambda r: r["scenario"] != "fixed" or r["_option"]["fixed_starts"] == "offset")
+    offset = protocol_search.best_under(rows, lambda r: r["scenario"] != "fixed" or r["_option"]["fixed_starts"] == "offset")
     assert offset["max_abs_log_ratio"] == pytest.approx(math.log(2.0)) and offset["_protocol"].pd_kp == 1.0
     fam, ordered, total = calibration.family_count(rows)
     assert total == 2 * 1 * 2 * 1 + 1 * 1 * 1 and fam == 2          # kp 0.5 with RP starts, either square
 
 
 def test_calibration_order_and_text_support_of_a_candidate():
-    pd = calibration.PAPER_PD
+    pd = protocol_search.PAPER_PD
     same = {f"ratio_{s}_{ax}": 1.0 for s in sc.SCENARIOS for ax in ("y", "z")}
-    assert calibration.order_matches(same)                  # the paper's own row: blinking < fixed < square
+    assert protocol_search.order_matches(same)                  # the paper's own row: blinking < fixed < square
     flipped = dict(same, ratio_blinking_y=pd["fixed"][0] / pd["blinking"][0] * 1.01)   # blinking above fixed in y
-    assert not calibration.order_matches(flipped)
+    assert not protocol_search.order_matches(flipped)
     text = pr.Protocol(metric="root_sum_sq", fixed_starts="rp", square_side_m=0.5, blink_jump_m=(0.1, 0.075))
-    assert calibration.text_supported(text)
-    assert not calibration.text_supported(dataclasses.replace(text, metric="rms"))
-    assert not calibration.text_supported(dataclasses.replace(text, blink_jump_m=(0.0, 0.0), blink_camera_off_s=1.0))
-    assert not calibration.text_supported(dataclasses.replace(text, fixed_starts="offset"))
+    assert protocol_search.text_supported(text)
+    assert not protocol_search.text_supported(dataclasses.replace(text, metric="rms"))
+    assert not protocol_search.text_supported(dataclasses.replace(text, blink_jump_m=(0.0, 0.0), blink_camera_off_s=1.0))
+    assert not protocol_search.text_supported(dataclasses.replace(text, fixed_starts="offset"))
 
 
 def test_calibration_protocol_text_round_trips_every_named_protocol():
     for name, p in pr.PROTOCOLS.items():
-        assert calibration.parse_protocol(calibration.protocol_text(p)) == p, name
-    assert calibration.protocol_text(pr.NOMINAL) == "nominal"
+        assert protocol_search.parse_protocol(protocol_search.protocol_text(p)) == p, name
+    assert protocol_search.protocol_text(pr.NOMINAL) == "nominal"
 
 
 def test_calibration_named_protocols_are_the_committed_searchs_best_fits():
-    rows = calibration.read_scenarios(HERE / "results" / "calibration" / "scenarios.csv")
-    for name, rule in calibration.RULES.items():
-        assert calibration.best_under(rows, rule)["_protocol"] == pr.PROTOCOLS[name], name
+    rows = protocol_search.read_scenarios(HERE / "results" / "calibration" / "scenarios.csv")
+    for name, rule in protocol_search.RULES.items():
+        assert protocol_search.best_under(rows, rule)["_protocol"] == pr.PROTOCOLS[name], name
     # and the search's PD cell at the nominal readings is the nominal test's PD (the same flight)
     nominal = [r for r in rows if r["option"] in ("fixed_starts=offset fixed_steps=200 fixed_ends_on_success=False",)
                and r["metric"] == "rms" and r["error"] == "true" and r["pd_kp"] == 1.0 and r["pd_kd"] == 1.0]
@@ -3377,8 +3387,8 @@ LAYERS = {
     "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.provenance": 8,
     "experiments.reference_td3": 8, "experiments.pack": 9, "experiments.reproduce": 10, "experiments.benchmark": 9, "experiments.animate": 9,
     "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,
-    "experiments.report": 11, "experiments.sensitivity": 12, "experiments.budget": 12,
-    "experiments.fidelity": 12, "experiments.calibration": 13, "experiments.detector": 9, "experiments.detector_grid": 10,
+    "experiments.verdict_checks": 11, "experiments.report": 12, "experiments.sensitivity": 13, "experiments.budget": 12,
+    "experiments.fidelity": 12, "experiments.protocol_search": 12, "experiments.calibration": 13, "experiments.detector": 9, "experiments.detector_grid": 10,
     "experiments.engine": 8, "experiments.engine_study": 13,
     "run_experiments": 13,                                                                      # the command line
 }

@@ -72,6 +72,9 @@ def block(merged: list, own: list, prefix: bytes, start: int, where: Path) -> li
 
 def grid_index(folder: Path, actors_from: Path | None) -> tuple:
     """(runs.json's content, the files it replaces) of a finished grid folder."""
+    for f in ROW_FILES.values():
+        if not (folder / f).is_file():
+            raise store.UsageError(f"{folder} has no {f}: merge its runs first (run_experiments.py reruns only merge)")
     merged = {f: lines_of(folder / f) for f in ROW_FILES.values()}
     runs, replaced, nxt = {}, [], {f: 0 for f in ROW_FILES.values()}
     for d in sorted(p for p in (folder / "runs").iterdir() if p.is_dir()):
@@ -239,7 +242,7 @@ def run_meta(folder, name: str) -> dict:
 def problems(folder) -> list:
     """How a packed grid departs from its runs.json ('what: why'), [] when it does not: every line of
     results.csv and curves.csv in exactly one run's block, each block's rows that run's (its agent,
-    training and seed), every borrowed actor there with its sha256, every owned one present."""
+    training and seed), every borrowed actor there with its sha256."""
     folder = Path(folder)
     index = json.loads((folder / INDEX).read_text())
     out = [] if index.get("format") == PACK_FORMAT else [f"{INDEX}: format {index.get('format')!r}"]

@@ -401,3 +401,10 @@ def holm(pvalues: list, alpha: float = LEVEL) -> list:
         keep = keep and p <= alpha / (m - k)
         out[i] = keep
     return out
+
+
+def judged_with_holm(cells: Cells, claims: list, margin: float = MARGIN) -> tuple:
+    """([(claim, Verdict)] of the claims whose runs are present, [Holm: rejected?] for each): every
+    judged claim is a test in the family."""
+    judged = [(c, j) for c in claims if (j := judge(cells, c, margin)) is not None]
+    return judged, holm([j.p_value for _, j in judged])
