@@ -3366,9 +3366,11 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
     assert sum(map(int, row.rstrip(" |").rsplit("| ", 1)[1].split("/"))) == 2
     capsys.readouterr()
     assert xf.main(args) == 0 and "0 run(s) re-tested, 2 earlier" in capsys.readouterr().out      # resumed
-    assert not (out / "nominal" / "results.csv").exists()       # the rows live once, in runs/ and baselines.csv
-    one = next((out / "nominal" / "runs").glob("*.csv"))
-    (one.parent / ("copy__" + one.name.split("__")[1])).write_bytes(one.read_bytes())
+    # the rows live once: a finished rung is packed, its run files in runs.csv (experiments.pack)
+    assert sorted(p.name for p in (out / "nominal").iterdir()) == ["baselines.csv", "runs.csv", "tuned.json"]
+    stem, lines = next(iter(pack.rung_files(out / "nominal").items()))
+    (out / "nominal" / "runs").mkdir()
+    (out / "nominal" / "runs" / ("copy__" + stem.split("__")[1] + ".csv")).write_bytes(b"".join(lines))
     with pytest.raises(store.UsageError, match="appears twice"):   # the same run under two names: refused
         xf.rung_rows(out / "nominal")
     assert xf.main(["--rungs", "latency_99ms", "--out", str(out)]) == 2

@@ -191,6 +191,8 @@ def pack_rung(d) -> int:
     d = Path(d)
     loose = sorted((d / "runs").glob("*.csv")) if (d / "runs").is_dir() else []
     if not loose:
+        if (d / "runs").is_dir() and not any((d / "runs").iterdir()):
+            (d / "runs").rmdir()                       # left by a study that found nothing left to re-test
         return 0
     files = rung_files(d)
     header = b"run," + next(iter(files.values()))[0]
