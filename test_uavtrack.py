@@ -31,6 +31,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 import warnings
 from pathlib import Path
 from statistics import NormalDist
@@ -1138,6 +1139,7 @@ def test_detector_blur_is_focal_times_rate_times_exposure_and_sets_the_sub_frame
 
 def test_detector_missing_extra_names_the_install_command(monkeypatch):
     from experiments import detector as real
+    monkeypatch.setitem(sys.modules, "cv2", types.ModuleType("cv2"))        # whether OpenCV is installed or not
     monkeypatch.setitem(sys.modules, "pupil_apriltags", None)               # as if not installed
     with pytest.raises(ImportError, match=re.escape("pip install -r requirements-real.txt")) as e:
         real.extras()
