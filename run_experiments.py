@@ -145,7 +145,7 @@ def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: st
     curve_rows = merged_curves(out, runs)
     store.write_csv(out / "curves.csv", curve_rows, ["run"] + CURVE_FIELDS)
     val = trn.validation_set("F", ut.EnvConfig(), trn.TrainConfig())
-    tuned = ut.PDGains(**json.loads((runs_dir / "baselines" / "tuned_pd.json").read_text()))
+    tuned = store.read_tuned_pd(out)
     references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
                                           trn.TrainConfig().validation_seed)["E"].mean())
                   for name, g in zip(paper_tests.BASELINES, (ut.PDGains(), tuned))}

@@ -1141,7 +1141,7 @@ def test_detector_missing_extra_names_the_install_command(monkeypatch):
     from experiments import detector as real
     monkeypatch.setitem(sys.modules, "cv2", types.ModuleType("cv2"))        # whether OpenCV is installed or not
     monkeypatch.setitem(sys.modules, "pupil_apriltags", None)               # as if not installed
-    with pytest.raises(ImportError, match=re.escape("pip install -r requirements-real.txt")) as e:
+    with pytest.raises(ImportError, match=re.escape("pip install --no-deps -r requirements-real.txt")) as e:
         real.extras()
     assert "pupil_apriltags" in str(e.value)
 
@@ -2864,7 +2864,7 @@ def test_pack_grid_keeps_one_file_per_grid_and_unpacks_byte_for_byte(tmp_path):
     assert pack.problems(grid) == []
     rows = pack.run_rows(grid)
     assert [r["E_y"] for r in rows["MLAE-F-s1"]] == ["3.25", "4.0"] and list(rows) == ["C-F-s0", "MLAE-F-s1", "baselines"]
-    assert pack.run_meta(grid, "C-F-s0")["best_step"] == 2500
+    assert pack.run_metas(grid)["C-F-s0"]["best_step"] == 2500
     with pytest.raises(store.UsageError, match="is packed"):
         pack.refuse_packed(grid, "--out ")
     pack.unpack_grid(grid)
@@ -3392,8 +3392,8 @@ LAYERS = {
     "experiments.reference_td3": 8, "experiments.pack": 9, "experiments.reproduce": 10, "experiments.benchmark": 9, "experiments.animate": 9,
     "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,
     "experiments.verdict_checks": 11, "experiments.report": 12, "experiments.sensitivity": 13, "experiments.budget": 12,
-    "experiments.fidelity": 12, "experiments.protocol_search": 12, "experiments.calibration": 13, "experiments.detector": 9, "experiments.detector_grid": 10,
-    "experiments.engine": 8, "experiments.engine_study": 13,
+    "experiments.fidelity": 12, "experiments.protocol_search": 12, "experiments.calibration": 13, "experiments.detector": 8, "experiments.detector_grid": 10,
+    "experiments.engine": 9, "experiments.engine_study": 13,
     "run_experiments": 13,                                                                      # the command line
 }
 

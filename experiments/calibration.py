@@ -14,6 +14,7 @@ Written to <out>/ (default results/calibration): the search's scenarios.csv and 
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import math
 import sys
@@ -84,16 +85,22 @@ def kendall_tau(x: list, y: list) -> float:
 def tau_p_value(tau: float, n: int) -> float:
     """Two-sided exact p-value of Kendall's tau for n items without ties: the share of the n! orderings
     whose |tau| is at least |tau| (n <= 9)."""
-    ref = list(range(n))
-    taus = [abs(kendall_tau(ref, list(p))) for p in itertools.permutations(ref)]
+    taus = null_taus(n)
     return sum(t >= abs(tau) - 1e-12 for t in taus) / len(taus)
 
 
-def rl_cells(cells, agents=None) -> list:
+@functools.cache
+def null_taus(n: int) -> tuple:
+    """|tau| of each of the n! orderings against the identity: tau's null distribution for n items."""
+    ref = list(range(n))
+    return tuple(abs(kendall_tau(ref, list(p))) for p in itertools.permutations(ref))
+
+
+def rl_cells(cells) -> list:
     """(agent, training, scenario, axis, ours, paper) for the paper's 48 RL cells x 2 axes."""
     out = []
     for (agent, training, scenario), pv in claims.PAPER_TABLES.items():
-        if agent == "PD" or (agents and agent not in agents):
+        if agent == "PD":
             continue
         for i, ax in enumerate(("y", "z")):
             key = (agent, training, scenario, ax)
@@ -132,10 +139,6 @@ def taus(cells) -> dict:
 
 
 # --------------------------------------------------------------------------- summary.md
-
-def ratio_text(c: dict) -> str:
-    return " | ".join(f"{c[r]:.2f}" for r in RATIOS)
-
 
 def family_count(rows: list) -> tuple:
     """(candidates within FAMILY on all six cells, of them ordering the scenarios as the paper does, the
@@ -338,9 +341,8 @@ def summary(out: Path, command: str) -> str:
           "Each claim judged by the grid's rule (experiments.verdicts.judge) on the re-tested rows of results/paper20 "
           "(20 seeds, 32 episodes); bold: not the nominal verdict. H holds, ✗ does not hold, ≈ equivalent, "
           "? inconclusive.", ""]
-    grid_cells = {n: c for n, c in cells.items()}
-    L += verdict_table(paper, grid_cells, have)
-    at = {n: {c.text: verdict_of(grid_cells[n], c) for c in paper} for n in have}
+    L += verdict_table(paper, cells, have)
+    at = {n: {c.text: verdict_of(cells[n], c) for c in paper} for n in have}
     texts = [c.text for c in paper if any(at[n][c.text] != "n/a" for n in have)]
     same = [t for t in texts if len({at[n][t] for n in have}) == 1]
     decided_same = [t for t in same if at["nominal"][t] not in ("inconclusive", "n/a")]

@@ -29,7 +29,7 @@ import fidelity as fd
 from quad_dynamics import rotation_matrix
 from tag_camera import CameraConfig, tag_corner_pixels
 
-INSTALL_HINT = "pip install -r requirements-real.txt"
+INSTALL = "pip install --no-deps -r requirements-real.txt"   # the extras' install command: PyFlyt declares numpy<2 (see the file)
 
 
 def extras():
@@ -38,7 +38,7 @@ def extras():
         return importlib.import_module("cv2"), importlib.import_module("pupil_apriltags")
     except ImportError as e:
         raise ImportError(f"the real tag detector needs the optional extras opencv-python-headless and "
-                          f"pupil-apriltags ({e.name} is missing): {INSTALL_HINT}") from e
+                          f"pupil-apriltags ({e.name} is missing): {INSTALL}") from e
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,8 @@ import numpy as np
 import fidelity as fd
 import quad_dynamics as qd
 import uavtrack as ut
+from experiments.detector import INSTALL                    # the extras' one install command
 
-INSTALL = "pip install --no-deps -r requirements-real.txt"   # PyFlyt declares numpy<2: see the file
 SETTINGS = ("matched", "stock")
 CONTROL_HZ, PHYSICS_HZ = 120, 240      # PyFlyt's QuadX defaults (pybullet is tuned for 240 Hz)
 SPACING_M = 10.0                       # between the UAVs of one batch, along the engine's x and y

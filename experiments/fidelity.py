@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
-import json
 import sys
 import time
 from dataclasses import asdict
@@ -90,11 +89,9 @@ def rung_rows(d: Path) -> list:
 
 
 def tuned_pd(grid: Path) -> ut.PDGains:
-    """A grid's tuned PD (runs/baselines/tuned_pd.json), or tuned anew if the grid has none."""
-    path = grid / "runs" / "baselines" / "tuned_pd.json"
-    if not path.exists():
-        return baselines.tune_pd()
-    return ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(path.read_text()).items()})
+    """A grid's tuned PD (store.read_tuned_pd), or tuned anew if the grid has none."""
+    tuned = store.read_tuned_pd(grid)
+    return baselines.tune_pd() if tuned is None else tuned
 
 
 def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None = None) -> None:

@@ -34,7 +34,7 @@ from experiments import provenance, store
 PACK_FORMAT = "uavtrack packed runs 1"
 INDEX, RUNG_ROWS = "runs.json", "runs.csv"
 JSON_FILES = ("meta.json",)                          # kept in runs.json as JSON (it round-trips byte for byte)
-KEPT = ("tuned_pd.json",)                            # stays in runs/baselines/: what fidelity.tuned_pd reads
+KEPT = ("tuned_pd.json",)                            # stays in runs/baselines/: what store.read_tuned_pd reads
 ROW_FILES = {"episodes.csv": "results.csv", "curve.csv": "curves.csv"}    # per-run file -> the merged one
 
 
@@ -231,12 +231,13 @@ def run_rows(folder) -> dict:
     return {name: rows[slice(*e["episodes.csv"])] for name, e in sorted(runs.items()) if "episodes.csv" in e}
 
 
-def run_meta(folder, name: str) -> dict:
-    """A run's meta.json, packed or not."""
+def run_metas(folder) -> dict:
+    """{run name: its meta.json} of a results folder's runs, packed or not."""
     folder = Path(folder)
     if is_packed(folder):
-        return json.loads((folder / INDEX).read_text())["runs"][name]["meta.json"]
-    return json.loads((folder / "runs" / name / "meta.json").read_text())
+        return {name: e["meta.json"] for name, e in json.loads((folder / INDEX).read_text())["runs"].items()
+                if "meta.json" in e}
+    return {p.parent.name: json.loads(p.read_text()) for p in sorted(folder.glob("runs/*/meta.json"))}
 
 
 # --------------------------------------------------------------------------- checks

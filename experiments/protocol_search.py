@@ -115,7 +115,7 @@ def search(out: Path, n: int = N_TEST, log=print) -> tuple:
     t0, rows = time.perf_counter(), []
     for scenario in sc.SCENARIOS:
         opts = scenario_options(scenario)
-        for i, o in enumerate(opts):
+        for o in opts:
             rows += fly_option(scenario, o, n)
         log(f"[search] {scenario}: {len(opts)} options x {len(SHARED['pd_kp']) * len(SHARED['pd_kd'])} gains flown, "
             f"{time.perf_counter() - t0:.0f} s", flush=True)
@@ -184,7 +184,8 @@ def text_supported(p: pr.Protocol) -> bool:
 
 def protocol_text(p: pr.Protocol) -> str:
     """The fields where a protocol differs from the nominal one ("nominal" if none), as k=v words."""
-    d = {k: v for k, v in asdict(p).items() if v != asdict(pr.NOMINAL)[k]}
+    nominal = asdict(pr.NOMINAL)
+    d = {k: v for k, v in asdict(p).items() if v != nominal[k]}
     return option_text(d) if d else "nominal"
 
 

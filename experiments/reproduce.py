@@ -49,10 +49,9 @@ def compare(committed: Path, here: Path) -> dict:
 
 def machines(folder: Path, runs: list) -> dict:
     """{machine description: number of runs} from the runs' meta.json ('not recorded' before it was)."""
-    seen = {}
+    seen, metas = {}, pack.run_metas(folder)
     for name in runs:
-        meta = pack.run_meta(folder, name)
-        m = meta.get("machine")
+        m = metas[name].get("machine")
         key = (f"{m['cpu']}, numpy {m['numpy']} {'+'.join(m['numpy_simd'])}, torch {m['torch_cpu_capability']}"
                if m else "not recorded")
         seen[key] = seen.get(key, 0) + 1

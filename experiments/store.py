@@ -23,6 +23,7 @@ from pathlib import Path
 
 import checkpoints
 import paper_tests
+import uavtrack as ut
 from checkpoints import CHECKPOINT_FORMAT, configs, normalise_settings     # noqa: F401 (store's names too)
 
 RESULT_FIELDS = paper_tests.FIELDS           # the columns of episodes.csv and results.csv
@@ -243,6 +244,15 @@ def adopt_checkpoint(source: RunDir, run: RunDir, settings: dict) -> None:
     for src, dst in ((source.curve, run.curve), (source.meta, run.meta), (source.actor, run.actor)):
         if src.exists():             # the checkpoint last: it marks the copy whole
             atomic_write(dst, lambda tmp, src=src: Path(tmp).write_bytes(src.read_bytes()))
+
+
+def read_tuned_pd(folder) -> ut.PDGains | None:
+    """A grid's tuned PD (runs/baselines/tuned_pd.json, written by run_experiments.fly_baselines), None
+    if the grid has none."""
+    path = Path(folder) / "runs" / "baselines" / "tuned_pd.json"
+    if not path.exists():
+        return None
+    return ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(path.read_text()).items()})
 
 
 def check_baselines(base: RunDir, n_test: int, protocol: str = "nominal") -> None:
