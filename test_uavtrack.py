@@ -2577,9 +2577,9 @@ def test_report_no_verdict_contradicts_its_printed_interval():
     assert report.pct(-0.004) == "-0.4 %" and report.pct(0.0996) == "+9.96 %" and report.pct(0.25) == "+25 %"
 
 
-def test_report_margin_table_counts_the_verdicts_at_each_margin_and_at_the_task_cm():
+def test_report_margin_table_counts_the_verdicts_at_each_margin_and_at_the_sensing_cm():
     # Paired seeds: A = 1.0, 1.1 cm and B = 1.1, 1.0 give rel -0.1 (1/4), 0 (1/2), +0.1 (1/4): the interval
-    # is [-10 %, +10 %], equivalent only at a margin above 10 %; the task's 0.5 cm over the better cell
+    # is [-10 %, +10 %], equivalent only at a margin above 10 %; the sensing margin's 0.5 cm over the better cell
     # (1.05 cm) is +-48 %: equivalent.
     cells = verdicts.Cells(per_seed_rows({"A": [1.0, 1.1], "B": [1.1, 1.0]}))
     claim = less_claim("A", "B")
@@ -2587,7 +2587,7 @@ def test_report_margin_table_counts_the_verdicts_at_each_margin_and_at_the_task_
     assert verdict_checks.better_cell(cells, claim) == pytest.approx(1.05)
     table = verdict_checks.margin_table(cells, [claim])
     assert "| ±5 % | 0 | 0 | 0 | 1 |" in table and "| ±10 % (the rule) | 0 | 0 | 0 | 1 |" in table
-    assert "| ±15 % | 0 | 0 | 1 | 0 |" in table and "| ±0.5 cm (the task) | 0 | 0 | 1 | 0 |" in table
+    assert "| ±15 % | 0 | 0 | 1 | 0 |" in table and "| ±0.5 cm (sensing) | 0 | 0 | 1 | 0 |" in table
     worst = claims.Claim("w", "s", "worst", ("A", "F", "fixed", "mean", ("A", "B")))
     assert verdict_checks.better_cell(verdicts.Cells(per_seed_rows({"A": [9.0], "B": [3.0], "C": [5.0]})),
                               claims.Claim("w", "s", "worst", ("A", "F", "fixed", "mean", ("A", "B", "C")))) == 5.0

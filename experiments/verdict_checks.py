@@ -10,7 +10,7 @@ import rewards as rw
 from scenarios import SCENARIOS
 from experiments.stability import (decide_probability, expected_null_reversals, mean_correlation, noise_split,
                                    seed_correlations)
-from experiments.verdicts import MARGIN, TASK_MARGIN_CM, VERDICTS, Cells, judge, judged_with_holm
+from experiments.verdicts import MARGIN, SENSING_MARGIN_CM, VERDICTS, Cells, judge, judged_with_holm
 
 
 def fresh_seeds_table(result: dict) -> str:
@@ -148,16 +148,16 @@ def better_cell(cells: Cells, claim) -> float | None:
 
 
 def margin_table(cells: Cells, claims: list, margins=(0.05, 0.10, 0.15, 0.20)) -> str:
-    """The verdict counts at other equivalence margins, and at the task's absolute one (TASK_MARGIN_CM
+    """The verdict counts at other equivalence margins, and at the absolute sensing margin (SENSING_MARGIN_CM
     divided by each claim's better cell)."""
     lines = ["### The margin", "",
              f"The verdict counts at other equivalence margins (holds and does not hold do not depend on it), and at "
-             f"the task's ±{TASK_MARGIN_CM} cm (the tag detector's pose noise at the tracking distance; per claim "
+             f"the sensing margin, ±{SENSING_MARGIN_CM} cm (the tag detector's pose noise at the tracking distance; per claim "
              "divided by its better cell, so ±13 % at a 4 cm cell and ±4 % at 12 cm). The verdicts above use "
              f"±{100 * MARGIN:.0f} %.", "",
              "| margin | " + " | ".join(VERDICTS) + " |", "|---|" + "---|" * len(VERDICTS)]
     rows = [(f"±{100 * m:.0f} %" + (" (the rule)" if m == MARGIN else ""), lambda c, m=m: m) for m in margins]
-    rows.append((f"±{TASK_MARGIN_CM} cm (the task)", lambda c: TASK_MARGIN_CM / max(better_cell(cells, c) or np.inf, 1e-9)))
+    rows.append((f"±{SENSING_MARGIN_CM} cm (sensing)", lambda c: SENSING_MARGIN_CM / max(better_cell(cells, c) or np.inf, 1e-9)))
     for label, margin_of in rows:
         got = [j.verdict for c in claims if (j := judge(cells, c, margin_of(c))) is not None]
         lines.append(f"| {label} | " + " | ".join(str(got.count(v)) for v in VERDICTS) + " |")
