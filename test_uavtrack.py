@@ -2773,7 +2773,8 @@ def test_provenance_committed_summaries_match_their_committed_inputs():
     root = Path(__file__).parent / "results"
     must = [root / "sensitivity" / "summary.md", root / "budget" / "summary.md", root / "calibration" / "summary.md",
             root / "paper20" / "tables.md", root / "paper" / "tables.md",
-            root / "fidelity" / "arms" / "latency_100ms" / "tables.md", root / "fidelity" / "summary.md"]
+            root / "fidelity" / "arms" / "latency_100ms" / "tables.md", root / "fidelity" / "summary.md",
+            root / "realparts" / "engine_summary.md"]
     for summary in must:
         assert provenance.recorded_inputs(summary.read_text()), f"{summary} records no inputs"
     for summary in sorted({*must, *root.rglob("tables.md")}):
@@ -3017,6 +3018,19 @@ def test_calibration_kendall_tau_and_its_exact_p_value():
 def _cal_row(scenario, kp, ry, rz, **option):
     return {"scenario": scenario, "metric": "root_sum_sq", "error": "true", "pd_kp": kp, "pd_kd": 1.0,
             "ratio_y": ry, "ratio_z": rz, "option": protocol_search.option_text(option), "_option": option}
+
+
+def test_calibration_summary_without_the_nominal_retest_says_what_to_run(tmp_path):
+    # every section after the protocols' table sets a protocol against the nominal test: without its
+    # re-test the summary stops there, saying which command gives it
+    for f in ("fit.csv", "scenarios.csv"):
+        shutil.copy(HERE / "results" / "calibration" / f, tmp_path / f)
+    (tmp_path / "retest").mkdir()
+    shutil.copy(HERE / "results" / "calibration" / "retest" / "pd_fit.csv", tmp_path / "retest" / "pd_fit.csv")
+    md = calibration.summary(tmp_path, "python -m experiments.calibration --protocols pd_fit")
+    assert "| pd_fit | the best fit |" in md and "## Out of sample" not in md
+    assert md.rstrip().endswith("`python -m experiments.calibration --protocols nominal`.")
+    assert (tmp_path / "summary.md").read_text() == md
 
 
 def test_calibration_best_under_finds_the_least_max_log_ratio_of_the_whole_product():

@@ -293,9 +293,11 @@ def summary(out: Path, command: str) -> str:
               for i, ax in enumerate(("y", "z"))] if n in cells else [float("nan")] * 6
         L.append(f"| {n} | {rule_text[n]} | {max(abs(math.log(v)) for v in pd):.3f} | "
                  + " | ".join(f"{v:.2f}" for v in pd) + f" | `{protocol_text(p)}` |")
-    if not cells:
+    if "nominal" not in cells:                  # every section below sets a protocol against the nominal test
+        L += ["", "The sections beside the nominal test need its re-test: "
+              "`python -m experiments.calibration --protocols nominal`."] if cells else []
         md = "\n".join(L) + "\n"
-        (out / "summary.md").write_text(md)
+        store.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
         return md
     have = [n for n in names if n in cells]
     L += ["", "## Out of sample: the paper's RL cells", "",
