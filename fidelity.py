@@ -29,9 +29,9 @@ import numpy as np
 
 import quad_dynamics as qd
 from quad_dynamics import QuadConfig, rotation_matrix
-from tag_camera import TagDetector, tag_corner_pixels
+from tag_camera import CameraConfig, TagDetector, tag_corner_pixels, tag_visible
 
-STREAMS = ("wind", "odometry", "autopilot", "tag_pose", "dropout", "rung")   # one generator each
+STREAMS = ("wind", "odometry", "autopilot", "tag_pose", "dropout", "rung", "camera")   # one generator each
 FIDELITY_STREAM = 17                       # seed word that keeps these generators apart from the env's
 
 
@@ -69,6 +69,24 @@ class Fidelity:
     view_angle_fail_rad: float = float(np.deg2rad(75.0))  # ... and hardly beyond ~75 deg (Olson 2011, Fig. 8)
     range_ok_m: float = 1.5                # decision: the tag is 41 px at 1.5 m (the x distance kept) ...
     range_fail_m: float = 6.0              # ... and 10 px (CameraConfig.min_tag_px) at 6 m
+    # R5 and R6 calibrated: the laws fitted to a real AprilTag 3 detector on rendered frames
+    # (experiments/detector_grid.py, results/realparts/detector_fit.json; decision 31).  R5: the solved
+    # pose's error std in the camera frame, a + b r + c r^2 (m, r the range), lateral (and vertical) and
+    # along the optical axis apart, replacing the camera model's 2 mm + 2 mm/m; R6: the miss law in the
+    # apparent size of a tag cell (f L / 8 / r x cos view angle, px) and the blur in tag cells.
+    pose_noise_calibrated: bool = False    # R5 by the detector's law (corner_noise_px is then unused)
+    dropout_calibrated: bool = False       # R6 (with flight_dropout) by the detector's law, not the three ramps
+    pose_std_lateral_abc: tuple = (3.42e-4, -1.33e-4, 7.87e-5)    # 0.3 / 0.7 / 1.6 mm at 1.5 / 3 / 5 m
+    pose_std_depth_abc: tuple = (2.06e-4, -7.09e-4, 1.76e-3)      # 3.1 / 14.0 / 40.8 mm at 1.5 / 3 / 5 m
+    cell_ok_px: float = 1.78               # apparent cell above this: detected; below cell_fail_px: missed
+    cell_fail_px: float = 0.97
+    blur_ok_cells: float = 1.50            # blur (focal x body rate x exposure) over the apparent cell
+    blur_fail_cells: float = 2.31
+    # A real detector in the loop (experiments.detector's rung "detector_apriltag"): a callable
+    # (drone_pos, roll, pitch, yaw, tag_center, body_rates (N, 3), vel (N, 3), noise_seeds (N, 3), CameraConfig) ->
+    # (meas (N, 3), detected (N,)) in TagDetector.measure's frame, which replaces the camera model's
+    # geometric detection and noise; the Gilbert-Elliott misses still apply.  None: the model.
+    real_detector: object = None
 
     @property
     def nominal(self) -> bool:
@@ -127,17 +145,27 @@ RUNGS = {
     "dropout_flight_slow": Fidelity(flight_dropout=True, exposure_s=0.02),
     # all at once: the middle level of each
     "realistic": Fidelity(**MIDDLE),
+    # R4 at the stock autopilot's measured attitude lag alone (PyFlyt QuadX's angle loop: 0.499 s,
+    # results/realparts/engine_lags.json; its motors are faster than the model's thrust lag, its hover exact)
+    "autopilot_0.5": Fidelity(tau_attitude_s=0.5),
+    # R5, R6 and all at once with the laws calibrated on the real detector (decision 31)
+    "tag_pose_calibrated": Fidelity(pose_noise_calibrated=True, camera_misalignment_rad=float(np.deg2rad(1.0))),
+    "dropout_calibrated": Fidelity(flight_dropout=True, dropout_calibrated=True),
+    "dropout_calibrated_slow": Fidelity(flight_dropout=True, dropout_calibrated=True, exposure_s=0.02),
+    "realistic_calibrated": Fidelity(**{**MIDDLE, "corner_noise_px": 0.0}, pose_noise_calibrated=True,
+                                     dropout_calibrated=True),
 }
 LADDER = {                                 # the rungs of each perturbation, in order of level (for figures)
     "latency": ("nominal", "latency_50ms", "latency_100ms", "latency_150ms"),
     "rate": ("nominal", "rate_5hz", "rate_2hz"),
     "odometry": ("nominal", "odometry_0.01", "odometry_0.05", "odometry_0.1"),
     "wind": ("nominal", "wind_0.5", "wind_1.0", "wind_1.5"),
-    "autopilot": ("nominal", "autopilot_0.1", "autopilot_0.2", "autopilot_0.3"),
+    "autopilot": ("nominal", "autopilot_0.1", "autopilot_0.2", "autopilot_0.3", "autopilot_0.5"),
     "tag_pose": ("nominal", "tag_pose_0.3", "tag_pose_0.5", "tag_pose_1.0"),
     "dropout": ("nominal", "dropout_flight", "dropout_flight_slow"),
 }
-RANDOMISED = Randomised(tuple(r for r in RUNGS if r != "realistic"))   # "randomised": a rung per episode
+# "randomised": a rung per episode, drawn from the rungs before realistic (the committed arm's 20; later rungs join no draw)
+RANDOMISED = Randomised(tuple(RUNGS)[:list(RUNGS).index("realistic")])
 
 
 def resolve(fidelity) -> Fidelity | Randomised:
@@ -211,10 +239,25 @@ def ramp(x, ok, fail):
     return np.clip((np.asarray(x, float) - ok) / (fail - ok), 0.0, 1.0)
 
 
-def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, fid: Fidelity, focal_px: float):
+def apparent_cell_px(range_m, view_angle_rad, focal_px: float, tag_side_m: float):
+    """The apparent size of one of the tag's 8 x 8 cells along its foreshortened side, px:
+    f L / 8 / r x cos(view angle)."""
+    return focal_px * tag_side_m / 8.0 / np.asarray(range_m) * np.cos(view_angle_rad)
+
+
+def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, fid: Fidelity, focal_px: float,
+                            tag_side_m: float = CameraConfig.tag_side_m):
     """R6: the probability that a frame is missed because of the flight: motion blur (focal x body rate
-    x exposure, px), the view angle off the tag's normal and the range, each a linear ramp."""
+    x exposure, px), the view angle off the tag's normal and the range, each a linear ramp.  Calibrated
+    (fid.dropout_calibrated): two ramps fitted to the real detector, one in the apparent cell
+    (apparent_cell_px: range and view angle in one variable), one in the blur over the cell head-on."""
     blur_px = focal_px * np.asarray(body_rate_radps) * fid.exposure_s
+    if fid.dropout_calibrated:
+        cell_head_on = apparent_cell_px(range_m, 0.0, focal_px, tag_side_m)
+        keep = ((1 - ramp(blur_px / cell_head_on, fid.blur_ok_cells, fid.blur_fail_cells))
+                * (1 - ramp(apparent_cell_px(range_m, view_angle_rad, focal_px, tag_side_m),
+                            fid.cell_ok_px, fid.cell_fail_px)))
+        return 1.0 - keep
     keep = ((1 - ramp(blur_px, fid.blur_ok_px, fid.blur_fail_px))
             * (1 - ramp(view_angle_rad, fid.view_angle_ok_rad, fid.view_angle_fail_rad))
             * (1 - ramp(range_m, fid.range_ok_m, fid.range_fail_m)))
@@ -256,6 +299,8 @@ class Perturbations:
         # R5: camera attitude offset, a fixed small rotation about a random axis (as Euler offsets)
         axis = self.rng["tag_pose"].standard_normal((self.m, 3))[k]
         self.misalignment = fid.camera_misalignment_rad * axis / np.linalg.norm(axis, axis=1, keepdims=True)
+        # a real detector's pixel noise: one word for the batch, seeding each episode's frames
+        self.camera_word = int(self.rng["camera"].integers(2 ** 62)) if fid.real_detector is not None else 0
 
     @property
     def has_wind(self) -> bool:
@@ -287,10 +332,20 @@ class Perturbations:
         return step % frame_period_steps(self.fid.detection_rate_hz, self.dt_s) == 0 and not blind(
             step, self.fid.blink_period_s, self.fid.blink_off_s, self.dt_s)
 
-    def flight_miss(self, body_rate_radps, view_angle_rad, range_m, focal_px: float) -> np.ndarray:
+    def flight_miss(self, body_rate_radps, view_angle_rad, range_m, focal_px: float,
+                    tag_side_m: float = CameraConfig.tag_side_m) -> np.ndarray:
         """R6: which frames the flight makes miss, (N,) bool."""
         u = self.rng["dropout"].random(self.m)[self.keys]
-        return u < flight_miss_probability(body_rate_radps, view_angle_rad, range_m, self.fid, focal_px)
+        return u < flight_miss_probability(body_rate_radps, view_angle_rad, range_m, self.fid, focal_px, tag_side_m)
+
+    def pose_normal(self) -> np.ndarray:
+        """R5 calibrated: the N(0, 1) draws of the pose error, (N, 3)."""
+        return self._normal("tag_pose", 3)
+
+    def noise_seeds(self, step: int) -> np.ndarray:
+        """A real detector's pixel-noise seeds of one frame, (N, 3): (the batch's camera word, the episode's
+        key, the step), so an episode's frames are the same whoever flies beside it."""
+        return np.stack([np.full(self.n, self.camera_word), self.keys, np.full(self.n, step)], -1)
 
     def corner_noise(self) -> np.ndarray:
         return self.fid.corner_noise_px * self._normal("tag_pose", 4, 2)
@@ -308,6 +363,30 @@ def tag_pose_error(pixels, noise_px, R_believed, R_camera, rel_world, focal_px, 
     solve = lambda px: pose_from_corners(px, focal_px, cx_px, cy_px, tag_side_m)
     c_hat = c_cam + solve(pixels + noise_px) - solve(pixels)
     return np.einsum("nij,nj->ni", R_believed, c_hat) - rel_world
+
+
+def pose_std(range_m, abc: tuple):
+    """The calibrated R5 law: the solved pose's error std a + b r + c r^2 (m) at range r (m)."""
+    a, b, c = abc
+    r = np.asarray(range_m, float)
+    return a + b * r + c * r * r
+
+
+def calibrated_pose_error(normal, range_m, fid: Fidelity, R_believed, R_camera, rel_world):
+    """R5 calibrated: the solved tag position's error, world frame (N, 3).  In the misaligned camera's
+    frame (body axes: x along the optical axis) the solved centre is the true one plus pose_std's
+    depth std along x and lateral std along y and z times `normal` (N, 3) ~ N(0, 1); it is rotated
+    to the world with the attitude the estimator believes (as tag_pose_error)."""
+    c_cam = np.einsum("nji,nj->ni", R_camera, rel_world)
+    std = np.stack([pose_std(range_m, fid.pose_std_depth_abc)] + [pose_std(range_m, fid.pose_std_lateral_abc)] * 2, -1)
+    return np.einsum("nij,nj->ni", R_believed, c_cam + std * normal) - rel_world
+
+
+def to_heading(v_world, yaw):
+    """World-frame vectors (N, 3) in the level heading frame (rotated by -yaw about z)."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    return np.stack([cy * v_world[:, 0] + sy * v_world[:, 1], -sy * v_world[:, 0] + cy * v_world[:, 1],
+                     v_world[:, 2]], -1)
 
 
 def camera_attitude(roll, pitch, yaw, misalignment):
@@ -383,12 +462,23 @@ class PerturbedWorld:
         p, q, fid, cam = self.perturb, quad, self.fid, camera.cfg
         rel = tag - q.pos
         blocked = None if p.frame_due(step) else np.ones(self.n, bool)
+        roll0, pitch0 = self.attitude_before                      # the attitude before this step's flight
         if fid.flight_dropout:
             dist = np.sqrt(np.sum(rel * rel, axis=1))
-            roll0, pitch0 = self.attitude_before
             rate = np.sqrt(((q.roll - roll0) ** 2 + (q.pitch - pitch0) ** 2) / self.dt_s ** 2 + q.yaw_rate ** 2)
-            miss = p.flight_miss(rate, np.arccos(np.clip(rel[:, 0] / dist, -1, 1)), dist, cam.focal_px)
+            miss = p.flight_miss(rate, np.arccos(np.clip(rel[:, 0] / dist, -1, 1)), dist, cam.focal_px,
+                                 cam.tag_side_m)
             blocked = miss if blocked is None else blocked | miss
+        if fid.real_detector is not None:       # the real detector's frame, the body rates of this step
+            rates = np.stack([(q.roll - roll0) / self.dt_s, (q.pitch - pitch0) / self.dt_s, q.yaw_rate], -1)
+            solved = fid.real_detector(q.pos, q.roll, q.pitch, q.yaw, tag, rates, q.vel, p.noise_seeds(step), cam)
+            return camera.measure(q.pos, q.roll, q.pitch, q.yaw, tag, blocked, None, solved)
+        if fid.pose_noise_calibrated:           # R5 by the detector's law, in place of the model's noise
+            (r, pt, y), R_camera = camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)
+            err = calibrated_pose_error(p.pose_normal(), np.sqrt(np.sum(rel * rel, axis=1)), fid,
+                                        rotation_matrix(q.roll, q.pitch, q.yaw), R_camera, rel)
+            solved = (to_heading(rel + err, q.yaw), tag_visible(q.pos, q.roll, q.pitch, q.yaw, tag, cam))
+            return camera.measure(q.pos, q.roll, q.pitch, q.yaw, tag, blocked, None, solved)
         pose_error = None
         if fid.corner_noise_px or fid.camera_misalignment_rad:
             (r, pt, y), R_camera = camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)

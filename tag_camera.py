@@ -134,20 +134,24 @@ class TagDetector:
         self.channel_bad[idx] = False
         self.held[idx] = rel_pos_true
 
-    def measure(self, drone_pos, roll, pitch, yaw, tag_center, blocked=None, pose_error_m=None):
+    def measure(self, drone_pos, roll, pitch, yaw, tag_center, blocked=None, pose_error_m=None, solved=None):
         """One camera frame: (measured relative position (N, 3), detected (N,)).
 
         The relative position is target minus UAV in the level heading frame.
         On a miss the last measurement is held.  `blocked` (N,) bool: frames missed for other
         reasons (no frame at this step, or the flight's dropout: fidelity.py); `pose_error_m` (N, 3):
-        an error added to the pose of a detection (fidelity R5), heading frame.
+        an error added to the pose of a detection (fidelity R5), heading frame.  `solved`
+        (measured (N, 3), detected (N,)): another detector's frame (fidelity.py: a real detector, or
+        the calibrated pose law), which replaces this model's geometric detection and Gaussian
+        noise; the channel's misses still apply and every draw is still made.
         """
         cfg, n = self.cfg, drone_pos.shape[0]
         u = self._draw(self.rng.random(self.m))
         self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
         rel_world = tag_center - drone_pos
         dist = _norm3(rel_world)
-        detected = ~self.channel_bad & _visible(rotation_matrix(roll, pitch, yaw), rel_world, dist, cfg)
+        seen = _visible(rotation_matrix(roll, pitch, yaw), rel_world, dist, cfg) if solved is None else solved[1]
+        detected = ~self.channel_bad & seen
         if blocked is not None:
             detected &= ~blocked
         cy, sy = np.cos(yaw), np.sin(yaw)
@@ -156,6 +160,8 @@ class TagDetector:
         rel_heading[:, 1] = -sy * rel_world[:, 0] + cy * rel_world[:, 1]
         sigma = cfg.noise_base_m + cfg.noise_per_m * dist
         noisy = rel_heading + sigma[:, None] * self._draw(self.rng.standard_normal((self.m, 3)))
+        if solved is not None:
+            noisy = solved[0]
         if pose_error_m is not None:
             noisy = noisy + pose_error_m
         self.held = np.where(detected[:, None], noisy, self.held)

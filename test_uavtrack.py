@@ -1043,6 +1043,95 @@ def test_fidelity_dropout_rises_with_body_rate_as_stated():
     assert abs(miss.mean() - 0.5) < 0.015
 
 
+def test_fidelity_calibrated_dropout_is_the_detector_law_in_the_apparent_cell_and_the_blur_in_cells():
+    fid, cfg = fd.RUNGS["dropout_calibrated"], camera.CameraConfig()
+    f_px, L = cfg.focal_px, cfg.tag_side_m
+    cell = lambda r, a=0.0: f_px * L / 8 / r * np.cos(a)                   # one of the 8 x 8 cells, px
+    assert fd.apparent_cell_px(2.0, np.deg2rad(60), f_px, L) == pytest.approx(cell(2.0, np.deg2rad(60)))
+    mid = 0.5 * (fid.cell_ok_px + fid.cell_fail_px)                      # half way down the ramp: p = 0.5
+    r_mid = f_px * L / 8 / mid
+    assert fd.flight_miss_probability(0.0, 0.0, r_mid, fid, f_px, L) == pytest.approx(0.5)
+    assert fd.flight_miss_probability(0.0, 0.0, 0.9 * f_px * L / 8 / fid.cell_ok_px, fid, f_px, L) == 0.0
+    assert fd.flight_miss_probability(0.0, 0.0, 1.1 * f_px * L / 8 / fid.cell_fail_px, fid, f_px, L) == 1.0
+    a_mid = np.arccos(mid / cell(1.5))                                   # the view angle alone, at 1.5 m
+    assert fd.flight_miss_probability(0.0, a_mid, 1.5, fid, f_px, L) == pytest.approx(0.5)
+    # blur of 1.905 cells at 1.5 m (5.08 px a cell) is half way between 1.50 and 2.31 cells
+    rate = 0.5 * (fid.blur_ok_cells + fid.blur_fail_cells) * cell(1.5) / (f_px * fid.exposure_s)
+    assert fd.flight_miss_probability(rate, 0.0, 1.5, fid, f_px, L) == pytest.approx(0.5)
+    # at 3 m the cell is half as wide: the same body rate is twice the cells, missed for sure
+    assert fd.flight_miss_probability(rate, 0.0, 3.0, fid, f_px, L) == 1.0
+    # today's ramps are unchanged by the flag's default: 3 px blur is half way from 1 to 5 px
+    assert fd.flight_miss_probability(3.0 / (f_px * 0.01), 0.0, 1.5, fd.RUNGS["dropout_flight"], f_px) == 0.5
+
+
+def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
+    fid = fd.RUNGS["tag_pose_calibrated"]
+    a, b, c = fid.pose_std_depth_abc
+    assert fd.pose_std(1.5, fid.pose_std_depth_abc) == pytest.approx(a + 1.5 * b + 2.25 * c)
+    n = 3
+    R = qd.rotation_matrix(np.zeros(n), np.zeros(n), np.array([0.0, np.pi / 2, 0.3]))
+    rel = np.einsum("nij,j->ni", R, [1.5, 0.0, 0.0])                       # the tag 1.5 m along each optical axis
+    err = fd.calibrated_pose_error(np.tile([1.0, 0.0, 0.0], (n, 1)), np.full(n, 1.5), fid, R, R, rel)
+    # a unit draw along x is one depth std along the optical axis, in the world
+    np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [fd.pose_std(1.5, fid.pose_std_depth_abc), 0, 0]),
+                               atol=1e-15)
+    err = fd.calibrated_pose_error(np.tile([0.0, 0.0, 1.0], (n, 1)), np.full(n, 3.0), fid, R, R, rel)
+    np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [0, 0, fd.pose_std(3.0, fid.pose_std_lateral_abc)]),
+                               atol=1e-15)
+    # in the world: the measured pose's error has the fitted stds (no model noise on top), depth along x head-on
+    n, cam_cfg = 4000, camera.CameraConfig(dropout_rate=0.0)                 # no channel misses
+    world = fd.world(dataclasses.replace(fid, camera_misalignment_rad=0.0), n, fd.generators((3,)), 0.1, qd.QuadConfig())
+    tag = np.array([0.0, 0.0, 1.0])
+    quad = world.fly(qd.QuadState.hover(np.tile(tag - [1.5, 0.0, 0.0], (n, 1))), np.zeros((n, 3)), np.zeros(n))
+    meas, detected = world.camera_frame(camera.TagDetector(n, cam_cfg, np.random.default_rng(0)), quad, tag, 1)
+    assert detected.all()
+    std = (meas - (tag - quad.pos)).std(axis=0)
+    np.testing.assert_allclose(std, [fd.pose_std(1.5, fid.pose_std_depth_abc)] + [fd.pose_std(1.5, fid.pose_std_lateral_abc)] * 2,
+                               rtol=0.05)
+
+
+def test_fidelity_calibrated_constants_are_the_committed_fit_of_the_detector_grid():
+    fit = json.loads((HERE / "results" / "realparts" / "detector_fit.json").read_text())
+    f = fd.Fidelity()
+    np.testing.assert_allclose(f.pose_std_lateral_abc, fit["lateral_std_m_abc"], rtol=5e-3)
+    np.testing.assert_allclose(f.pose_std_depth_abc, fit["depth_std_m_abc"], rtol=5e-3)
+    np.testing.assert_allclose((f.cell_ok_px, f.cell_fail_px), fit["apparent_cell_ok_fail_px"], rtol=5e-3)
+    np.testing.assert_allclose((f.blur_ok_cells, f.blur_fail_cells), fit["blur_ok_fail_cells_with_apparent_cell"],
+                               rtol=5e-3)
+
+
+def test_fidelity_new_rungs_leave_the_randomised_arm_and_the_old_rungs_as_committed():
+    # the committed randomised arm drew from these 20 rungs; a rung added later must not join its draw
+    assert fd.RANDOMISED.rungs == ("nominal", "latency_50ms", "latency_100ms", "latency_150ms", "rate_5hz", "rate_2hz",
+                                   "odometry_0.01", "odometry_0.05", "odometry_0.1", "wind_0.5", "wind_1.0", "wind_1.5",
+                                   "autopilot_0.1", "autopilot_0.2", "autopilot_0.3", "tag_pose_0.3", "tag_pose_0.5",
+                                   "tag_pose_1.0", "dropout_flight", "dropout_flight_slow")
+    assert fd.RUNGS["autopilot_0.5"] == fd.Fidelity(tau_attitude_s=0.5)   # the stock autopilot's lag alone
+    assert fd.LADDER["autopilot"][-1] == "autopilot_0.5"
+    calibrated = fd.RUNGS["realistic_calibrated"]
+    assert dataclasses.replace(calibrated, pose_noise_calibrated=False, dropout_calibrated=False,
+                               corner_noise_px=fd.MIDDLE["corner_noise_px"]) == fd.RUNGS["realistic"]
+
+
+def test_camera_measure_takes_another_detectors_frame_and_keeps_the_channel_misses():
+    cfg = camera.CameraConfig()
+    n, tag = 2000, np.array([0.0, 0.0, 1.0])
+    pos = np.tile(tag - [1.5, 0.0, 0.0], (n, 1))
+    z = np.zeros(n)
+    solved = (np.tile([1.0, 2.0, 3.0], (n, 1)), np.arange(n) % 2 == 0)       # another detector: half its frames
+    det = camera.TagDetector(n, cfg, np.random.default_rng(0))
+    det.reset(np.arange(n), np.zeros((n, 3)))
+    meas, detected = det.measure(pos, z, z, z, tag, solved=solved)
+    assert not detected[1::2].any()                                          # its misses are misses
+    assert abs(detected[0::2].mean() - (1 - cfg.p_good_to_bad)) < 0.03       # and the channel's on top (first frame)
+    np.testing.assert_array_equal(meas[detected], np.tile([1.0, 2.0, 3.0], (int(detected.sum()), 1)))   # no noise added
+    np.testing.assert_array_equal(meas[~detected], 0.0)                      # a miss holds the last fix
+    again = camera.TagDetector(n, cfg, np.random.default_rng(0))
+    again.reset(np.arange(n), np.zeros((n, 3)))
+    again.measure(pos, z, z, z, tag)
+    assert again.rng.random() == det.rng.random()                            # the same draws are made
+
+
 @pytest.mark.parametrize("rung, period", [("rate_5hz", 2), ("rate_2hz", 5)])
 def test_fidelity_detection_rate_gives_frames_every_2_or_5_steps(rung, period):
     env = ut.TrackingEnv(16, sc.paper_test_episodes("fixed", 16, ut.EnvConfig()), fidelity=rung)
@@ -1187,6 +1276,48 @@ def test_detector_measure_is_deterministic_and_misses_a_tag_out_of_reach():
     assert runs[0][1].tolist() == [True, False] and np.isnan(runs[0][0][1]).all()
     other = real.measure(pos, z, z, z, tag, np.random.default_rng(6), body_rates_radps=[[0, 0.3, 0.5]] * 2)[0]
     assert not np.array_equal(other[0], runs[0][0][0])                      # the pixel noise does enter
+
+
+def test_detector_window_finds_what_the_whole_image_finds():
+    pytest.importorskip("cv2")
+    pytest.importorskip("pupil_apriltags")
+    from experiments import detector as real
+    cfg = camera.CameraConfig()
+    whole, win = real.Sensor(noise_dn=0.0), dataclasses.replace(real.RUNG_SENSOR, noise_dn=0.0)
+    pos, roll, pitch, yaw, tag = _tag_poses(4, seed=2)
+    for i in range(4):
+        a, b = (real.frame(pos[i], roll[i], pitch[i], yaw[i], tag[i], np.random.default_rng(0), cfg, s, (0.2, 0.3, 0.4))
+                for s in (whole, win))
+        u0, v0, u1, v1 = real.window(real._sub_frames(pos[i], roll[i], pitch[i], yaw[i], tag[i], np.array([0.2, 0.3, 0.4]),
+                                                      np.zeros(3), cfg, win)[0], cfg, win)
+        assert u0 % 8 == v0 % 8 == 0 and b["image"].shape == (v1 - v0, u1 - u0)
+        np.testing.assert_array_equal(a["image"][v0:v1, u0:u1], b["image"])   # the same pixels in the window
+        # AprilTag's quad fit is not exactly translation-invariant: corners agree to its own noise (0.12 px)
+        assert a["corners"] is not None and np.abs(a["corners"] - b["corners"]).max() < 0.2
+
+
+def test_detector_rung_is_bit_identical_on_a_rerun_and_beside_another_policy():
+    pytest.importorskip("cv2")
+    pytest.importorskip("pupil_apriltags")
+    from experiments import detector as real
+    rung = real.rung()
+    assert rung.real_detector is not None and dataclasses.replace(rung, real_detector=None) == fd.NOMINAL
+    eps = sc.paper_test_episodes("square", 2, ut.EnvConfig())
+
+    def fly(gains):                              # one copy of the 2 episodes per gain, side by side (score_batch)
+        k = len(gains)
+        env = ut.TrackingEnv(2 * k, sc.concat_episodes([eps] * k), fidelity=rung, draw_keys=np.tile(np.arange(2), k))
+        env.reset(seed=7)
+        out = []
+        for j in range(12):
+            out.append(env.step(np.repeat(gains, 2)[:, None] * np.array([[0.3, -0.2]]) * (j % 3 - 1))[0].copy())
+        return np.stack(out)
+    one = fly([1.0])
+    np.testing.assert_array_equal(one, fly([1.0]))
+    two = fly([1.0, 2.0, 1.0])
+    np.testing.assert_array_equal(one, two[:, :2])     # an episode's frames do not depend on who flies beside it ...
+    np.testing.assert_array_equal(one, two[:, 4:])     # ... nor on its place in the batch (seeded by its key)
+    assert not np.array_equal(one, two[:, 2:4])
 
 
 # =============================================================================

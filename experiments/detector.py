@@ -56,6 +56,9 @@ class Sensor:
                                            # full resolution (1.0) holds the tag to 5 m (not 3) but costs 115 ms (summary.md)
     quad_sigma: float = 0.0                # detector: the default; 0.8 at decimate 1 costs 24 ms and holds the tag to 4 m
     refine_edges: bool = True              # detector: AprilTag 3's default edge refinement of the corners
+    roi_margin_px: int | None = None       # None: render and detect the whole image; else only a window around the
+                                           # tag, this far beyond its outline, on the 8 px grid of decimation x
+                                           # threshold tiles (the rest is the uniform wall, where nothing is found)
 
 
 # The printed tag, 10 x 10 cells: a one-cell white border around the 8 x 8 black square (whose outer
@@ -100,16 +103,33 @@ def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return p[..., :2] / p[..., 2:3]
 
 
-def render(Hs: list, cfg: CameraConfig, sensor: Sensor) -> np.ndarray:
-    """The noise-free image (H, W) float of the tag, the mean of the sub-frame renders Hs (each a
-    tag-plane-to-image homography; several = the exposure's motion blur), each pixel the mean of
-    supersample^2 samples of its area.  Only the tag's bounding box is rendered; the rest is wall."""
-    W, Hpx, s = cfg.image_w_px, cfg.image_h_px, sensor.supersample
-    img = np.full((Hpx, W), sensor.background_dn, dtype=np.float64)
-    outline = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * (1.0 + CELL_UNITS)
-    box = np.concatenate([_apply(H, outline) for H in Hs])
-    u0, v0 = max(0, int(np.floor(box[:, 0].min())) - 1), max(0, int(np.floor(box[:, 1].min())) - 1)
-    u1, v1 = min(W, int(np.ceil(box[:, 0].max())) + 1), min(Hpx, int(np.ceil(box[:, 1].max())) + 1)
+_OUTLINE = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * (1.0 + CELL_UNITS)   # the white border's
+
+
+def window(Hs: list, cfg: CameraConfig, sensor: Sensor) -> tuple:
+    """The image window (u0, v0, u1, v1) rendered and detected: the whole image, or (roi_margin_px) the
+    tag's outline over the exposure grown by the margin, its edges on multiples of 8 px, clipped."""
+    W, Hpx = cfg.image_w_px, cfg.image_h_px
+    if sensor.roi_margin_px is None:
+        return 0, 0, W, Hpx
+    box = np.concatenate([_apply(H, _OUTLINE) for H in Hs])
+    m, g = sensor.roi_margin_px, 8
+    u0, v0 = (max(0, int(np.floor((box[:, k].min() - m) / g)) * g) for k in (0, 1))
+    u1, v1 = (min(n, int(np.ceil((box[:, k].max() + m) / g)) * g) for k, n in ((0, W), (1, Hpx)))
+    return (u0, v0, u1, v1) if u1 > u0 and v1 > v0 else (0, 0, g, g)
+
+
+def render(Hs: list, cfg: CameraConfig, sensor: Sensor, win: tuple | None = None) -> np.ndarray:
+    """The noise-free image float of the tag in the window `win` (u0, v0, u1, v1; default the whole
+    image, (H, W)), the mean of the sub-frame renders Hs (each a tag-plane-to-image homography;
+    several = the exposure's motion blur), each pixel the mean of supersample^2 samples of its area.
+    Only the tag's bounding box is rendered; the rest is wall."""
+    wu0, wv0, wu1, wv1 = (0, 0, cfg.image_w_px, cfg.image_h_px) if win is None else win
+    s = sensor.supersample
+    img = np.full((wv1 - wv0, wu1 - wu0), sensor.background_dn, dtype=np.float64)
+    box = np.concatenate([_apply(H, _OUTLINE) for H in Hs])
+    u0, v0 = max(wu0, int(np.floor(box[:, 0].min())) - 1), max(wv0, int(np.floor(box[:, 1].min())) - 1)
+    u1, v1 = min(wu1, int(np.ceil(box[:, 0].max())) + 1), min(wv1, int(np.ceil(box[:, 1].max())) + 1)
     if u1 <= u0 or v1 <= v0:
         return img
     u = u0 + (np.arange((u1 - u0) * s) + 0.5) / s              # sample positions, tag_camera's pixel coordinates
@@ -127,7 +147,7 @@ def render(Hs: list, cfg: CameraConfig, sensor: Sensor) -> np.ndarray:
         acc += np.where(inside, levels[np.clip(row, 0, 9).astype(int), np.clip(col, 0, 9).astype(int)],
                         sensor.background_dn)
     acc /= len(Hs)
-    img[v0:v1, u0:u1] = acc.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
+    img[v0 - wv0:v1 - wv0, u0 - wu0:u1 - wu0] = acc.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
     return img
 
 
@@ -192,16 +212,20 @@ def _sub_frames(pos, roll, pitch, yaw, tag, rates, vel, cfg: CameraConfig, senso
 
 def frame(pos, roll, pitch, yaw, tag, rng, cfg: CameraConfig = CameraConfig(), sensor: Sensor = Sensor(),
           rates=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0)) -> dict:
-    """One vehicle's frame: {'image', 'corners' (4, 2) or None, 'body' (3,) the solved tag centre in
-    the body frame (nan on a miss), 'blur_px'}.  pos, tag (3,); angles rad; rates (roll, pitch, yaw)
+    """One vehicle's frame: {'image' (the window's, Sensor.roi_margin_px), 'corners' (4, 2) image pixels
+    or None, 'body' (3,) the solved tag centre in the body frame (nan on a miss), 'blur_px'}.  pos, tag (3,); angles rad; rates (roll, pitch, yaw)
     rad/s and vel (3,) m/s world during the exposure."""
     Hs, blur_px = _sub_frames(np.asarray(pos, float), float(roll), float(pitch), float(yaw), np.asarray(tag, float),
                               np.asarray(rates, float), np.asarray(vel, float), cfg, sensor)
     if not Hs:                                                 # the tag is (partly) behind the camera
-        image = expose(np.full((cfg.image_h_px, cfg.image_w_px), sensor.background_dn), sensor, rng)
+        shape = (cfg.image_h_px, cfg.image_w_px) if sensor.roi_margin_px is None else (8, 8)
+        image = expose(np.full(shape, sensor.background_dn), sensor, rng)
         return {"image": image, "corners": None, "body": np.full(3, np.nan), "blur_px": blur_px}
-    image = expose(render(Hs, cfg, sensor), sensor, rng)
+    win = window(Hs, cfg, sensor)
+    image = expose(render(Hs, cfg, sensor, win), sensor, rng)
     corners = detect_corners(image, sensor)
+    if corners is not None:
+        corners = corners + np.array(win[:2], float)           # window -> image pixels
     body = np.full(3, np.nan) if corners is None else solve_pose(corners, cfg)
     return {"image": image, "corners": corners, "body": body, "blur_px": blur_px}
 
@@ -212,7 +236,7 @@ def measure(drone_pos, roll, pitch, yaw, tag_center, rng: np.random.Generator, c
 
     Inputs as tag_camera.TagDetector.measure's: drone_pos, tag_center (N, 3) world; roll, pitch, yaw
     (N,) rad; rng the frame's pixel noise (one image of draws per vehicle, in vehicle order, so the
-    same generator state gives the same frames).  body_rates_radps (N, 3): roll, pitch and yaw rates
+    same generator state gives the same frames), or a sequence of N generators, one per vehicle.  body_rates_radps (N, 3): roll, pitch and yaw rates
     during the exposure; vel_mps (N, 3): the UAV's world velocity (default: still).  meas is the
     solved tag centre minus the UAV in the level heading frame (the body-frame pose rotated back by
     the known roll and pitch), TagDetector.measure's frame and signs; nan where not detected.  No
@@ -224,10 +248,41 @@ def measure(drone_pos, roll, pitch, yaw, tag_center, rng: np.random.Generator, c
     rates = np.zeros((n, 3)) if body_rates_radps is None else np.asarray(body_rates_radps, float)
     vel = np.zeros((n, 3)) if vel_mps is None else np.asarray(vel_mps, float)
     roll, pitch, yaw = (np.broadcast_to(np.asarray(a, float), (n,)) for a in (roll, pitch, yaw))
-    body = np.stack([frame(pos[i], roll[i], pitch[i], yaw[i], tag[i], rng, cfg, sensor, rates[i], vel[i])["body"]
+    rngs = [rng] * n if isinstance(rng, np.random.Generator) else list(rng)
+    body = np.stack([frame(pos[i], roll[i], pitch[i], yaw[i], tag[i], rngs[i], cfg, sensor, rates[i], vel[i])["body"]
                      for i in range(n)])
     rel_world = np.einsum("nij,nj->ni", rotation_matrix(roll, pitch, yaw), body)
     cy, sy = np.cos(yaw), np.sin(yaw)                          # world -> heading frame (rotate by -yaw about z)
     meas = np.stack([cy * rel_world[:, 0] + sy * rel_world[:, 1], -sy * rel_world[:, 0] + cy * rel_world[:, 1],
                      rel_world[:, 2]], axis=-1)
     return meas, np.isfinite(meas).all(axis=1)
+
+
+# --------------------------------------------------------------------------- the rung
+
+RUNG_SENSOR = Sensor(roi_margin_px=32)     # the rung detects in a window (decision 31): same corners, ~1/15 the time
+
+
+class AprilTagCamera:
+    """fidelity.Fidelity.real_detector: `measure` on each camera frame of a TrackingEnv, its pixel noise
+    seeded per vehicle by fidelity's noise seeds (batch word, episode key, step)."""
+
+    def __init__(self, sensor: Sensor = RUNG_SENSOR):
+        self.sensor = sensor
+        extras()                               # a missing extra stops here, before anything is flown
+
+    def __call__(self, drone_pos, roll, pitch, yaw, tag_center, body_rates, vel, noise_seeds, cfg: CameraConfig):
+        rngs = [np.random.default_rng([int(v) for v in seeds]) for seeds in noise_seeds]
+        return measure(drone_pos, roll, pitch, yaw, tag_center, rngs, cfg, self.sensor, body_rates, vel)
+
+    def __repr__(self) -> str:
+        return f"AprilTagCamera({self.sensor})"
+
+
+RUNG_NAME = "detector_apriltag"
+
+
+@functools.lru_cache(maxsize=1)
+def rung() -> fd.Fidelity:
+    """The rung `detector_apriltag`: today's simulator with the real detector for the camera model."""
+    return fd.Fidelity(real_detector=AprilTagCamera())

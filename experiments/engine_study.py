@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import baselines
 import paper_tests
 import quad_dynamics as qd
 import scenarios as sc
@@ -148,14 +149,26 @@ def batch_cost(sizes=(1, 16), seed: int = ENGINE_SEED, cfg: qd.QuadConfig = qd.Q
 
 # --------------------------------------------------------------------------- re-tests
 
+BASELINE_LABELS = ("PD", "PD-tuned", "PID-tuned")   # the paper's PD; the grid's tuned PD and the ladder's nominal PID
+
+
 def policy_of(label: str):
-    """(policy, (agent, training, seed) label of the rows, env_cfg) of PD or a run of the grid."""
+    """(policy, (agent, training, seed) label of the rows, env_cfg) of a baseline or a run of the grid.
+    PD-tuned is the grid's tuned PD; PID-tuned the PID the fidelity study tuned in the nominal world
+    (results/fidelity/nominal/tuned.json): both tuned on the point mass, as the ladder's frozen baselines.
+    The ladder's fourth, the PD re-tuned in the rung, is the tuned PD here (re-tuning in the engine is not run)."""
     if label == "PD":
         return ut.pd_policy(ut.PDGains()), ("PD", "-", 0), ut.EnvConfig()
+    if label == "PD-tuned":
+        return ut.pd_policy(store.read_tuned_pd(GRID)), ("PD-tuned", "-", 0), ut.EnvConfig()
+    if label == "PID-tuned":
+        gains = json.loads((GRID.parent / "fidelity" / "nominal" / "tuned.json").read_text())["PID-tuned"]
+        pid = baselines.PIDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in gains.items()})
+        return baselines.PIDPolicy(pid), ("PID-tuned", "-", 0), ut.EnvConfig()
     path = GRID / "runs" / label
     if not (path / "actor.pt").exists():
-        raise store.UsageError(f"no actor for {label!r}: {path / 'actor.pt'} does not exist (give PD or a run of "
-                               f"{GRID / 'runs'})")
+        raise store.UsageError(f"no actor for {label!r}: {path / 'actor.pt'} does not exist (give one of "
+                               f"{BASELINE_LABELS} or a run of {GRID / 'runs'})")
     return actor_of(RunDir(path))
 
 

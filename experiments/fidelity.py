@@ -34,7 +34,7 @@ import fidelity as fd
 import paper_tests
 import rewards as rw
 import uavtrack as ut
-from experiments import claims, pack, provenance, store, verdicts
+from experiments import claims, detector, pack, provenance, store, verdicts
 from experiments.stability import ORDERED
 from experiments.store import RESULT_FIELDS, RunDir
 
@@ -52,6 +52,17 @@ def actor_of(run: RunDir) -> tuple:
     return agent.policy, (agent.agent, agent.training, agent.seed), agent.env_cfg
 
 
+def spec(rung: str):
+    """A rung's world: a fidelity.RUNGS name, or the real detector's rung (experiments.detector.RUNG_NAME:
+    the extras of requirements-real.txt); a bad name raises ValueError, a missing extra UsageError."""
+    if rung == detector.RUNG_NAME:
+        try:
+            return detector.rung()
+        except ImportError as e:
+            raise store.UsageError(str(e)) from None
+    return fd.resolve(rung)
+
+
 def retest_runs(runs: list, rung: str, n_test: int) -> list:
     """Stored runs' selected actors flown on a rung's test episodes, side by side (paper_tests.score_batch,
     one batch per state layout): one list of results.csv rows per run, each what paper_tests.score gives."""
@@ -60,7 +71,7 @@ def retest_runs(runs: list, rung: str, n_test: int) -> list:
     for cfg in {a[2] for a in actors}:
         idx = [i for i, a in enumerate(actors) if a[2] == cfg]
         batch = paper_tests.score_batch([actors[i][0] for i in idx], [actors[i][1] for i in idx], n_test,
-                                        fidelity=rung, env_cfg=cfg)
+                                        fidelity=spec(rung), env_cfg=cfg)
         for i, r in zip(idx, batch):
             rows[i] = r
     return rows
@@ -68,11 +79,13 @@ def retest_runs(runs: list, rung: str, n_test: int) -> list:
 
 def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
     """(rows, gains) of the four baselines on a rung: the paper's PD, the grid's tuned PD, and the PD
-    and PID tuned in the rung."""
-    retuned, pid = baselines.tune_pd(fidelity=rung), baselines.tune_pid(fidelity=rung)
+    and PID tuned in the rung (in the nominal world for the real detector's rung: its gain searches
+    would fly every gain through the detector)."""
+    world = "nominal" if rung == detector.RUNG_NAME else rung
+    retuned, pid = baselines.tune_pd(fidelity=world), baselines.tune_pid(fidelity=world)
     policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), baselines.PIDPolicy(pid))
     batch = paper_tests.score_batch(list(policies), [(label, "-", 0) for label in BASELINE_LABELS], n_test,
-                                    fidelity=rung)
+                                    fidelity=spec(rung))
     return [row for rows in batch for row in rows], {"PD-tuned": asdict(tuned), "PD-retuned": asdict(retuned), "PID-tuned": asdict(pid)}
 
 
@@ -103,7 +116,7 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
                                "(train the grid first, or give --grid a results folder with actors)")
     tuned = tuned_pd(Path(grids[0]))
     for rung in rungs:
-        fd.resolve(rung)                          # a bad name stops before anything is flown
+        spec(rung)                                # a bad name or a missing extra stops before anything is flown
         d = out / rung
         (d / "runs").mkdir(parents=True, exist_ok=True)
         t0, done = time.perf_counter(), 0
@@ -323,7 +336,8 @@ def figure(cells: dict, path: Path, command: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--grid", nargs="+", default=["results/paper20"], help="results folders whose runs/*/actor.pt to re-test (default: %(default)s)")
-    p.add_argument("--rungs", nargs="+", default=list(fd.RUNGS), help="rungs (fidelity.RUNGS; default: all)")
+    p.add_argument("--rungs", nargs="+", default=list(fd.RUNGS),
+                   help=f"rungs (fidelity.RUNGS, or {detector.RUNG_NAME}: the real detector, the extras; default: fidelity.RUNGS)")
     p.add_argument("--runs", nargs="+", help="only these runs (e.g. MLAE-F-s0)")
     p.add_argument("--n-test", type=int, default=paper_tests.N_TEST_EPISODES,
                    help="test episodes per scenario (default: %(default)s)")
@@ -332,10 +346,10 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     try:
         for r in a.rungs:
-            fd.resolve(r)
+            spec(r)
         if a.n_test < 1:
             raise ValueError(f"--n-test must be positive, got {a.n_test}")
-    except ValueError as e:
+    except (ValueError, store.UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     import torch
