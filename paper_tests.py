@@ -77,14 +77,19 @@ def score_batch(policies: list, labels: list, n_episodes: int = N_TEST_EPISODES,
                           seed=sc.TEST_SEEDS[scenario], fidelity=protocol.fidelity(scenario, fidelity),
                           env_cfg=env_cfg, draw_keys=np.tile(np.arange(n), k))
         E, E_meas = protocol.score(res, scenario, env_cfg.dt_s)
-        for j, (agent, training, seed) in enumerate(labels):
-            for i in range(n):
-                r = j * n + i
-                out[j].append({"agent": agent, "training": training, "seed": seed, "scenario": scenario,
-                               "episode": i, "E_y": f"{E[r, 0]:.4f}", "E_z": f"{E[r, 1]:.4f}",
-                               "E_y_meas": f"{E_meas[r, 0]:.4f}", "E_z_meas": f"{E_meas[r, 1]:.4f}",
-                               "exited": int(res["exited"][r])})
+        for j, label in enumerate(labels):
+            rows = slice(j * n, (j + 1) * n)
+            out[j] += episode_rows(label, scenario, E[rows], E_meas[rows], res["exited"][rows])
     return out
+
+
+def episode_rows(label: tuple, scenario: str, E: np.ndarray, E_meas: np.ndarray, exited: np.ndarray) -> list[dict]:
+    """The results.csv rows (FIELDS) of one policy's episodes of a scenario: label (agent, training, seed),
+    the true and measured errors (n, 2) and the exits (n,), episode i in row i."""
+    agent, training, seed = label
+    return [{"agent": agent, "training": training, "seed": seed, "scenario": scenario, "episode": i,
+             "E_y": f"{E[i, 0]:.4f}", "E_z": f"{E[i, 1]:.4f}", "E_y_meas": f"{E_meas[i, 0]:.4f}",
+             "E_z_meas": f"{E_meas[i, 1]:.4f}", "exited": int(exited[i])} for i in range(len(E))]
 
 
 class _SideBySide:

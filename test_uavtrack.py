@@ -1278,6 +1278,30 @@ def test_detector_measure_is_deterministic_and_misses_a_tag_out_of_reach():
     assert not np.array_equal(other[0], runs[0][0][0])                      # the pixel noise does enter
 
 
+def test_detector_rung_without_the_extras_stops_the_study_naming_the_install_command(monkeypatch, capsys):
+    from experiments import detector as real
+    from experiments import fidelity as study
+    real.rung.cache_clear()
+    monkeypatch.setitem(sys.modules, "cv2", None)                        # as if not installed
+    with pytest.raises(store.UsageError, match=re.escape(real.INSTALL)):
+        study.spec(real.RUNG_NAME)
+    assert study.main(["--rungs", "nominal", real.RUNG_NAME, "--out", "/nonexistent/out"]) == 2
+    assert real.INSTALL in capsys.readouterr().err
+    real.rung.cache_clear()
+    assert study.spec("tag_pose_calibrated") is fd.RUNGS["tag_pose_calibrated"]
+
+
+def test_realparts_counts_what_a_calibrated_rung_does_to_each_verdict(monkeypatch):
+    from experiments import fidelity as study
+    from experiments import realparts
+    table = {"a": ("holds", "holds"), "b": ("inconclusive", "holds"), "c": ("does not hold", "inconclusive"),
+             "d": ("holds", "does not hold"), "e": ("equivalent", "holds"), "f": ("n/a", "holds"),
+             "g": ("does not hold", "does not hold")}
+    monkeypatch.setattr(study, "verdict_of", lambda cells, claim: table[claim][cells])
+    got = realparts.changes({"old": 0, "new": 1}, "old", "new", list(table))
+    assert got == {"claims": 6, "same": 2, "decided": 1, "lost": 1, "reversed": 1, "other": 1}
+
+
 def test_detector_window_finds_what_the_whole_image_finds():
     pytest.importorskip("cv2")
     pytest.importorskip("pupil_apriltags")
@@ -2905,7 +2929,8 @@ def test_provenance_committed_summaries_match_their_committed_inputs():
     must = [root / "sensitivity" / "summary.md", root / "budget" / "summary.md", root / "calibration" / "summary.md",
             root / "paper20" / "tables.md", root / "paper" / "tables.md",
             root / "fidelity" / "arms" / "latency_100ms" / "tables.md", root / "fidelity" / "summary.md",
-            root / "realparts" / "engine_summary.md"]
+            root / "realparts" / "engine_summary.md", root / "realparts" / "detector_summary.md",
+            root / "realparts" / "summary.md"]
     for summary in must:
         assert provenance.recorded_inputs(summary.read_text()), f"{summary} records no inputs"
     for summary in sorted({*must, *root.rglob("tables.md")}):
@@ -3538,7 +3563,7 @@ LAYERS = {
     "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,
     "experiments.verdict_checks": 11, "experiments.report": 12, "experiments.sensitivity": 13, "experiments.budget": 12,
     "experiments.fidelity": 12, "experiments.protocol_search": 12, "experiments.calibration": 13, "experiments.detector": 8, "experiments.detector_grid": 10,
-    "experiments.engine": 9, "experiments.engine_study": 13,
+    "experiments.engine": 9, "experiments.engine_study": 13, "experiments.realparts": 14,
     "run_experiments": 13,                                                                      # the command line
 }
 

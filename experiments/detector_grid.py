@@ -1,22 +1,22 @@
 """The real detector's grid and the fit of the cheap camera model's laws to it.
 
     python -m experiments.detector_grid --grid     # measure: results/realparts/detector_grid.csv (seeded)
-    python -m experiments.detector_grid --fit      # fit, figure, summary from the csv
+    python -m experiments.detector_grid --fit      # fit, figure, detector_summary.md from the csv
 
 The grid (experiments/detector.py renders, detects and solves each frame) is a union of sweeps, one
 row per cell: `settings` (three detector settings over range, head-on), `pose` (range x view angle
 x the tag's offset from the optical axis), `blur` (range x body rate during the exposure), `motion`
 (range x the UAV's lateral speed), `noise` (range x pixel noise).  Each frame of a cell jitters the
 pose a little (position +-2 cm, roll and pitch +-3 deg, yaw +-0.6 deg), so the cell averages over
-the sub-pixel phase.  The fit gives the laws tag_camera.py and fidelity.py use: pose noise std
-a + b r + c r^2 (lateral and depth apart), the blur limit in tag cells, the view-angle and range
-ramps (fidelity.ramp's ok/fail), and compares them with today's guesses.
+the sub-pixel phase.  The fit gives the laws fidelity.py's calibrated rungs use (decision 31): pose
+noise std a + b r + c r^2 (lateral and depth apart), the blur limit in tag cells, the apparent-cell
+ramp (and the separate view-angle and range ramps, fidelity.ramp's ok/fail), and compares them
+with today's guesses.
 """
 from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import itertools
 import json
 import multiprocessing as mp
@@ -28,6 +28,7 @@ import numpy as np
 
 import fidelity as fd
 from experiments import detector as dt
+from experiments import provenance
 from quad_dynamics import rotation_matrix
 from tag_camera import CameraConfig, tag_corner_pixels
 
@@ -155,6 +156,16 @@ def residual_rms(p, model, weight) -> float:
     return float(np.sqrt(np.sum(weight * (np.asarray(p) - model) ** 2) / np.sum(weight)))
 
 
+def apparent_cell(range_m, view_angle_deg):
+    """The apparent tag cell of the camera, px (fidelity.apparent_cell_px)."""
+    return fd.apparent_cell_px(range_m, np.deg2rad(view_angle_deg), CAM.focal_px, CAM.tag_side_m)
+
+
+def lateral_std(c: dict) -> float:
+    """A cell's lateral pose std: the rms of its horizontal and vertical stds (both across the optical axis)."""
+    return float(np.sqrt(0.5 * (c["lat_std_m"] ** 2 + c["vert_std_m"] ** 2)))
+
+
 def fit_quadratic(r, std):
     """(a, b, c) of std = a + b r + c r^2, least squares of the relative error (the stds span two decades)."""
     A = np.stack([np.ones_like(r), r, r * r], axis=-1) / std[:, None]
@@ -186,7 +197,7 @@ def fit(rows: list[dict]) -> dict:
     ok = lambda rs: [r for r in rs if r["detected"] >= 10]
     head_on = ok(default_cells(rows, "pose", view_angle_deg=0.0, offset_deg=0.0))
     r = np.array([c["range_m"] for c in head_on])
-    lat = np.array([np.sqrt(0.5 * (c["lat_std_m"] ** 2 + c["vert_std_m"] ** 2)) for c in head_on])
+    lat = np.array([lateral_std(c) for c in head_on])
     depth = np.array([c["depth_std_m"] for c in head_on])
     col = lambda rs, k: np.array([c[k] for c in rs])
     # fidelity's law keep = (1 - p_angle)(1 - p_range)(1 - p_blur): the ramps fitted jointly, by turns
@@ -202,11 +213,11 @@ def fit(rows: list[dict]) -> dict:
     blur_rf = fit_ramp(col(blur_rows, "blur_cells"), col(blur_rows, "p_detect"), col(blur_rows, "frames"),
                        1 - fd.ramp(rb, *range_rf))
     # one variable instead of two: the apparent size of a cell along the tag's foreshortened side, px
-    cell_px = CAM.focal_px * CAM.tag_side_m / 8 / rp * np.cos(np.deg2rad(ap))
+    cell_px = apparent_cell(rp, ap)
     cell_rf = fit_ramp(cell_px, pp, wp, top=float(cell_px.max()))
     blur_cell_rf = fit_ramp(col(blur_rows, "blur_cells"), col(blur_rows, "p_detect"), col(blur_rows, "frames"),
-                            1 - fd.ramp(CAM.focal_px * CAM.tag_side_m / 8 / rb, *cell_rf))
-    cell_15 = CAM.focal_px * CAM.tag_side_m / 8 / 1.5
+                            1 - fd.ramp(apparent_cell(rb, 0.0), *cell_rf))
+    cell_15 = float(apparent_cell(1.5, 0.0))
     out = {
         "lateral_std_m_abc": fit_quadratic(r, lat), "depth_std_m_abc": fit_quadratic(r, depth),
         "range_ok_fail_m": range_rf, "view_angle_ok_fail_deg": angle_rf, "blur_ok_fail_cells": blur_rf,
@@ -243,7 +254,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
     nominal = tc.noise_base_m + tc.noise_per_m * rr
     for k, (name, key) in enumerate((("lateral", "lateral_std_m_abc"), ("depth", "depth_std_m_abc"))):
         a = ax[0, k]
-        meas = [np.sqrt(0.5 * (c["lat_std_m"] ** 2 + c["vert_std_m"] ** 2)) if k == 0 else c["depth_std_m"] for c in head_on]
+        meas = [lateral_std(c) if k == 0 else c["depth_std_m"] for c in head_on]
         a.plot(r, 1000 * np.array(meas), "ko", label="AprilTag 3 + IPPE (head-on)")
         a.plot(rr, 1000 * np.polyval(f[key][::-1], rr), "k-", label="fit a + b r + c r$^2$")
         a.plot(rr, 1000 * nominal, "C0--", label="tag_camera: 2 mm + 2 mm/m")
@@ -263,7 +274,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
     a.plot(rr, 1 - fd.ramp(rr, *f["range_ok_fail_m"]), "k-", label="fit ramp %.2f / %.2f m" % tuple(f["range_ok_fail_m"]))
     a.plot(rr, 1 - fd.ramp(rr, fid.range_ok_m, fid.range_fail_m), "C3--", label="fidelity R6: 1.5 / 6 m")
     a.plot(rr, (rr <= tc.range_max_m).astype(float), "C0:", label="tag_camera: geometric, to 6 m")
-    cell = lambda r_, deg: CAM.focal_px * CAM.tag_side_m / 8 / r_ * np.cos(np.deg2rad(deg))
+    cell = apparent_cell
     a.plot(rr, 1 - fd.ramp(cell(rr, 0.0), *f["apparent_cell_ok_fail_px"]), color="0.5", lw=2, alpha=0.6,
            label="fit in the apparent cell: %.2f / %.2f px" % tuple(f["apparent_cell_ok_fail_px"]))
     a.set(xlabel="range (m)", ylabel="detection probability", title="range")
@@ -311,10 +322,6 @@ def dt_settings_other():
     return [s for s in SETTINGS if s != (SENSOR.quad_decimate, SENSOR.quad_sigma)]
 
 
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def measure_time(n: int = 8, repeats: int = 3) -> float:
     """CPU ms per vehicle-frame of detector.measure at 1.5 m head-on, still (median of repeats)."""
     rng = np.random.default_rng(0)
@@ -329,14 +336,15 @@ def measure_time(n: int = 8, repeats: int = 3) -> float:
 
 
 def write_summary(rows: list[dict], f: dict, out: Path) -> None:
-    """results/realparts/summary.md: the inputs' hashes, the grid, the fit beside today's guesses."""
+    """results/realparts/detector_summary.md: the inputs' hashes, the grid, the fit beside today's guesses
+    (results/realparts/summary.md, experiments.realparts, sets it beside the engine and the re-tests)."""
     here = Path(__file__).resolve()
     files = [here.parent / "detector.py", here, here.parent.parent / "tag_camera.py", here.parent.parent / "fidelity.py",
              out / "detector_grid.csv"]
     tc, fid = CameraConfig(), fd.Fidelity()
     h = f["head_on_1.5m"]
     today = f["today_at_1.5m"]
-    lat15 = np.sqrt(0.5 * (h["lat_std_m"] ** 2 + h["vert_std_m"] ** 2))
+    lat15 = lateral_std(h)
     poly = lambda abc, r: abc[0] + abc[1] * r + abc[2] * r * r
     n_frames = int(sum(r["frames"] for r in rows))
     by_sweep = {s: sum(1 for r in rows if r["sweep"] == s) for s in dict.fromkeys(r["sweep"] for r in rows)}
@@ -347,11 +355,8 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
          " projection into a %dx%d image (focal %.1f px), exposure blur (%g ms, sub-frames), defocus,"
          " pixel noise, 8 bits; pupil_apriltags, cv2.solvePnP IPPE_SQUARE." % (
              SEED, tc.tag_side_m, tc.image_w_px, tc.image_h_px, tc.focal_px, 1000 * SENSOR.exposure_s),
-         "",
-         "## Inputs (sha256)", ""]
-    L += [f"- `{p.relative_to(here.parent.parent) if p.is_relative_to(here.parent.parent) else p.name}` {sha256(p)}"
-          for p in files]
-    L += ["", "## The sensor and the detector", ""]
+         "", provenance.inputs_line(files, out), "",
+         "## The sensor and the detector", ""]
     L += [f"- {k} = {v}" for k, v in asdict(SENSOR).items()]
     L += ["", "## The grid", "",
           f"{len(rows)} cells, {n_frames} frames ({FRAMES} a cell): " + ", ".join(f"{k} {v}" for k, v in by_sweep.items())
@@ -407,7 +412,7 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
           " per vehicle and frame at 1.5 m, still.  Times are CPU time of one process (single-threaded detector) on this"
           " machine's cores, not wall-clock (the machine is shared).",
           "", "![fit](detector_fit.png)", ""]
-    (out / "summary.md").write_text("\n".join(L))
+    (out / "detector_summary.md").write_text("\n".join(L))
 
 
 def main(argv=None) -> None:

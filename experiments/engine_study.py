@@ -180,11 +180,7 @@ def score(policy, labels: tuple, n_test: int, scenarios=sc.SCENARIOS, env_cfg: u
         res = ut.evaluate(policy, paper_tests.episodes(scenario, n_test), sc.TEST_STEPS[scenario],
                           seed=sc.TEST_SEEDS[scenario], env_cfg=env_cfg, quad_cfg=quad_cfg,
                           draw_keys=np.arange(n_test))
-        agent, training, seed = labels
-        rows += [{"agent": agent, "training": training, "seed": seed, "scenario": scenario, "episode": i,
-                  "E_y": f"{res['E'][i, 0]:.4f}", "E_z": f"{res['E'][i, 1]:.4f}",
-                  "E_y_meas": f"{res['E_meas'][i, 0]:.4f}", "E_z_meas": f"{res['E_meas'][i, 1]:.4f}",
-                  "exited": int(res["exited"][i])} for i in range(n_test)]
+        rows += paper_tests.episode_rows(labels, scenario, res["E"], res["E_meas"], res["exited"])
     return rows
 
 

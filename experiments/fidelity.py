@@ -343,6 +343,8 @@ def main(argv=None) -> int:
                    help="test episodes per scenario (default: %(default)s)")
     p.add_argument("--out", default="results/fidelity")
     p.add_argument("--summary-only", action="store_true", help="write summary.md and the figure from the files there")
+    p.add_argument("--no-summary", action="store_true",
+                   help="re-test only, no summary.md (a spot re-test, one seed an agent: too few for verdicts)")
     a = p.parse_args(argv)
     try:
         for r in a.rungs:
@@ -362,7 +364,8 @@ def main(argv=None) -> int:
         except store.UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    print(summary(out, a.rungs, command))
+    if not a.no_summary:
+        print(summary(out, a.rungs, command))
     return 0
 
 
