@@ -71,11 +71,10 @@ def engine_cells() -> dict:
 
 
 def spot_rows() -> tuple:
-    """(the detector rung's rows, the cheap model's rows of the same labels), each test episode once."""
-    real = study.rung_rows(SPOT / detector.RUNG_NAME)
-    labels = {(r["agent"], r["training"], str(r["seed"])) for r in real}
-    cheap = [r for r in study.rung_rows(LADDER / "nominal") if (r["agent"], r["training"], str(r["seed"])) in labels]
-    return real, cheap
+    """(the detector rung's rows, the cheap model's: the nominal rung of the same actors re-tested on this
+    machine, results/realparts/spot/nominal), each test episode once.  Not the ladder's committed nominal
+    rows: some of those were made on another instruction-set path (docs/results.md, "Machines")."""
+    return study.rung_rows(SPOT / detector.RUNG_NAME), study.rung_rows(SPOT / "nominal")
 
 
 # --------------------------------------------------------------------------- verdicts
@@ -111,7 +110,7 @@ def changes(cells: dict, old: str, new: str, claim_list_: list) -> dict:
 
 def inputs() -> list:
     files = [OUT / "detector_fit.json", *sorted(OUT.glob("engine_*__*__n32.csv"))]
-    files += [p for d in (SPOT / detector.RUNG_NAME, *(LADDER / r for pair in (*REPLACES, BEYOND) for r in dict.fromkeys(pair)))
+    files += [p for d in (SPOT / detector.RUNG_NAME, SPOT / "nominal", *(LADDER / r for pair in (*REPLACES, BEYOND) for r in dict.fromkeys(pair)))
               for p in (d / "baselines.csv", d / "runs.csv") if p.exists()]
     if (OUT / "timing.json").exists():
         files.append(OUT / "timing.json")
@@ -236,12 +235,13 @@ def detector_section() -> list:
     real, cheap = spot_rows()
     mr, mc = means(real), means(cheap)
     L = ["## The real detector in the loop (rung detector_apriltag)", "",
-         "`python -m experiments.fidelity --rungs detector_apriltag --out results/realparts/spot` with one seed of "
+         "`python -m experiments.fidelity --rungs detector_apriltag nominal --out results/realparts/spot --no-summary` with one seed of "
          "every agent × F/FM (s14), one of each retrained arm (s0) and the four baselines (the PD and PID 'tuned in "
          "the rung' are tuned in the nominal world: a gain search through the detector is not run). Today's "
          "simulator with every camera frame rendered and detected by AprilTag 3 in place of the camera model "
-         "(experiments.detector; the channel's misses still apply), beside the cheap model's nominal rows of the "
-         f"same actors on the same {N_TEST} episodes per scenario. Mean E_y / E_z (cm) and exits.", "",
+         "(experiments.detector; the channel's misses still apply), beside the cheap model: the same actors "
+         f"re-tested in the nominal rung on the same machine (`--rungs nominal`, the same folder), the same {N_TEST} "
+         "episodes per scenario. Mean E_y / E_z (cm) and exits.", "",
          "| label | scenario | cheap model | real detector | difference E_y / E_z |", "|---|---|---|---|---|"]
     diffs = []
     for key in sorted(mr, key=lambda k: (k[0] not in study.BASELINE_LABELS, k)):
