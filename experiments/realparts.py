@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "results" / "realparts"
 LADDER = ROOT / "results" / "fidelity"
 SPOT = OUT / "spot"
+HERE = OUT / "here"                         # ladder rungs re-tested on this machine (the machine's own effect)
 N_TEST = paper_tests.N_TEST_EPISODES
 # each calibrated rung beside the guessed rung it replaces (decision 31)
 REPLACES = (("tag_pose_0.5", "tag_pose_calibrated"), ("dropout_flight", "dropout_calibrated"),
@@ -110,7 +111,8 @@ def changes(cells: dict, old: str, new: str, claim_list_: list) -> dict:
 
 def inputs() -> list:
     files = [OUT / "detector_fit.json", *sorted(OUT.glob("engine_*__*__n32.csv"))]
-    files += [p for d in (SPOT / detector.RUNG_NAME, SPOT / "nominal", *(LADDER / r for pair in (*REPLACES, BEYOND) for r in dict.fromkeys(pair)))
+    here = sorted(HERE.iterdir()) if HERE.is_dir() else []
+    files += [p for d in (SPOT / detector.RUNG_NAME, SPOT / "nominal", *here, *(LADDER / r for pair in (*REPLACES, BEYOND) for r in dict.fromkeys(pair)))
               for p in (d / "baselines.csv", d / "runs.csv") if p.exists()]
     if (OUT / "timing.json").exists():
         files.append(OUT / "timing.json")
@@ -195,6 +197,19 @@ def changes_section() -> list:
         L.append(f"| {old} → {new} | {c['claims']} | {c['same']} | {c['decided']} | {c['lost']} | {c['reversed']} | "
                  f"{c['other']} |")
     rungs = list(dict.fromkeys(rungs))
+    here = sorted(d.name for d in HERE.iterdir() if (d / "baselines.csv").exists()) if HERE.is_dir() else []
+    if here:
+        L += ["", "The guessed rungs' committed rows of seeds 14–19 were made on another instruction-set path "
+              "(docs/results.md, \"Machines\"), the calibrated rungs' here. The machine alone: the committed rows of "
+              f"{len(here)} rungs against the same rungs re-tested on this machine (`--rungs {' '.join(here)} --out "
+              "results/realparts/here --no-summary`):", "",
+              "| committed → re-tested here | claims judged | same verdict | newly decided | now inconclusive | "
+              "reversed | other change |", "|---|---|---|---|---|---|---|"]
+        for r in here:
+            c = changes({"committed": cells.get(r) or verdicts.Cells(study.rung_rows(LADDER / r)),
+                         "here": verdicts.Cells(study.rung_rows(HERE / r))}, "committed", "here", claim_list_)
+            L.append(f"| {r} | {c['claims']} | {c['same']} | {c['decided']} | {c['lost']} | {c['reversed']} | "
+                     f"{c['other']} |")
     L += ["", "| mean E_y / E_z (cm) | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
     for agent in ("PD", "PID-tuned", "C", "CA", "MLAE"):
         for scenario in paper_tests.SCENARIOS:
