@@ -408,9 +408,10 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
         chosen = " (used)" if (dec, sig) == (SENSOR.quad_decimate, SENSOR.quad_sigma) else ""
         L.append(f"| {dec:g}, {sig:g}{chosen} | " + " | ".join(f"{c['p_detect']:.2f}" for c in cs)
                  + f" | {np.mean([c['ms_per_frame'] for c in cs]):.0f} |")
-    L += ["", f"`detector.measure` (the function a `detector_apriltag` rung calls): {f['measure_ms_per_vehicle_frame']:.0f} ms"
-          " per vehicle and frame at 1.5 m, still.  Times are CPU time of one process (single-threaded detector) on this"
-          " machine's cores, not wall-clock (the machine is shared).",
+    L += ["", f"`detector.measure` on the whole image: {f['measure_ms_per_vehicle_frame']:.0f} ms per vehicle and frame"
+          " at 1.5 m, still (the rung `detector_apriltag` detects in a window of it: summary.md, \"Cost\").  Times are"
+          " CPU time of one process (single-threaded detector) on this machine's cores, not wall-clock (the machine is"
+          " shared; they vary with its load).",
           "", "![fit](detector_fit.png)", ""]
     (out / "detector_summary.md").write_text("\n".join(L))
 
