@@ -3,7 +3,9 @@
 Today's simulator has no delay between the camera frame and the command, exact UAV velocity as
 odometry, no wind, an autopilot that is exactly the model, a tag pose with small Gaussian noise and
 dropout independent of the flight.  `Fidelity` names each departure in SI units; `RUNGS` are the
-named levels of the ladder (R1-R6 and `realistic`, the middle level of each at once).  `Fidelity()`
+named levels of the ladder (R1-R6 and `realistic`, the middle level of each at once; R5 and R6 also
+with the laws calibrated on a real detector, and a real detector itself through `real_detector`,
+decision 31).  `Fidelity()`
 is `nominal`, today's simulator bit for bit: the env then consumes the same random numbers and does
 the same arithmetic (tested), because every perturbation is skipped, not applied at zero.
 
@@ -432,6 +434,16 @@ class PerturbedWorld:
 
     def __init__(self, fid: Fidelity, n: int, rngs: dict, dt_s: float, quad_cfg: QuadConfig, keys=None):
         self.fid, self.n, self.dt_s = fid, n, dt_s
+        pose = {"corner_noise_px": fid.corner_noise_px, "camera_misalignment_rad": fid.camera_misalignment_rad,
+                "pose_noise_calibrated": fid.pose_noise_calibrated}
+        clash = {k: v for k, v in pose.items() if v} if fid.real_detector is not None else \
+            {"corner_noise_px": fid.corner_noise_px} if fid.pose_noise_calibrated and fid.corner_noise_px else {}
+        if clash:
+            raise ValueError(f"{'a real detector' if fid.real_detector is not None else 'the calibrated pose noise'} "
+                             f"replaces R5's pose model: set {', '.join(f'{k}={v!r}' for k, v in clash.items())} "
+                             "to its default")
+        if fid.dropout_calibrated and not fid.flight_dropout:
+            raise ValueError("dropout_calibrated sets R6's law: it needs flight_dropout=True")
         self.perturb = Perturbations(fid, n, rngs, dt_s, keys)
         self.plant_cfg = fid.plant(quad_cfg)                          # R4: the true airframe
         frame_period_steps(fid.detection_rate_hz, dt_s)               # raises on a rate that does not divide

@@ -1090,6 +1090,17 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
                                rtol=0.05)
 
 
+def test_fidelity_refuses_a_pose_model_the_calibrated_law_or_a_real_detector_would_ignore():
+    build = lambda f: fd.world(f, 2, fd.generators((1,)), 0.1, qd.QuadConfig())
+    with pytest.raises(ValueError, match="corner_noise_px=0.5"):
+        build(fd.Fidelity(pose_noise_calibrated=True, corner_noise_px=0.5))
+    with pytest.raises(ValueError, match="flight_dropout=True"):
+        build(fd.Fidelity(dropout_calibrated=True))
+    with pytest.raises(ValueError, match="a real detector replaces R5's pose model: set camera_misalignment_rad"):
+        build(fd.Fidelity(real_detector=lambda *a: None, camera_misalignment_rad=0.01))
+    assert isinstance(build(fd.RUNGS["tag_pose_calibrated"]), fd.PerturbedWorld)   # misalignment is the law's own
+
+
 def test_fidelity_calibrated_constants_are_the_committed_fit_of_the_detector_grid():
     fit = json.loads((HERE / "results" / "realparts" / "detector_fit.json").read_text())
     f = fd.Fidelity()
