@@ -1,7 +1,8 @@
 """The real detector's grid and the fit of the cheap camera model's laws to it.
 
     python -m experiments.detector_grid --grid     # measure: results/realparts/detector_grid.csv (seeded)
-    python -m experiments.detector_grid --fit      # fit, figure, detector_summary.md from the csv
+    python -m experiments.detector_grid --fit      # fit, figure, detector_summary.md from the csv (byte for byte;
+                                                   # --time measures detector.measure's time anew)
 
 The grid (experiments/detector.py renders, detects and solves each frame) is a union of sweeps, one
 row per cell: `settings` (three detector settings over range, head-on), `pose` (range x view angle
@@ -422,6 +423,8 @@ def main(argv=None) -> None:
     p.add_argument("--fit", action="store_true", help="fit, figure and summary from the csv")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--time", action="store_true",
+                   help="measure detector.measure's time anew (with --fit; else the recorded time is kept)")
     a = p.parse_args(argv)
     if not (a.grid or a.fit):
         p.error("give --grid and/or --fit")
@@ -434,7 +437,9 @@ def main(argv=None) -> None:
     if a.fit:
         rows = read_grid(csv_path)
         f = fit(rows)
-        f["measure_ms_per_vehicle_frame"] = measure_time()
+        fit_json = a.out / "detector_fit.json"
+        recorded = json.loads(fit_json.read_text()).get("measure_ms_per_vehicle_frame") if fit_json.exists() else None
+        f["measure_ms_per_vehicle_frame"] = measure_time() if a.time or recorded is None else recorded
         f["sensor"] = asdict(SENSOR)
         (a.out / "detector_fit.json").write_text(json.dumps(f, indent=1) + "\n")
         figure(rows, f, a.out / "detector_fit.png")
