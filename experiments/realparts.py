@@ -119,6 +119,13 @@ def inputs() -> list:
     return files + [Path(__file__), ROOT / "fidelity.py", ROOT / "experiments" / "detector.py"]
 
 
+def quadratic(abc: tuple) -> str:
+    """a + b r + c r^2 as text, each sign written once."""
+    a, b, c = abc
+    sign = lambda v: "−" if v < 0 else "+"
+    return f"{a:.2e} {sign(b)} {abs(b):.2e} r {sign(c)} {abs(c):.2e} r²"
+
+
 def head_on_table(fit: dict) -> list:
     h, today, fid = fit["head_on_1.5m"], fit["today_at_1.5m"], fd.Fidelity()
     lat = 1000 * detector_grid.lateral_std(h)
@@ -153,17 +160,17 @@ def summary() -> str:
     L += ["", "The laws fitted to the grid, now the calibrated rungs' (fidelity.Fidelity's `*_calibrated` "
           "fields), beside the guesses they replace:", "",
           "| law | calibrated (fit) | guessed (today's rungs) |", "|---|---|---|",
-          "| R5 pose noise | lateral %.2e + %.2e r + %.2e r², depth %.2e + %.2e r + %.2e r² (m): at 1.5 / 3 / 5 m "
+          "| R5 pose noise | lateral %s, depth %s (m): at 1.5 / 3 / 5 m "
           "%.1f / %.1f / %.1f mm lateral, %.1f / %.1f / %.1f mm depth, in place of the model's noise | corner noise "
           "0.3 / 0.5 / 1 px on top of tag_camera's 2 mm + 2 mm/m |" % (
-              *fid.pose_std_lateral_abc, *fid.pose_std_depth_abc,
+              quadratic(fid.pose_std_lateral_abc), quadratic(fid.pose_std_depth_abc),
               *(1000 * fd.pose_std(r, fid.pose_std_lateral_abc) for r in (1.5, 3, 5)),
               *(1000 * fd.pose_std(r, fid.pose_std_depth_abc) for r in (1.5, 3, 5))),
           f"| R6 range and view angle | one ramp in the apparent cell f L / 8 / r · cos angle: detected above "
           f"{fid.cell_ok_px} px, missed below {fid.cell_fail_px} px (residual {fit['apparent_cell_residual_rms']:.3f}) | "
           f"range {fid.range_ok_m:g}–{fid.range_fail_m:g} m × angle {np.rad2deg(fid.view_angle_ok_rad):.0f}–"
           f"{np.rad2deg(fid.view_angle_fail_rad):.0f}° ramps (residual on the grid {fit['pose_cells_residual_rms']:.3f}) |",
-          f"| R6 blur | {fid.blur_ok_cells}–{fid.blur_fail_cells} tag cells ({fid.blur_ok_cells * fit['cell_px_at_1.5m']:.1f}–"
+          f"| R6 blur | {fid.blur_ok_cells:.2f}–{fid.blur_fail_cells:.2f} tag cells ({fid.blur_ok_cells * fit['cell_px_at_1.5m']:.1f}–"
           f"{fid.blur_fail_cells * fit['cell_px_at_1.5m']:.1f} px at 1.5 m) | {fid.blur_ok_px:g}–{fid.blur_fail_px:g} px "
           "at any range |", ""]
     L += changes_section()
