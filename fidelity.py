@@ -399,23 +399,29 @@ def camera_attitude(roll, pitch, yaw, misalignment):
 
 # --------------------------------------------------------------------------- the world of one rung
 
-def world(spec: Fidelity | Randomised, n: int, rngs: dict | None, dt_s: float, quad_cfg: QuadConfig, keys=None):
+def world(spec: Fidelity | Randomised, n: int, rngs: dict | None, dt_s: float, quad_cfg: QuadConfig, keys=None,
+          airframe=None):
     """The world N episodes fly in under `spec` (for a Randomised, its rung drawn from rngs["rung"]):
-    NominalWorld when the rung is nominal (nothing is drawn), else PerturbedWorld."""
+    NominalWorld when the rung is nominal (nothing is drawn), else PerturbedWorld.  `airframe`: the
+    flight's step, quad_dynamics.step's signature (default quad_dynamics.step; a rigid-body engine's,
+    experiments.engine.Engine.step, flies the episodes in it)."""
     fid = spec.draw(rngs["rung"]) if isinstance(spec, Randomised) else spec
-    return NominalWorld(dt_s, quad_cfg) if fid.nominal else PerturbedWorld(fid, n, rngs, dt_s, quad_cfg, keys)
+    if fid.nominal:
+        return NominalWorld(dt_s, quad_cfg, airframe)
+    return PerturbedWorld(fid, n, rngs, dt_s, quad_cfg, keys, airframe)
 
 
 class NominalWorld:
     """The idealised simulator (the paper's world): the model airframe flies the command of this
     step, the camera takes a frame at every step, odometry is the true velocity."""
 
-    def __init__(self, dt_s: float, quad_cfg: QuadConfig):
+    def __init__(self, dt_s: float, quad_cfg: QuadConfig, airframe=None):
         self.dt_s, self.quad_cfg = dt_s, quad_cfg
+        self.airframe = qd.step if airframe is None else airframe
 
     def fly(self, quad: qd.QuadState, accel: np.ndarray, yaw_rate_cmd: np.ndarray) -> qd.QuadState:
         """One control step of the airframe under the command (N, 3) and yaw rate (N,)."""
-        return qd.step(quad, accel, yaw_rate_cmd, self.dt_s, self.quad_cfg)
+        return self.airframe(quad, accel, yaw_rate_cmd, self.dt_s, self.quad_cfg)
 
     def camera_frame(self, camera: TagDetector, quad: qd.QuadState, tag: np.ndarray, step: int) -> tuple:
         """The camera's frame at control step `step`: (measured (N, 3), detected (N,))."""
@@ -432,8 +438,10 @@ class PerturbedWorld:
     detection rate and miss with the flight, its pose is solved from noisy corners, odometry is
     noisy and biased.  The processes are drawn by `Perturbations` from `rngs` (`generators`)."""
 
-    def __init__(self, fid: Fidelity, n: int, rngs: dict, dt_s: float, quad_cfg: QuadConfig, keys=None):
+    def __init__(self, fid: Fidelity, n: int, rngs: dict, dt_s: float, quad_cfg: QuadConfig, keys=None,
+                 airframe=None):
         self.fid, self.n, self.dt_s = fid, n, dt_s
+        self.airframe = qd.step if airframe is None else airframe
         pose = {"corner_noise_px": fid.corner_noise_px, "camera_misalignment_rad": fid.camera_misalignment_rad,
                 "pose_noise_calibrated": fid.pose_noise_calibrated}
         clash = {k: v for k, v in pose.items() if v} if fid.real_detector is not None else \
@@ -458,7 +466,7 @@ class PerturbedWorld:
         self.attitude_before = (quad.roll, quad.pitch)              # for R6's body rate
         self.commands.append(accel)
         wind = p.wind_accel(plant)
-        fly = lambda q, a, t: qd.step(q, a, yaw_rate_cmd, t, plant, wind, p.thrust_gain)
+        fly = lambda q, a, t: self.airframe(q, a, yaw_rate_cmd, t, plant, wind, p.thrust_gain)
         if self.latency_substeps:
             split_s = self.latency_substeps * plant.physics_dt_s
             quad = fly(fly(quad, self.commands[0], split_s), self.commands[1], self.dt_s - split_s)

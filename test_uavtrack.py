@@ -380,7 +380,7 @@ def test_engine_study_rows_are_paper_tests_rows_of_the_scenarios_flown():
     assert mine == [r for r in paper_tests.score(pd, 2, "PD") if r["scenario"] == "square"]
 
 
-def test_engine_is_deterministic_for_one_seed_and_swaps_into_the_env_only_inside_flying():
+def test_engine_is_deterministic_for_one_seed_and_flies_the_env_as_its_airframe():
     pytest.importorskip("PyFlyt")
     runs = []
     for _ in range(2):
@@ -393,11 +393,14 @@ def test_engine_is_deterministic_for_one_seed_and_swaps_into_the_env_only_inside
         np.testing.assert_array_equal(getattr(runs[0], f), getattr(runs[1], f), err_msg=f)
     assert runs[0].pos[0, 2] > 1.0 and runs[0].yaw[0] > 0.0          # it did fly: up and yawed left
     eng = engine.Engine("matched", seed=5)
-    with engine.flying(eng):
-        env = make_env([[0.0, 0.1, 0.9]])
-        env.reset(seed=0)
-        env.step(np.zeros((1, 2)))
-    assert eng.control_steps == 12 and ut.qd is qd                   # one 0.1 s env step flown by the engine
+    env = ut.TrackingEnv(1, sc.paper_test_episodes("fixed", 1, ut.EnvConfig()), airframe=eng.step)
+    env.reset(seed=0)
+    env.step(np.zeros((1, 2)))
+    assert eng.control_steps == 12                                   # one 0.1 s env step flown by the engine
+    point_mass = ut.TrackingEnv(1, sc.paper_test_episodes("fixed", 1, ut.EnvConfig()))
+    point_mass.reset(seed=0)
+    point_mass.step(np.zeros((1, 2)))
+    assert eng.control_steps == 12                                   # ... and no other env's
     eng.close()
 
 

@@ -114,15 +114,17 @@ class TrackingEnv:
     perturbations draw from generators of their own, seeded by reset(seed=) (or the constructor's seed).
     `draw_keys` (N,) ints make vehicles with equal keys meet equal random draws, the camera's
     (TagDetector) and the perturbations' (fidelity.Perturbations): the gain searches fly every
-    gain, and paper_tests.score_batch every policy, on the same draws.
+    gain, and paper_tests.score_batch every policy, on the same draws.  `airframe` is the flight's step
+    (quad_dynamics.step's signature; default quad_dynamics.step), e.g. a rigid-body engine's
+    (experiments.engine.Engine.step).
     """
 
     def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
                  pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None,
-                 fidelity=fd.NOMINAL, draw_keys=None):
-        self.n, self.source = n, source
+                 fidelity=fd.NOMINAL, draw_keys=None, airframe=None):
+        self.n, self.source, self.airframe = n, source, airframe
         self.env_steps = 0                              # steps since construction: the curriculum's clock
         self.agent = agent or rw.AGENTS["C"]
         self.cfg, self.reward_cfg, self.quad_cfg, self.camera_cfg = env_cfg, reward_cfg, quad_cfg, camera_cfg
@@ -156,7 +158,8 @@ class TrackingEnv:
         self.rel_acc = np.zeros((self.n, 3))
         if self.fidelity != fd.NOMINAL and self.fidelity_rngs is None:   # unseeded: spawned once from the env's stream
             self.fidelity_rngs = fd.generators((int(self.rng.integers(2 ** 63)),))
-        self.world = fd.world(self.fidelity, self.n, self.fidelity_rngs, self.cfg.dt_s, self.quad_cfg, self.draw_keys)
+        self.world = fd.world(self.fidelity, self.n, self.fidelity_rngs, self.cfg.dt_s, self.quad_cfg, self.draw_keys,
+                              self.airframe)
         self.prev_drone_vel = self.world.odometry(self._drone_vel_heading())
         self.last_detected = np.ones(self.n, bool)      # the first fix is a detection
         self.last_actions = np.zeros((self.n, 2 * self.cfg.action_history))   # newest first

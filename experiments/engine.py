@@ -3,8 +3,7 @@ airframe with four first-order motors, mixer and body-rate PID) on PyBullet.
 
     eng = Engine("matched")                       # or "stock"
     state = eng.step(state, accel_cmd, yaw_rate_cmd, 0.1, qd.QuadConfig())   # as qd.step
-    with flying(eng):                             # uavtrack.TrackingEnv (and evaluate, paper_tests) on the engine
-        rows = paper_tests.score(policy, 32)
+    res = uavtrack.evaluate(policy, episodes, 200, seed=1, airframe=eng.step)   # TrackingEnv flown by the engine
 
 The commanded accelerations go through quad_dynamics.inverse_kinematics (thrust, roll, pitch set-points in
 the heading frame, the same block as the point mass), then an attitude loop of this module at the engine's
@@ -36,13 +35,10 @@ from __future__ import annotations
 import os
 import sys
 import time
-from contextlib import contextmanager
 
 import numpy as np
 
-import fidelity as fd
 import quad_dynamics as qd
-import uavtrack as ut
 from experiments.detector import INSTALL                    # the extras' one install command
 
 SETTINGS = ("matched", "stock")
@@ -223,27 +219,3 @@ class Engine:
         if self.aviary is not None:
             self.aviary.disconnect()
             self.aviary = None
-
-
-class _Dynamics:
-    """quad_dynamics as uavtrack sees it, with `step` flown by an Engine."""
-
-    def __init__(self, engine: Engine):
-        self.step = engine.step
-
-    def __getattr__(self, name):
-        return getattr(qd, name)
-
-
-@contextmanager
-def flying(engine: Engine):
-    """uavtrack's world (TrackingEnv, so evaluate and paper_tests) flown by `engine` in place of
-    quad_dynamics.step for the block's duration: the worlds of fidelity.py (the nominal and the perturbed
-    one, which TrackingEnv delegates its flight to) and uavtrack see the engine as their quad_dynamics;
-    neither module is changed."""
-    originals = (ut.qd, fd.qd)
-    ut.qd = fd.qd = _Dynamics(engine)
-    try:
-        yield engine
-    finally:
-        ut.qd, fd.qd = originals

@@ -173,13 +173,14 @@ def policy_of(label: str):
 
 
 def score(policy, labels: tuple, n_test: int, scenarios=sc.SCENARIOS, env_cfg: ut.EnvConfig = ut.EnvConfig(),
-          quad_cfg: qd.QuadConfig = qd.QuadConfig()) -> list:
-    """paper_tests.score's rows of one policy, on the given scenarios only (each flown as score flies it)."""
+          quad_cfg: qd.QuadConfig = qd.QuadConfig(), airframe=None) -> list:
+    """paper_tests.score's rows of one policy, on the given scenarios only (each flown as score flies it),
+    in the point mass or in `airframe` (an Engine's step)."""
     rows = []
     for scenario in scenarios:
         res = ut.evaluate(policy, paper_tests.episodes(scenario, n_test), sc.TEST_STEPS[scenario],
                           seed=sc.TEST_SEEDS[scenario], env_cfg=env_cfg, quad_cfg=quad_cfg,
-                          draw_keys=np.arange(n_test))
+                          draw_keys=np.arange(n_test), airframe=airframe)
         rows += paper_tests.episode_rows(labels, scenario, res["E"], res["E_meas"], res["exited"])
     return rows
 
@@ -198,8 +199,7 @@ def retest(world: str, label: str, n_test: int, scenarios=sc.SCENARIOS, out: Pat
         rows, per_step = score(policy, labels, n_test, scenarios, env_cfg, POINT_MASSES[world]), None
     else:
         engine = eng.Engine(world, ENGINE_SEED)
-        with eng.flying(engine):
-            rows = score(policy, labels, n_test, scenarios, env_cfg)
+        rows = score(policy, labels, n_test, scenarios, env_cfg, airframe=engine.step)
         per_step = engine.seconds / (engine.control_steps * n_test)
         engine.close()
     seconds = time.perf_counter() - t0
