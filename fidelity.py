@@ -252,7 +252,9 @@ def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, fid: Fidel
     """R6: the probability that a frame is missed because of the flight: motion blur (focal x body rate
     x exposure, px), the view angle off the tag's normal and the range, each a linear ramp.  Calibrated
     (fid.dropout_calibrated): two ramps fitted to the real detector, one in the apparent cell
-    (apparent_cell_px: range and view angle in one variable), one in the blur over the cell head-on."""
+    (apparent_cell_px: range and view angle in one variable), one in the blur over the cell head-on.
+    Both laws take the blur of the body rates only; the UAV's translation during the exposure, which
+    the fit's motion sweep includes, adds f v T / r (0.5 px at the test's 0.2 m/s and 1.5 m)."""
     blur_px = focal_px * np.asarray(body_rate_radps) * fid.exposure_s
     if fid.dropout_calibrated:
         cell_head_on = apparent_cell_px(range_m, 0.0, focal_px, tag_side_m)
@@ -444,11 +446,12 @@ class PerturbedWorld:
         self.airframe = qd.step if airframe is None else airframe
         pose = {"corner_noise_px": fid.corner_noise_px, "camera_misalignment_rad": fid.camera_misalignment_rad,
                 "pose_noise_calibrated": fid.pose_noise_calibrated}
+        pose["flight_dropout"] = fid.flight_dropout               # a real detector misses by itself (R6's law stacked)
         clash = {k: v for k, v in pose.items() if v} if fid.real_detector is not None else \
             {"corner_noise_px": fid.corner_noise_px} if fid.pose_noise_calibrated and fid.corner_noise_px else {}
         if clash:
             raise ValueError(f"{'a real detector' if fid.real_detector is not None else 'the calibrated pose noise'} "
-                             f"replaces R5's pose model: set {', '.join(f'{k}={v!r}' for k, v in clash.items())} "
+                             f"replaces R5's pose model (a real detector R6's misses too): set {', '.join(f'{k}={v!r}' for k, v in clash.items())} "
                              "to its default")
         if fid.dropout_calibrated and not fid.flight_dropout:
             raise ValueError("dropout_calibrated sets R6's law: it needs flight_dropout=True")
@@ -482,16 +485,23 @@ class PerturbedWorld:
         p, q, fid, cam = self.perturb, quad, self.fid, camera.cfg
         rel = tag - q.pos
         blocked = None if p.frame_due(step) else np.ones(self.n, bool)
-        roll0, pitch0 = self.attitude_before                      # the attitude before this step's flight
         if fid.flight_dropout:
+            roll0, pitch0 = self.attitude_before                  # the attitude before this step's flight
             dist = np.sqrt(np.sum(rel * rel, axis=1))
             rate = np.sqrt(((q.roll - roll0) ** 2 + (q.pitch - pitch0) ** 2) / self.dt_s ** 2 + q.yaw_rate ** 2)
             miss = p.flight_miss(rate, np.arccos(np.clip(rel[:, 0] / dist, -1, 1)), dist, cam.focal_px,
                                  cam.tag_side_m)
             blocked = miss if blocked is None else blocked | miss
-        if fid.real_detector is not None:       # the real detector's frame, the body rates of this step
+        if fid.real_detector is not None:       # the real detector's frame of each vehicle with a frame due
+            roll0, pitch0 = self.attitude_before
             rates = np.stack([(q.roll - roll0) / self.dt_s, (q.pitch - pitch0) / self.dt_s, q.yaw_rate], -1)
-            solved = fid.real_detector(q.pos, q.roll, q.pitch, q.yaw, tag, rates, q.vel, p.noise_seeds(step), cam)
+            due = np.ones(self.n, bool) if blocked is None else ~blocked
+            solved = (np.full((self.n, 3), np.nan), np.zeros(self.n, bool))
+            if due.any():                       # its noise is seeded per vehicle: a subset renders the same frames
+                tag_n = np.broadcast_to(tag, (self.n, 3))
+                meas, seen = fid.real_detector(q.pos[due], q.roll[due], q.pitch[due], q.yaw[due], tag_n[due], rates[due],
+                                               q.vel[due], p.noise_seeds(step)[due], cam)
+                solved[0][due], solved[1][due] = meas, seen
             return camera.measure(q.pos, q.roll, q.pitch, q.yaw, tag, blocked, None, solved)
         if fid.pose_noise_calibrated:           # R5 by the detector's law, in place of the model's noise
             (r, pt, y), R_camera = camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)

@@ -1081,14 +1081,26 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
     err = fd.calibrated_pose_error(np.tile([0.0, 0.0, 1.0], (n, 1)), np.full(n, 3.0), fid, R, R, rel)
     np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [0, 0, fd.pose_std(3.0, fid.pose_std_lateral_abc)]),
                                atol=1e-15)
+    # a misaligned camera and no noise: the error is the misalignment's, as R5's solver-based error gives it
+    pos, tag = np.zeros((n, 3)) + [0.0, 0.0, 1.0], rel + [0.0, 0.0, 1.0]
+    z, yaw = np.zeros(n), np.array([0.0, np.pi / 2, 0.3])
+    (r, pt, y), R_cam = fd.camera_attitude(z, z, yaw, np.tile(np.deg2rad([1.0, -0.5, 0.7]), (n, 1)))
+    pixels, _ = camera.tag_corner_pixels(pos, r, pt, y, tag, camera.CameraConfig())
+    c = camera.CameraConfig()
+    solver = fd.tag_pose_error(pixels, np.zeros((n, 4, 2)), R, R_cam, rel, c.focal_px, 320.0, 240.0, c.tag_side_m)
+    mine = fd.calibrated_pose_error(np.zeros((n, 3)), np.full(n, 1.5), fid, R, R_cam, rel)
+    np.testing.assert_allclose(mine, solver, atol=1e-12)
+    assert np.abs(mine).max() > 0.01                                       # 1 deg at 1.5 m: > 1 cm
     # in the world: the measured pose's error has the fitted stds (no model noise on top), depth along x head-on
     n, cam_cfg = 4000, camera.CameraConfig(dropout_rate=0.0)                 # no channel misses
     world = fd.world(dataclasses.replace(fid, camera_misalignment_rad=0.0), n, fd.generators((3,)), 0.1, qd.QuadConfig())
-    tag = np.array([0.0, 0.0, 1.0])
-    quad = world.fly(qd.QuadState.hover(np.tile(tag - [1.5, 0.0, 0.0], (n, 1))), np.zeros((n, 3)), np.zeros(n))
+    tag, yaw = np.array([0.0, 0.0, 1.0]), 0.7                           # facing the tag along heading x, yawed
+    start = qd.QuadState.hover(np.tile(tag - 1.5 * np.array([np.cos(yaw), np.sin(yaw), 0.0]), (n, 1)))
+    start.yaw[:] = yaw
+    quad = world.fly(start, np.zeros((n, 3)), np.zeros(n))
     meas, detected = world.camera_frame(camera.TagDetector(n, cam_cfg, np.random.default_rng(0)), quad, tag, 1)
     assert detected.all()
-    std = (meas - (tag - quad.pos)).std(axis=0)
+    std = (meas - fd.to_heading(tag - quad.pos, quad.yaw)).std(axis=0)
     np.testing.assert_allclose(std, [fd.pose_std(1.5, fid.pose_std_depth_abc)] + [fd.pose_std(1.5, fid.pose_std_lateral_abc)] * 2,
                                rtol=0.05)
 
@@ -1099,7 +1111,7 @@ def test_fidelity_refuses_a_pose_model_the_calibrated_law_or_a_real_detector_wou
         build(fd.Fidelity(pose_noise_calibrated=True, corner_noise_px=0.5))
     with pytest.raises(ValueError, match="flight_dropout=True"):
         build(fd.Fidelity(dropout_calibrated=True))
-    with pytest.raises(ValueError, match="a real detector replaces R5's pose model: set camera_misalignment_rad"):
+    with pytest.raises(ValueError, match=r"a real detector replaces R5's pose model \(a real detector R6's misses too\): set camera_misalignment_rad"):
         build(fd.Fidelity(real_detector=lambda *a: None, camera_misalignment_rad=0.01))
     assert isinstance(build(fd.RUNGS["tag_pose_calibrated"]), fd.PerturbedWorld)   # misalignment is the law's own
 
@@ -1116,6 +1128,12 @@ def test_fidelity_calibrated_constants_are_the_committed_fit_of_the_detector_gri
 
 def test_fidelity_new_rungs_leave_the_randomised_arm_and_the_old_rungs_as_committed():
     # the committed randomised arm drew from these 20 rungs; a rung added later must not join its draw
+    old = [*fd.RANDOMISED.rungs, "realistic"]
+    assert list(fd.RUNGS)[:21] == old
+    new_fields = [f.name for f in dataclasses.fields(fd.Fidelity) if f.name.endswith("_calibrated")
+                  or f.name in ("pose_std_lateral_abc", "pose_std_depth_abc", "cell_ok_px", "cell_fail_px",
+                                "blur_ok_cells", "blur_fail_cells", "real_detector")]
+    assert len(new_fields) == 9 and all(getattr(fd.RUNGS[r], f) == getattr(fd.NOMINAL, f) for r in old for f in new_fields)
     assert fd.RANDOMISED.rungs == ("nominal", "latency_50ms", "latency_100ms", "latency_150ms", "rate_5hz", "rate_2hz",
                                    "odometry_0.01", "odometry_0.05", "odometry_0.1", "wind_0.5", "wind_1.0", "wind_1.5",
                                    "autopilot_0.1", "autopilot_0.2", "autopilot_0.3", "tag_pose_0.3", "tag_pose_0.5",

@@ -20,6 +20,7 @@ only when a frame is rendered or detected; nothing on the reading path imports t
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import math
@@ -262,7 +263,26 @@ def measure(drone_pos, roll, pitch, yaw, tag_center, rng: np.random.Generator, c
 
 # --------------------------------------------------------------------------- the rung
 
-RUNG_SENSOR = Sensor(roi_margin_px=32)     # the rung detects in a window (decision 31): same corners, ~1/15 the time
+RUNG_SENSOR = Sensor(roi_margin_px=32)     # the rung detects in a window (decision 31; window_check, realparts' Cost)
+
+
+def window_check(n: int = 200, seed: int = 1, cfg: CameraConfig = CameraConfig()) -> dict:
+    """The window against the whole image on n noise-free frames (0.7-5.5 m, off-axis, tilted, turning):
+    frames whose detection differs, and the corners' largest and median difference (px) where both detect."""
+    rng = np.random.default_rng(seed)
+    whole, win = Sensor(noise_dn=0.0), dataclasses.replace(RUNG_SENSOR, noise_dn=0.0)
+    tag, diffs, mismatches = np.array([0.0, 0.0, 1.0]), [], 0
+    for _ in range(n):
+        d = rng.uniform(0.7, 5.5)
+        pos = np.array([-d, rng.uniform(-0.25, 0.25) * d, 1.0 + rng.uniform(-0.3, 0.3)])
+        rates, att = rng.normal(0.0, 0.5, 3), rng.uniform(-0.1, 0.1, 3)
+        a, b = (frame(pos, *att, tag, np.random.default_rng(0), cfg, s, rates)["corners"] for s in (whole, win))
+        if (a is None) != (b is None):
+            mismatches += 1
+        elif a is not None:
+            diffs.append(float(np.abs(a - b).max()))
+    return {"frames": n, "detected": len(diffs), "detection_mismatches": mismatches,
+            "corner_diff_max_px": max(diffs, default=0.0), "corner_diff_median_px": float(np.median(diffs)) if diffs else 0.0}
 
 
 class AprilTagCamera:

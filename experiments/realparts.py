@@ -217,7 +217,8 @@ def changes_section() -> list:
                          "here": verdicts.Cells(study.rung_rows(HERE / r))}, "committed", "here", claim_list_)
             L.append(f"| {r} | {c['claims']} | {c['same']} | {c['decided']} | {c['lost']} | {c['reversed']} | "
                      f"{c['other']} |")
-    L += ["", "| mean E_y / E_z (cm) | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+    L += ["", "The cells (E_y / E_z, cm; the grid's cell: the median over seeds of each seed's median, "
+          "verdicts.Cells.point):", "", "| cell | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
     for agent in ("PD", "PID-tuned", "C", "CA", "MLAE"):
         for scenario in paper_tests.SCENARIOS:
             training = "F"
@@ -288,9 +289,13 @@ def timing_section() -> list:
     if not p.exists():
         return []
     t = json.loads(p.read_text())
+    w = t["window_check"]
     return ["## Cost", "", "`python -m experiments.realparts --time` (CPU time of one process, this machine):", "",
             f"- a real detector frame in the loop (render in the window, detect, solve): {t['ms_per_frame']:.1f} ms "
-            f"(whole image: {t['ms_per_frame_whole_image']:.1f} ms);",
+            f"(whole image: {t['ms_per_frame_whole_image']:.1f} ms); the window against the whole image "
+            f"(`detector.window_check`, {w['frames']} noise-free frames): {w['detection_mismatches']} detections differ, "
+            f"corners within {w['corner_diff_max_px']:.2f} px (median {w['corner_diff_median_px']:.3f}) where both "
+            f"detect ({w['detected']});",
             f"- one policy's re-test with the real detector ({N_TEST} episodes of the three scenarios, "
             f"{t['frames_per_retest']} frames): {t['s_per_retest']:.0f} s, against {t['s_per_retest_cheap']:.1f} s "
             "with the camera model;",
@@ -310,6 +315,7 @@ def measure_time() -> dict:
         for _ in range(50):
             detector.frame(pos, 0.01, 0.02, 0.0, tag, rng, cfg, sensor, (0.1, 0.2, 0.1))
         per[name] = 1000 * (time.process_time() - t) / 50
+    per["window_check"] = detector.window_check()
     pd = ut.pd_policy(ut.PDGains())
     t = time.process_time()
     paper_tests.score(pd, N_TEST, fidelity=detector.rung())
