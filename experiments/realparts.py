@@ -29,7 +29,7 @@ import paper_tests
 import scenarios as sc
 import uavtrack as ut
 from tag_camera import CameraConfig
-from experiments import claims, detector, detector_grid, engine_study, provenance, store, verdicts
+from experiments import claims, detector, detector_grid, engine_study, figures, provenance, store, verdicts
 from experiments import fidelity as study
 from experiments.stability import ORDERED
 
@@ -177,6 +177,8 @@ def summary() -> str:
     L += engine_section()
     L += detector_section()
     L += timing_section()
+    if figure(OUT / "agreement.png"):
+        L += ["![agreement](agreement.png)", ""]
     md = "\n".join(L) + "\n"
     store.atomic_write(OUT / "summary.md", lambda tmp: Path(tmp).write_text(md))
     return md
@@ -249,6 +251,45 @@ def engine_section() -> list:
                 held, total, ok = held + agree, total + 1, "yes" if agree else "**no**"
             L.append(f"| {label} | {scenario} | {cell(pm)} | {cell(mt)} | {ok} | {cell(st)} |")
     return L + ["", f"The matched engine agrees in {held} of {total} label × scenario cells.", ""]
+
+
+def figure(path: Path) -> Path | None:
+    """agreement.png: each real part against the cheap model, cell by cell (mean E_y and E_z over the same
+    episodes, one point per label x scenario x axis, log-log): the matched and the stock engine against the
+    point mass, the real detector against the camera model; the matched engine's tolerance shaded."""
+    pairs = []
+    eng = engine_cells()
+    for world in ("matched", "stock"):
+        pairs.append((f"{world} engine vs point mass", "point mass", [
+            (w["pointmass"][s][k], w[world][s][k], s) for w in eng.values() if "pointmass" in w and world in w
+            for s in sc.SCENARIOS if s in w["pointmass"] and s in w[world] for k in (0, 1)]))
+    if (SPOT / detector.RUNG_NAME / "baselines.csv").exists():
+        real, cheap = (means(r) for r in spot_rows())
+        pairs.append(("real detector vs camera model", "camera model", [
+            (cheap[key][s][k], real[key][s][k], s) for key in real if key in cheap
+            for s in paper_tests.SCENARIOS if s in real[key] and s in cheap[key] for k in (0, 1)]))
+    pairs = [p for p in pairs if p[2]]
+    if not pairs:
+        return None
+    fig, axes = figures.plt.subplots(1, len(pairs), figsize=(4.2 * len(pairs), 4.2), squeeze=False)
+    lim = (1.0, 120.0)
+    x = np.geomspace(*lim, 50)
+    for ax, (title, xlabel, pts) in zip(axes[0], pairs):
+        ax.fill_between(x, x - np.maximum(engine_study.TOLERANCE_REL * x, engine_study.TOLERANCE_CM),
+                        x + np.maximum(engine_study.TOLERANCE_REL * x, engine_study.TOLERANCE_CM), color="0.9",
+                        label=f"within {engine_study.TOLERANCE_REL:.0%} or {engine_study.TOLERANCE_CM} cm")
+        ax.plot(lim, lim, "k-", lw=0.6)
+        for i, scenario in enumerate(sc.SCENARIOS):
+            xs = [p[0] for p in pts if p[2] == scenario]
+            ys = [p[1] for p in pts if p[2] == scenario]
+            ax.plot(xs, ys, "o", ms=3, color=f"C{i}", label=scenario, alpha=0.8)
+        ax.set(xscale="log", yscale="log", xlim=lim, ylim=lim, xlabel=f"{xlabel}: mean E (cm)",
+               ylabel="real part: mean E (cm)", title=title)
+        ax.legend(fontsize=7)
+    fig.suptitle("The real parts against the cheap model, cell by cell (each label x scenario x axis, same episodes)",
+                 fontsize=9)
+    fig.tight_layout(rect=(0, 0.03, 1, 0.95))
+    return figures.save(fig, path, "python -m experiments.realparts")
 
 
 def detector_section() -> list:
