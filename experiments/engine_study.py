@@ -150,17 +150,23 @@ def batch_cost(sizes=(1, 16), seed: int = ENGINE_SEED, cfg: qd.QuadConfig = qd.Q
 # --------------------------------------------------------------------------- re-tests
 
 BASELINE_LABELS = ("PD", "PD-tuned", "PID-tuned")   # the paper's PD; the grid's tuned PD and the ladder's nominal PID
+LAG_PD = "PD-retuned@autopilot_0.5"      # the PD the fidelity study re-tuned at the stock autopilot's measured lag
 
 
 def policy_of(label: str):
     """(policy, (agent, training, seed) label of the rows, env_cfg) of a baseline or a run of the grid.
     PD-tuned is the grid's tuned PD; PID-tuned the PID the fidelity study tuned in the nominal world
     (results/fidelity/nominal/tuned.json): both tuned on the point mass, as the ladder's frozen baselines.
-    The ladder's fourth, the PD re-tuned in the rung, is the tuned PD here (re-tuning in the engine is not run)."""
+    The ladder's fourth, the PD re-tuned in the rung, is the tuned PD here (re-tuning in the engine is not run);
+    LAG_PD is the PD re-tuned in the rung autopilot_0.5 (results/fidelity/autopilot_0.5/tuned.json)."""
     if label == "PD":
         return ut.pd_policy(ut.PDGains()), ("PD", "-", 0), ut.EnvConfig()
     if label == "PD-tuned":
         return ut.pd_policy(store.read_tuned_pd(GRID)), ("PD-tuned", "-", 0), ut.EnvConfig()
+    if label == LAG_PD:
+        gains = json.loads((GRID.parent / "fidelity" / "autopilot_0.5" / "tuned.json").read_text())["PD-retuned"]
+        return ut.pd_policy(ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in gains.items()})), \
+            (LAG_PD, "-", 0), ut.EnvConfig()
     if label == "PID-tuned":
         gains = json.loads((GRID.parent / "fidelity" / "nominal" / "tuned.json").read_text())["PID-tuned"]
         pid = baselines.PIDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in gains.items()})
@@ -168,7 +174,7 @@ def policy_of(label: str):
     path = GRID / "runs" / label
     if not (path / "actor.pt").exists():
         raise store.UsageError(f"no actor for {label!r}: {path / 'actor.pt'} does not exist (give one of "
-                               f"{BASELINE_LABELS} or a run of {GRID / 'runs'})")
+                               f"{(*BASELINE_LABELS, LAG_PD)} or a run of {GRID / 'runs'})")
     return actor_of(RunDir(path))
 
 
