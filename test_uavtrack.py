@@ -57,6 +57,7 @@ import td3 as td3_module
 import training as trn
 import uavtrack as ut
 import uavtrack_gym as ug
+import worlds
 from experiments import (benchmark, budget, calibration, claims, design, engine, engine_study, provenance, report,
                          pack, protocol_search, reproduce, sensitivity, stability, store, verdict_checks,
                          verdicts)
@@ -995,7 +996,7 @@ def test_fidelity_delay_shifts_the_response_to_a_command_step_by_exactly_d(laten
 
 def test_fidelity_gust_has_its_stationary_sigma_and_correlation_time():
     fid = fd.Fidelity(gust_sigma_mps=1.0, gust_tau_s=0.5)
-    p = fd.Perturbations(fid, 4000, fd.generators((0,)), dt_s=0.1)
+    p = worlds.Perturbations(fid, 4000, fd.generators((0,)), dt_s=0.1)
     w = []
     for _ in range(60):
         w.append(p.gust.copy())
@@ -1023,14 +1024,14 @@ def test_fidelity_constant_wind_gives_the_pd_its_offset_a_over_kp_and_the_pid_re
 
 def test_fidelity_odometry_bias_is_a_random_walk_with_variance_proportional_to_t():
     walk = 0.02                                                          # m/s per sqrt(s)
-    p = fd.Perturbations(fd.Fidelity(odometry_bias_walk_mps_sqrt_s=walk), 8000, fd.generators((0,)), dt_s=0.1)
+    p = worlds.Perturbations(fd.Fidelity(odometry_bias_walk_mps_sqrt_s=walk), 8000, fd.generators((0,)), dt_s=0.1)
     var = {}
     for k in range(1, 101):
         p.advance()
         var[k] = p.odometry_bias.var(axis=0).mean()
     for k in (10, 100):                                                  # t = 1 s, 10 s
         assert abs(var[k] / (walk ** 2 * 0.1 * k) - 1) < 0.05
-    noisy = fd.Perturbations(fd.Fidelity(odometry_noise_mps=0.1), 8000, fd.generators((1,)), dt_s=0.1)
+    noisy = worlds.Perturbations(fd.Fidelity(odometry_noise_mps=0.1), 8000, fd.generators((1,)), dt_s=0.1)
     assert abs((noisy.odometry(np.zeros((8000, 3))).std()) - 0.1) < 0.003
 
 
@@ -1041,7 +1042,7 @@ def test_fidelity_dropout_rises_with_body_rate_as_stated():
     np.testing.assert_allclose(p, [0.0, 0.0, 0.5, 1.0, 1.0], atol=1e-12)   # ramp from 1 px to 5 px
     assert fd.flight_miss_probability(0.0, np.deg2rad(57.5), 1.5, fid, f_px) == pytest.approx(0.5)
     assert fd.flight_miss_probability(0.0, 0.0, 3.75, fid, f_px) == pytest.approx(0.5)
-    pert = fd.Perturbations(fid, 20000, fd.generators((0,)), dt_s=0.1)
+    pert = worlds.Perturbations(fid, 20000, fd.generators((0,)), dt_s=0.1)
     miss = pert.flight_miss(np.full(20000, rate[2]), np.zeros(20000), np.full(20000, 1.5), f_px)
     assert abs(miss.mean() - 0.5) < 0.015
 
@@ -1093,7 +1094,7 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
     assert np.abs(mine).max() > 0.01                                       # 1 deg at 1.5 m: > 1 cm
     # in the world: the measured pose's error has the fitted stds (no model noise on top), depth along x head-on
     n, cam_cfg = 4000, camera.CameraConfig(dropout_rate=0.0)                 # no channel misses
-    world = fd.world(dataclasses.replace(fid, camera_misalignment_rad=0.0), n, fd.generators((3,)), 0.1, qd.QuadConfig())
+    world = worlds.world(dataclasses.replace(fid, camera_misalignment_rad=0.0), n, fd.generators((3,)), 0.1, qd.QuadConfig())
     tag, yaw = np.array([0.0, 0.0, 1.0]), 0.7                           # facing the tag along heading x, yawed
     start = qd.QuadState.hover(np.tile(tag - 1.5 * np.array([np.cos(yaw), np.sin(yaw), 0.0]), (n, 1)))
     start.yaw[:] = yaw
@@ -1106,14 +1107,14 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
 
 
 def test_fidelity_refuses_a_pose_model_the_calibrated_law_or_a_real_detector_would_ignore():
-    build = lambda f: fd.world(f, 2, fd.generators((1,)), 0.1, qd.QuadConfig())
+    build = lambda f: worlds.world(f, 2, fd.generators((1,)), 0.1, qd.QuadConfig())
     with pytest.raises(ValueError, match="corner_noise_px=0.5"):
         build(fd.Fidelity(pose_noise_calibrated=True, corner_noise_px=0.5))
     with pytest.raises(ValueError, match="flight_dropout=True"):
         build(fd.Fidelity(dropout_calibrated=True))
     with pytest.raises(ValueError, match=r"a real detector replaces R5's pose model \(a real detector R6's misses too\): set camera_misalignment_rad"):
         build(fd.Fidelity(real_detector=lambda *a: None, camera_misalignment_rad=0.01))
-    assert isinstance(build(fd.RUNGS["tag_pose_calibrated"]), fd.PerturbedWorld)   # misalignment is the law's own
+    assert isinstance(build(fd.RUNGS["tag_pose_calibrated"]), worlds.PerturbedWorld)   # misalignment is the law's own
 
 
 def test_fidelity_calibrated_constants_are_the_committed_fit_of_the_detector_grid():
@@ -1202,13 +1203,13 @@ def test_fidelity_bad_rung_names_the_value_and_the_rungs():
 
 def test_fidelity_world_is_the_nominal_one_when_the_rung_is_and_draws_nothing_for_it():
     cfg = qd.QuadConfig()
-    assert isinstance(fd.world(fd.NOMINAL, 3, None, 0.1, cfg), fd.NominalWorld)     # no generators needed
+    assert isinstance(worlds.world(fd.NOMINAL, 3, None, 0.1, cfg), worlds.NominalWorld)     # no generators needed
     rngs, fresh = fd.generators((5,)), fd.generators((5,))
-    assert isinstance(fd.world(fd.Randomised(("nominal",)), 3, rngs, 0.1, cfg), fd.NominalWorld)
+    assert isinstance(worlds.world(fd.Randomised(("nominal",)), 3, rngs, 0.1, cfg), worlds.NominalWorld)
     fresh["rung"].integers(1)                                            # the rung drawn is all it consumed
     assert all(rngs[k].bit_generator.state == fresh[k].bit_generator.state for k in fd.STREAMS)
-    w = fd.world(fd.Randomised(("wind_1.0",)), 3, rngs, 0.1, cfg)
-    assert isinstance(w, fd.PerturbedWorld) and w.fid == fd.RUNGS["wind_1.0"] and w.plant_cfg == cfg
+    w = worlds.world(fd.Randomised(("wind_1.0",)), 3, rngs, 0.1, cfg)
+    assert isinstance(w, worlds.PerturbedWorld) and w.fid == fd.RUNGS["wind_1.0"] and w.plant_cfg == cfg
 
 
 def test_fidelity_action_history_appends_the_last_actions_newest_first():
@@ -3587,16 +3588,16 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
 # The import graph's layers: a module may import only modules of lower layers (the world never imports
 # the learner, the learner never the experiments); every module of the repository is listed here.
 LAYERS = {
-    "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "fidelity": 2, "uavtrack": 3,   # the world
-    "nets": 3, "td3": 4,                                                                        # the learner
-    "baselines": 4, "protocols": 4, "training": 5, "paper_tests": 6, "checkpoints": 6, "uavtrack_gym": 7,                                         # composed
-    "experiments": 8, "experiments.claims": 8, "experiments.store": 8, "experiments.provenance": 8,
-    "experiments.reference_td3": 8, "experiments.pack": 9, "experiments.reproduce": 10, "experiments.benchmark": 9, "experiments.animate": 9,
-    "experiments.verdicts": 9, "experiments.stability": 10, "experiments.design": 10, "experiments.figures": 10,
-    "experiments.verdict_checks": 11, "experiments.report": 12, "experiments.sensitivity": 13, "experiments.budget": 12,
-    "experiments.fidelity": 12, "experiments.protocol_search": 12, "experiments.calibration": 13, "experiments.detector": 8, "experiments.detector_grid": 10,
-    "experiments.engine": 9, "experiments.engine_study": 13, "experiments.realparts": 14,
-    "run_experiments": 13,                                                                      # the command line
+    "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "fidelity": 2, "worlds": 3, "uavtrack": 4,   # the world
+    "nets": 4, "td3": 5,                                                                        # the learner
+    "baselines": 5, "protocols": 5, "training": 6, "paper_tests": 7, "checkpoints": 7, "uavtrack_gym": 8,                                         # composed
+    "experiments": 9, "experiments.claims": 9, "experiments.store": 9, "experiments.provenance": 9,
+    "experiments.reference_td3": 9, "experiments.pack": 10, "experiments.reproduce": 11, "experiments.benchmark": 10, "experiments.animate": 10,
+    "experiments.verdicts": 10, "experiments.stability": 11, "experiments.design": 11, "experiments.figures": 11,
+    "experiments.verdict_checks": 12, "experiments.report": 13, "experiments.sensitivity": 14, "experiments.budget": 13,
+    "experiments.fidelity": 13, "experiments.protocol_search": 13, "experiments.calibration": 14, "experiments.detector": 9, "experiments.detector_grid": 11,
+    "experiments.engine": 10, "experiments.engine_study": 14, "experiments.realparts": 15,
+    "run_experiments": 14,                                                                      # the command line
 }
 
 

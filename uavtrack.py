@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import fidelity as fd
+import worlds
 import quad_dynamics as qd
 import rewards as rw
 from scenarios import EpisodeSet, EpisodeSource
@@ -108,12 +109,12 @@ class TrackingEnv:
 
     `fidelity` (fidelity.py: a Fidelity, a rung name or a Randomised) perturbs the world: latency,
     detection rate, odometry, wind, autopilot mismatch, tag pose, flight-driven dropout; the default
-    is today's simulator, bit for bit.  The perturbed world lives in fidelity.py: each reset builds
-    `world` (fidelity.world: a NominalWorld or a PerturbedWorld), which flies each control step,
+    is today's simulator, bit for bit.  The perturbed world lives in worlds.py: each reset builds
+    `world` (worlds.world: a NominalWorld or a PerturbedWorld), which flies each control step,
     takes each camera frame and reports the odometry; the env delegates those three to it.  The
     perturbations draw from generators of their own, seeded by reset(seed=) (or the constructor's seed).
     `draw_keys` (N,) ints make vehicles with equal keys meet equal random draws, the camera's
-    (TagDetector) and the perturbations' (fidelity.Perturbations): the gain searches fly every
+    (TagDetector) and the perturbations' (worlds.Perturbations): the gain searches fly every
     gain, and paper_tests.score_batch every policy, on the same draws.  `airframe` is the flight's step
     (quad_dynamics.step's signature; default quad_dynamics.step), e.g. a rigid-body engine's
     (experiments.engine.Engine.step).
@@ -158,8 +159,8 @@ class TrackingEnv:
         self.rel_acc = np.zeros((self.n, 3))
         if self.fidelity != fd.NOMINAL and self.fidelity_rngs is None:   # unseeded: spawned once from the env's stream
             self.fidelity_rngs = fd.generators((int(self.rng.integers(2 ** 63)),))
-        self.world = fd.world(self.fidelity, self.n, self.fidelity_rngs, self.cfg.dt_s, self.quad_cfg, self.draw_keys,
-                              self.airframe)
+        self.world = worlds.world(self.fidelity, self.n, self.fidelity_rngs, self.cfg.dt_s, self.quad_cfg, self.draw_keys,
+                                  self.airframe)
         self.prev_drone_vel = self.world.odometry(self._drone_vel_heading())
         self.last_detected = np.ones(self.n, bool)      # the first fix is a detection
         self.last_actions = np.zeros((self.n, 2 * self.cfg.action_history))   # newest first

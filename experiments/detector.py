@@ -255,9 +255,7 @@ def measure(drone_pos, roll, pitch, yaw, tag_center, rng: np.random.Generator, c
     body = np.stack([frame(pos[i], roll[i], pitch[i], yaw[i], tag[i], rngs[i], cfg, sensor, rates[i], vel[i])["body"]
                      for i in range(n)])
     rel_world = np.einsum("nij,nj->ni", rotation_matrix(roll, pitch, yaw), body)
-    cy, sy = np.cos(yaw), np.sin(yaw)                          # world -> heading frame (rotate by -yaw about z)
-    meas = np.stack([cy * rel_world[:, 0] + sy * rel_world[:, 1], -sy * rel_world[:, 0] + cy * rel_world[:, 1],
-                     rel_world[:, 2]], axis=-1)
+    meas = fd.to_heading(rel_world, yaw)
     return meas, np.isfinite(meas).all(axis=1)
 
 

@@ -163,13 +163,11 @@ def policy_of(label: str):
         return ut.pd_policy(ut.PDGains()), ("PD", "-", 0), ut.EnvConfig()
     if label == "PD-tuned":
         return ut.pd_policy(store.read_tuned_pd(GRID)), ("PD-tuned", "-", 0), ut.EnvConfig()
+    tuned = lambda rung, name: json.loads((GRID.parent / "fidelity" / rung / "tuned.json").read_text())[name]
     if label == LAG_PD:
-        gains = json.loads((GRID.parent / "fidelity" / "autopilot_0.5" / "tuned.json").read_text())["PD-retuned"]
-        return ut.pd_policy(ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in gains.items()})), \
-            (LAG_PD, "-", 0), ut.EnvConfig()
+        return ut.pd_policy(store.gains(ut.PDGains, tuned("autopilot_0.5", "PD-retuned"))), (LAG_PD, "-", 0), ut.EnvConfig()
     if label == "PID-tuned":
-        gains = json.loads((GRID.parent / "fidelity" / "nominal" / "tuned.json").read_text())["PID-tuned"]
-        pid = baselines.PIDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in gains.items()})
+        pid = store.gains(baselines.PIDGains, tuned("nominal", "PID-tuned"))
         return baselines.PIDPolicy(pid), ("PID-tuned", "-", 0), ut.EnvConfig()
     path = GRID / "runs" / label
     if not (path / "actor.pt").exists():
@@ -221,16 +219,24 @@ def retest(world: str, label: str, n_test: int, scenarios=sc.SCENARIOS, out: Pat
 
 # --------------------------------------------------------------------------- summary
 
-def mean_errors(path: Path) -> dict:
-    """{scenario: (mean E_y, mean E_z, exits)} of one re-test file."""
-    rows = store.read_rows(path)
+def means(rows: list) -> dict:
+    """{(agent, training, seed): {scenario: (mean E_y, mean E_z, exits, episodes)}} of result rows."""
     out = {}
-    for scenario in sc.SCENARIOS:
-        r = [x for x in rows if x["scenario"] == scenario]
-        if r:
-            out[scenario] = (np.mean([float(x["E_y"]) for x in r]), np.mean([float(x["E_z"]) for x in r]),
-                             sum(int(x["exited"]) for x in r), len(r))
-    return out
+    for r in rows:
+        out.setdefault((r["agent"], r["training"], str(r["seed"])), {}).setdefault(r["scenario"], []).append(r)
+    return {k: {s: (np.mean([float(x["E_y"]) for x in rs]), np.mean([float(x["E_z"]) for x in rs]),
+                    sum(int(x["exited"]) for x in rs), len(rs)) for s, rs in v.items()} for k, v in out.items()}
+
+
+def mean_errors(path: Path) -> dict:
+    """{scenario: (mean E_y, mean E_z, exits, episodes)} of one re-test file (one label's rows)."""
+    (cells,) = means(store.read_rows(path)).values()
+    return cells
+
+
+def cell_text(m) -> str:
+    """A mean cell as the summaries print it: 'E_y / E_z (exits/episodes)', or '–' for none."""
+    return "–" if m is None else f"{m[0]:.2f} / {m[1]:.2f} ({m[2]}/{m[3]})"
 
 
 def committed_diff(path: Path, committed: Path) -> float | None:
@@ -307,8 +313,7 @@ def summary(out: Path = OUT) -> str:
         for scenario in sc.SCENARIOS:
             c = [cells.get((w, lab, n_test), {}).get(scenario) for w in WORLDS]
             if any(c):
-                lines.append(f"| {lab} ({n_test}) | {scenario} | " + " | ".join(
-                    "–" if x is None else f"{x[0]:.2f} / {x[1]:.2f} ({x[2]}/{x[3]})" for x in c) + " |")
+                lines.append(f"| {lab} ({n_test}) | {scenario} | " + " | ".join(cell_text(x) for x in c) + " |")
     committed = GRID.parent / "paper" / "results.csv"
     diffs = {lab: committed_diff(out / f"engine_pointmass__{lab}__n32.csv", committed)
              for lab, n_test in keys if n_test == 32 and (out / f"engine_pointmass__{lab}__n32.csv").exists()}

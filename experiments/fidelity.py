@@ -21,6 +21,7 @@ EnvConfig.action_history) is labelled agent@rung(+hK), so it never pools with th
 from __future__ import annotations
 
 import argparse
+import collections
 import csv
 import itertools
 import sys
@@ -184,6 +185,18 @@ def engineer_claims() -> list:
             for a in ("MLAE", "CA", "C") for b in ("PD-retuned", "PID-tuned") for sc in paper_tests.SCENARIOS]
 
 
+def verdict_change(before: str, after: str) -> str:
+    """What became of a verdict: same, decided (inconclusive -> decided), lost (-> inconclusive), reversed
+    (holds <-> does not hold) or other."""
+    if after == before:
+        return "same"
+    if before == "inconclusive" and after not in ("inconclusive", "n/a"):
+        return "decided"
+    if after == "inconclusive":
+        return "lost"
+    return "reversed" if {before, after} == set(ORDERED) else "other"
+
+
 def survival(at: dict, rungs: list) -> list:
     """Per rung, what became of the verdicts decided in the nominal world: lines of a markdown table."""
     base = at["nominal"]
@@ -191,12 +204,10 @@ def survival(at: dict, rungs: list) -> list:
     lines = ["| rung | decided at nominal | same verdict | now inconclusive | reversed (holds ↔ does not hold) | "
              "other change | newly decided |", "|---|---|---|---|---|---|---|"]
     for r in rungs:
-        v = at[r]
-        same = sum(v[t] == base[t] for t in decided)
-        lost = sum(v[t] == "inconclusive" for t in decided)
-        rev = sum({v[t], base[t]} == set(ORDERED) for t in decided)
-        new = sum(base[t] == "inconclusive" and v[t] not in ("inconclusive", "n/a") for t in base)
-        lines.append(f"| {r} | {len(decided)} | {same} | {lost} | {rev} | {len(decided) - same - lost - rev} | {new} |")
+        got = collections.Counter(verdict_change(base[t], at[r][t]) for t in decided)
+        new = sum(verdict_change(base[t], at[r][t]) == "decided" for t in base)
+        lines.append(f"| {r} | {len(decided)} | {got['same']} | {got['lost']} | {got['reversed']} | {got['other']} | "
+                     f"{new} |")
     return lines
 
 

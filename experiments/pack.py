@@ -279,7 +279,8 @@ def main(argv=None) -> int:
     p.add_argument("--actors-from", metavar="DIR", help="the grid whose actors this one borrowed (--checkpoints-from)")
     p.add_argument("--unpack", action="store_true", help="restore runs/ (and the borrowed actors)")
     a = p.parse_args(argv)
-    try:
+
+    def body():
         for f in map(Path, a.folders):
             rung = (f / "baselines.csv").exists()
             if a.unpack:
@@ -288,10 +289,7 @@ def main(argv=None) -> int:
             else:
                 n = pack_rung(f) if rung else pack_grid(f, a.actors_from)
                 print(f"{f}: {n} files packed")
-    except store.UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return store.run_command(body)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ It reads what the studies measured and wrote, and recomputes nothing but means a
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import sys
 import time
@@ -31,7 +32,7 @@ import uavtrack as ut
 from tag_camera import CameraConfig
 from experiments import claims, detector, detector_grid, engine_study, figures, provenance, store, verdicts
 from experiments import fidelity as study
-from experiments.stability import ORDERED
+from experiments.engine_study import cell_text, means
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "results" / "realparts"
@@ -47,19 +48,6 @@ ENGINE_WORLDS = ("pointmass", "matched", "stock")
 
 
 # --------------------------------------------------------------------------- cells
-
-def means(rows: list) -> dict:
-    """{(agent, training, seed): {scenario: (mean E_y, mean E_z, exits, episodes)}} of result rows."""
-    out = {}
-    for r in rows:
-        out.setdefault((r["agent"], r["training"], str(r["seed"])), {}).setdefault(r["scenario"], []).append(r)
-    return {k: {s: (np.mean([float(x["E_y"]) for x in rs]), np.mean([float(x["E_z"]) for x in rs]),
-                    sum(int(x["exited"]) for x in rs), len(rs)) for s, rs in v.items()} for k, v in out.items()}
-
-
-def cell(m) -> str:
-    return "–" if m is None else f"{m[0]:.2f} / {m[1]:.2f} ({m[2]}/{m[3]})"
-
 
 def engine_cells() -> dict:
     """{label: {world: {scenario: mean cell}}} of the engine study's 32-episode re-tests."""
@@ -88,23 +76,13 @@ def claim_list(cells: dict) -> list:
 def changes(cells: dict, old: str, new: str, claim_list_: list) -> dict:
     """What the rung `new` does to the verdicts of `old`: counts of same, newly decided, lost (to
     inconclusive), reversed (holds <-> does not hold) and other changes, over the claims judged at both."""
-    out = dict.fromkeys(("claims", "same", "decided", "lost", "reversed", "other"), 0)
+    out = collections.Counter()
     for c in claim_list_:
         a, b = study.verdict_of(cells[old], c), study.verdict_of(cells[new], c)
-        if "n/a" in (a, b):
-            continue
-        out["claims"] += 1
-        if a == b:
-            out["same"] += 1
-        elif a == "inconclusive":
-            out["decided"] += 1
-        elif b == "inconclusive":
-            out["lost"] += 1
-        elif {a, b} == set(ORDERED):
-            out["reversed"] += 1
-        else:
-            out["other"] += 1
-    return out
+        if "n/a" not in (a, b):
+            out["claims"] += 1
+            out[study.verdict_change(a, b)] += 1
+    return {k: out[k] for k in ("claims", "same", "decided", "lost", "reversed", "other")}
 
 
 # --------------------------------------------------------------------------- summary
@@ -249,7 +227,7 @@ def engine_section() -> list:
             if mt is not None:
                 agree = engine_study.agrees(mt[0], pm[0]) and engine_study.agrees(mt[1], pm[1])
                 held, total, ok = held + agree, total + 1, "yes" if agree else "**no**"
-            L.append(f"| {label} | {scenario} | {cell(pm)} | {cell(mt)} | {ok} | {cell(st)} |")
+            L.append(f"| {label} | {scenario} | {cell_text(pm)} | {cell_text(mt)} | {ok} | {cell_text(st)} |")
     return L + ["", f"The matched engine agrees in {held} of {total} label × scenario cells.", ""]
 
 
@@ -317,7 +295,7 @@ def detector_section() -> list:
             if a is not None:
                 diffs.append((b[0] - a[0], b[1] - a[1]))
             name = key[0] if key[1] == "-" else f"{key[0]}-{key[1]}-s{key[2]}"
-            L.append(f"| {name} | {scenario} | {cell(a)} | {cell(b)} | {diff} |")
+            L.append(f"| {name} | {scenario} | {cell_text(a)} | {cell_text(b)} | {diff} |")
     if diffs:
         dy, dz = np.abs(np.array(diffs)).T
         L += ["", f"Over the {len(diffs)} label × scenario cells the real detector moves mean E_y by {np.median(dy):.2f} cm "
@@ -376,15 +354,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--time", action="store_true", help="time a detector frame and a re-test first (the extras)")
     a = p.parse_args(argv)
-    try:
+
+    def body():
         if a.time:
             store.write_json(OUT / "timing.json", {k: round(v, 4) if isinstance(v, float) else v
                                                    for k, v in measure_time().items()})
         print(summary())
-    except (ImportError, store.UsageError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return store.run_command(body, (ImportError,))
 
 
 if __name__ == "__main__":

@@ -77,12 +77,7 @@ def main(argv=None) -> int:
     p.add_argument("committed", type=Path, help="the results folder the runs were committed in")
     p.add_argument("here", type=Path, help="the same runs re-tested (or retrained) on this machine")
     a = p.parse_args(argv)
-    try:
-        print(render(compare(a.committed, a.here), a.committed, a.here))
-    except store.UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return store.run_command(lambda: print(render(compare(a.committed, a.here), a.committed, a.here)))
 
 
 if __name__ == "__main__":

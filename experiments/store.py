@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 import checkpoints
@@ -246,13 +247,29 @@ def adopt_checkpoint(source: RunDir, run: RunDir, settings: dict) -> None:
             atomic_write(dst, lambda tmp, src=src: Path(tmp).write_bytes(src.read_bytes()))
 
 
+def run_command(body, errors: tuple = ()) -> int:
+    """A command's exit status: run `body()`; a UsageError (or one of `errors`) becomes one line
+    'error: ...' on stderr and status 2, else 0."""
+    try:
+        body()
+    except (UsageError, *errors) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def gains(cls, values: dict):
+    """A gains dataclass (uavtrack.PDGains, baselines.PIDGains) from its JSON dict: lists back to tuples."""
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
 def read_tuned_pd(folder) -> ut.PDGains | None:
     """A grid's tuned PD (runs/baselines/tuned_pd.json, written by run_experiments.fly_baselines), None
     if the grid has none."""
     path = Path(folder) / "runs" / "baselines" / "tuned_pd.json"
     if not path.exists():
         return None
-    return ut.PDGains(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(path.read_text()).items()})
+    return gains(ut.PDGains, json.loads(path.read_text()))
 
 
 def check_baselines(base: RunDir, n_test: int, protocol: str = "nominal") -> None:
