@@ -306,13 +306,6 @@ def calibrated_pose_error(normal, range_m, fid: Fidelity, R_believed, R_camera, 
     return np.einsum("nij,nj->ni", R_believed, c_cam + std * normal) - rel_world
 
 
-def to_heading(v_world, yaw):
-    """World-frame vectors (N, 3) in the level heading frame (rotated by -yaw about z)."""
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.stack([cy * v_world[:, 0] + sy * v_world[:, 1], -sy * v_world[:, 0] + cy * v_world[:, 1],
-                     v_world[:, 2]], -1)
-
-
 def camera_attitude(roll, pitch, yaw, misalignment):
     """The misaligned camera's Euler angles and rotation matrix (N, 3, 3)."""
     r, p, y = roll + misalignment[:, 0], pitch + misalignment[:, 1], yaw + misalignment[:, 2]

@@ -106,6 +106,14 @@ def rotation_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.
     return R
 
 
+def to_heading(v_world: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """World-frame vectors (N, 3) in the level heading frame (rotated by -yaw about z)."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    out = v_world.copy()
+    out[:, 0], out[:, 1] = cy * v_world[:, 0] + sy * v_world[:, 1], -sy * v_world[:, 0] + cy * v_world[:, 1]
+    return out
+
+
 @lru_cache(maxsize=None)
 def _substep_weights(n_sub: int, dt: float, cfg: QuadConfig):
     """Powers and sums that unroll n_sub substeps of the lags and of semi-implicit Euler.

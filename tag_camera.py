@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from quad_dynamics import rotation_matrix
+from quad_dynamics import rotation_matrix, to_heading
 
 
 @dataclass(frozen=True)
@@ -145,7 +145,7 @@ class TagDetector:
         the calibrated pose law), which replaces this model's geometric detection and Gaussian
         noise; the channel's misses still apply and every draw is still made.
         """
-        cfg, n = self.cfg, drone_pos.shape[0]
+        cfg = self.cfg
         u = self._draw(self.rng.random(self.m))
         self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
         rel_world = tag_center - drone_pos
@@ -154,10 +154,7 @@ class TagDetector:
         detected = ~self.channel_bad & seen
         if blocked is not None:
             detected &= ~blocked
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        rel_heading = rel_world.copy()                                 # rotate by -yaw about z
-        rel_heading[:, 0] = cy * rel_world[:, 0] + sy * rel_world[:, 1]
-        rel_heading[:, 1] = -sy * rel_world[:, 0] + cy * rel_world[:, 1]
+        rel_heading = to_heading(rel_world, yaw)
         sigma = cfg.noise_base_m + cfg.noise_per_m * dist
         noisy = rel_heading + sigma[:, None] * self._draw(self.rng.standard_normal((self.m, 3)))
         if solved is not None:

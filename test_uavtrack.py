@@ -1101,7 +1101,7 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
     quad = world.fly(start, np.zeros((n, 3)), np.zeros(n))
     meas, detected = world.camera_frame(camera.TagDetector(n, cam_cfg, np.random.default_rng(0)), quad, tag, 1)
     assert detected.all()
-    std = (meas - fd.to_heading(tag - quad.pos, quad.yaw)).std(axis=0)
+    std = (meas - qd.to_heading(tag - quad.pos, quad.yaw)).std(axis=0)
     np.testing.assert_allclose(std, [fd.pose_std(1.5, fid.pose_std_depth_abc)] + [fd.pose_std(1.5, fid.pose_std_lateral_abc)] * 2,
                                rtol=0.05)
 

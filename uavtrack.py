@@ -242,10 +242,7 @@ class TrackingEnv:
 
     def _drone_vel_heading(self) -> np.ndarray:
         """The UAV's own velocity in the heading frame, (N, 3)."""
-        v, cy, sy = self.quad.vel, np.cos(self.quad.yaw), np.sin(self.quad.yaw)
-        out = v.copy()
-        out[:, 0], out[:, 1] = cy * v[:, 0] + sy * v[:, 1], -sy * v[:, 0] + cy * v[:, 1]
-        return out
+        return qd.to_heading(self.quad.vel, self.quad.yaw)
 
     def observation(self) -> np.ndarray:
         """O_t (Sec. III.C): relative position, velocity, acceleration in x, y, z, (N, 9)."""

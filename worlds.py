@@ -208,7 +208,7 @@ class PerturbedWorld:
             (r, pt, y), R_camera = fd.camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)
             err = fd.calibrated_pose_error(p.pose_normal(), np.sqrt(np.sum(rel * rel, axis=1)), fid,
                                            rotation_matrix(q.roll, q.pitch, q.yaw), R_camera, rel)
-            solved = (fd.to_heading(rel + err, q.yaw), tag_visible(q.pos, q.roll, q.pitch, q.yaw, tag, cam))
+            solved = (qd.to_heading(rel + err, q.yaw), tag_visible(q.pos, q.roll, q.pitch, q.yaw, tag, cam))
             return camera.measure(q.pos, q.roll, q.pitch, q.yaw, tag, blocked, None, solved)
         pose_error = None
         if fid.corner_noise_px or fid.camera_misalignment_rad:
@@ -216,7 +216,7 @@ class PerturbedWorld:
             pixels, _ = tag_corner_pixels(q.pos, r, pt, y, tag, cam)
             err = fd.tag_pose_error(pixels, p.corner_noise(), rotation_matrix(q.roll, q.pitch, q.yaw), R_camera,
                                     rel, cam.focal_px, 0.5 * cam.image_w_px, 0.5 * cam.image_h_px, cam.tag_side_m)
-            pose_error = fd.to_heading(err, q.yaw)
+            pose_error = qd.to_heading(err, q.yaw)
         return camera.measure(q.pos, q.roll, q.pitch, q.yaw, tag, blocked, pose_error)
 
     def odometry(self, v_true: np.ndarray) -> np.ndarray:

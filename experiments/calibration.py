@@ -216,7 +216,6 @@ def machine_check(nominal_csv: Path, fidelity_nominal: Path) -> str:
 
 
 def summary(out: Path, command: str) -> str:
-    import rewards as rw
     from experiments.fidelity import verdict_of, verdict_table
     rows = read_scenarios(out / "scenarios.csv")
     fit = store.read_csv(out / "fit.csv")

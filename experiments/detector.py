@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import fidelity as fd
-from quad_dynamics import rotation_matrix
+from quad_dynamics import rotation_matrix, to_heading
 from tag_camera import CameraConfig, tag_corner_pixels
 
 INSTALL = "pip install --no-deps -r requirements-real.txt"   # the extras' install command: PyFlyt declares numpy<2 (see the file)
@@ -255,7 +255,7 @@ def measure(drone_pos, roll, pitch, yaw, tag_center, rng: np.random.Generator, c
     body = np.stack([frame(pos[i], roll[i], pitch[i], yaw[i], tag[i], rngs[i], cfg, sensor, rates[i], vel[i])["body"]
                      for i in range(n)])
     rel_world = np.einsum("nij,nj->ni", rotation_matrix(roll, pitch, yaw), body)
-    meas = fd.to_heading(rel_world, yaw)
+    meas = to_heading(rel_world, yaw)
     return meas, np.isfinite(meas).all(axis=1)
 
 

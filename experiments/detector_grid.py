@@ -275,8 +275,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
     a.plot(rr, 1 - fd.ramp(rr, *f["range_ok_fail_m"]), "k-", label="fit ramp %.2f / %.2f m" % tuple(f["range_ok_fail_m"]))
     a.plot(rr, 1 - fd.ramp(rr, fid.range_ok_m, fid.range_fail_m), "C3--", label="fidelity R6: 1.5 / 6 m")
     a.plot(rr, (rr <= tc.range_max_m).astype(float), "C0:", label="tag_camera: geometric, to 6 m")
-    cell = apparent_cell
-    a.plot(rr, 1 - fd.ramp(cell(rr, 0.0), *f["apparent_cell_ok_fail_px"]), color="0.5", lw=2, alpha=0.6,
+    a.plot(rr, 1 - fd.ramp(apparent_cell(rr, 0.0), *f["apparent_cell_ok_fail_px"]), color="0.5", lw=2, alpha=0.6,
            label="fit in the apparent cell: %.2f / %.2f px" % tuple(f["apparent_cell_ok_fail_px"]))
     a.set(xlabel="range (m)", ylabel="detection probability", title="range")
     a.legend(fontsize=7)
@@ -285,7 +284,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
     for r_, col in ((1.0, "C0"), (2.0, "C1"), (3.0, "C2"), (5.0, "C4")):
         cs = default_cells(rows, "pose", range_m=r_, offset_deg=0.0)
         a.plot([c["view_angle_deg"] for c in cs], [c["p_detect"] for c in cs], "o", color=col, label=f"detector {r_:g} m")
-        a.plot(aa, 1 - fd.ramp(cell(r_, aa), *f["apparent_cell_ok_fail_px"]), "-", color=col, lw=2, alpha=0.4)
+        a.plot(aa, 1 - fd.ramp(apparent_cell(r_, aa), *f["apparent_cell_ok_fail_px"]), "-", color=col, lw=2, alpha=0.4)
         a.plot(aa, (1 - fd.ramp(aa, *f["view_angle_ok_fail_deg"])) * (1 - fd.ramp(r_, *f["range_ok_fail_m"])), "--",
                color=col, lw=0.8)
     a.plot([], [], "k--", lw=0.8, label="fit angle x range ramps (%.0f / %.0f deg)" % tuple(f["view_angle_ok_fail_deg"]))
@@ -345,7 +344,6 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
     tc, fid = CameraConfig(), fd.Fidelity()
     h = f["head_on_1.5m"]
     today = f["today_at_1.5m"]
-    lat15 = lateral_std(h)
     poly = lambda abc, r: abc[0] + abc[1] * r + abc[2] * r * r
     n_frames = int(sum(r["frames"] for r in rows))
     by_sweep = {s: sum(1 for r in rows if r["sweep"] == s) for s in dict.fromkeys(r["sweep"] for r in rows)}
@@ -441,7 +439,7 @@ def main(argv=None) -> None:
         recorded = json.loads(fit_json.read_text()).get("measure_ms_per_vehicle_frame") if fit_json.exists() else None
         f["measure_ms_per_vehicle_frame"] = measure_time() if a.time or recorded is None else recorded
         f["sensor"] = asdict(SENSOR)
-        (a.out / "detector_fit.json").write_text(json.dumps(f, indent=1) + "\n")
+        fit_json.write_text(json.dumps(f, indent=1) + "\n")
         figure(rows, f, a.out / "detector_fit.png")
         write_summary(rows, f, a.out)
 

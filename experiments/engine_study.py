@@ -35,7 +35,7 @@ import scenarios as sc
 import uavtrack as ut
 from experiments import engine as eng
 from experiments import provenance, store
-from experiments.fidelity import actor_of
+from experiments.fidelity import actor_of, tuned_pd
 from experiments.store import RESULT_FIELDS, RunDir
 
 OUT = Path(__file__).resolve().parent.parent / "results" / "realparts"
@@ -162,7 +162,7 @@ def policy_of(label: str):
     if label == "PD":
         return ut.pd_policy(ut.PDGains()), ("PD", "-", 0), ut.EnvConfig()
     if label == "PD-tuned":
-        return ut.pd_policy(store.read_tuned_pd(GRID)), ("PD-tuned", "-", 0), ut.EnvConfig()
+        return ut.pd_policy(tuned_pd(GRID)), ("PD-tuned", "-", 0), ut.EnvConfig()
     tuned = lambda rung, name: json.loads((GRID.parent / "fidelity" / rung / "tuned.json").read_text())[name]
     if label == LAG_PD:
         return ut.pd_policy(store.gains(ut.PDGains, tuned("autopilot_0.5", "PD-retuned"))), (LAG_PD, "-", 0), ut.EnvConfig()
@@ -230,8 +230,10 @@ def means(rows: list) -> dict:
 
 def mean_errors(path: Path) -> dict:
     """{scenario: (mean E_y, mean E_z, exits, episodes)} of one re-test file (one label's rows)."""
-    (cells,) = means(store.read_rows(path)).values()
-    return cells
+    found = means(store.read_rows(path))
+    if len(found) != 1:
+        raise store.UsageError(f"{path} holds the rows of {len(found)} labels, not one: re-test it")
+    return next(iter(found.values()))
 
 
 def cell_text(m) -> str:
@@ -251,16 +253,24 @@ def committed_diff(path: Path, committed: Path) -> float | None:
     return max(abs(float(a[k]) - float(b[k])) for a, b in pairs for k in ("E_y", "E_z"))
 
 
-def agrees(e_engine: float, e_point: float) -> bool:
-    return abs(e_engine - e_point) <= max(TOLERANCE_REL * e_point, TOLERANCE_CM)
+def agrees(engine: tuple, point: tuple) -> bool:
+    """An engine's mean cell agrees with the point mass's: E_y and E_z each within TOLERANCE_REL or
+    TOLERANCE_CM (the larger) of it."""
+    return all(abs(e - p) <= max(TOLERANCE_REL * p, TOLERANCE_CM) for e, p in zip(engine[:2], point[:2]))
+
+
+def retest_cells(out: Path = OUT) -> dict:
+    """{(world, label, episodes): {scenario: mean cell}} of every re-test file engine_<world>__<label>__n<n>.csv."""
+    found = {}
+    for p in sorted(out.glob("engine_*__*.csv")):
+        world, label, n = p.stem.removeprefix("engine_").split("__")
+        found[(world, label, int(n.removeprefix("n")))] = mean_errors(p)
+    return found
 
 
 def summary(out: Path = OUT) -> str:
     files = sorted(out.glob("engine_*__*.csv"))
-    cells = {}
-    for p in files:                                        # engine_<world>__<label>__n<n>.csv
-        world, label, n = p.stem.removeprefix("engine_").split("__")
-        cells[(world, label, int(n.removeprefix("n")))] = mean_errors(p)
+    cells = retest_cells(out)
     keys = sorted({(lab, n) for _, lab, n in cells}, key=lambda k: (k[1], k[0] != "PD", k[0]))
     lags = json.loads((out / "engine_lags.json").read_text()) if (out / "engine_lags.json").exists() else None
     timing = {p.name.removeprefix("engine_").removesuffix(".timing.json"): json.loads(p.read_text())
@@ -304,7 +314,7 @@ def summary(out: Path = OUT) -> str:
         for scenario in sc.SCENARIOS:
             if scenario in pm and scenario in mt:
                 (py, pz, _, n), (my, mz, _, _) = pm[scenario], mt[scenario]
-                ok = agrees(my, py) and agrees(mz, pz)
+                ok = agrees(mt[scenario], pm[scenario])
                 lines.append(f"| {lab} | {scenario} | {n} | {py:.2f} | {my:.2f} | {pz:.2f} | {mz:.2f} | "
                              f"{'yes' if ok else 'no'} |")
     lines += ["", "## Re-tests: mean E_y / E_z (cm) and exits, per world", "",

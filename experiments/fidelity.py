@@ -26,6 +26,7 @@ import csv
 import itertools
 import sys
 import time
+import dataclasses
 from dataclasses import asdict
 from pathlib import Path
 
@@ -80,13 +81,14 @@ def retest_runs(runs: list, rung: str, n_test: int) -> list:
 
 def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
     """(rows, gains) of the four baselines on a rung: the paper's PD, the grid's tuned PD, and the PD
-    and PID tuned in the rung (in the nominal world for the real detector's rung: its gain searches
-    would fly every gain through the detector)."""
-    world = "nominal" if rung == detector.RUNG_NAME else rung
-    retuned, pid = baselines.tune_pd(fidelity=world), baselines.tune_pid(fidelity=world)
+    and PID tuned in the rung's world without its real detector, if it has one (for detector_apriltag
+    the nominal world: the gain searches would fly every gain through the detector)."""
+    world = spec(rung)
+    search = dataclasses.replace(world, real_detector=None) if isinstance(world, fd.Fidelity) else world
+    retuned, pid = baselines.tune_pd(fidelity=search), baselines.tune_pid(fidelity=search)
     policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), baselines.PIDPolicy(pid))
     batch = paper_tests.score_batch(list(policies), [(label, "-", 0) for label in BASELINE_LABELS], n_test,
-                                    fidelity=spec(rung))
+                                    fidelity=world)
     return [row for rows in batch for row in rows], {"PD-tuned": asdict(tuned), "PD-retuned": asdict(retuned), "PID-tuned": asdict(pid)}
 
 
@@ -94,10 +96,8 @@ def rung_rows(d: Path) -> list:
     """A rung's rows: its baselines' and every re-tested run's (each test episode once)."""
     rows = store.read_rows(d / "baselines.csv")
     for stem, lines in pack.rung_files(d).items():
-        got = list(csv.DictReader(ln.decode() for ln in lines))
-        if not got or list(got[0]) != RESULT_FIELDS:
-            raise store.UsageError(f"{d}: the rows of {stem} were written by an incompatible version of uavtrack")
-        rows += got
+        rows += store.checked_rows(list(csv.DictReader(ln.decode() for ln in lines)), f"{d}: the rows of {stem}",
+                                   f"delete {d} and re-test the rung")
     store.check_unique_episodes(rows, d)
     return rows
 
@@ -110,6 +110,8 @@ def tuned_pd(grid: Path) -> ut.PDGains:
 
 def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None = None) -> None:
     """Every rung x (run with an actor in `grids`) x baselines, skipping the files already written."""
+    for rung in rungs:
+        spec(rung)                                # a bad name or a missing extra stops before anything is flown
     found = [RunDir(p.parent) for g in grids for p in sorted((Path(g) / "runs").glob("*/actor.pt"))
              if runs is None or p.parent.name in runs]
     if not found:
@@ -117,7 +119,6 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
                                "(train the grid first, or give --grid a results folder with actors)")
     tuned = tuned_pd(Path(grids[0]))
     for rung in rungs:
-        spec(rung)                                # a bad name or a missing extra stops before anything is flown
         d = out / rung
         (d / "runs").mkdir(parents=True, exist_ok=True)
         t0, done = time.perf_counter(), 0
@@ -357,27 +358,22 @@ def main(argv=None) -> int:
     p.add_argument("--no-summary", action="store_true",
                    help="re-test only, no summary.md (a spot re-test, one seed an agent: too few for verdicts)")
     a = p.parse_args(argv)
-    try:
-        for r in a.rungs:
-            spec(r)
-        if a.n_test < 1:
-            raise ValueError(f"--n-test must be positive, got {a.n_test}")
-    except (ValueError, store.UsageError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    import torch
-    torch.set_num_threads(1)                  # small matmuls: one thread is fastest, and leaves a core free
     out = Path(a.out)
     command = "python -m experiments.fidelity " + " ".join(argv if argv is not None else sys.argv[1:])
-    if not a.summary_only:
-        try:
+
+    def body():
+        for r in a.rungs:                     # a bad name stops here; a missing extra before anything is flown
+            if r != detector.RUNG_NAME:
+                fd.resolve(r)
+        if a.n_test < 1:
+            raise ValueError(f"--n-test must be positive, got {a.n_test}")
+        import torch
+        torch.set_num_threads(1)              # small matmuls: one thread is fastest, and leaves a core free
+        if not a.summary_only:
             retest(a.grid, a.rungs, out, a.n_test, a.runs)
-        except store.UsageError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-    if not a.no_summary:
-        print(summary(out, a.rungs, command))
-    return 0
+        if not a.no_summary:
+            print(summary(out, a.rungs, command))
+    return store.run_command(body, (ValueError,))
 
 
 if __name__ == "__main__":

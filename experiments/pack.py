@@ -199,7 +199,7 @@ def pack_rung(d) -> int:
     if any(b"run," + lines[0] != header for lines in files.values()):
         raise store.UsageError(f"{d}: its run files have other columns")
     body = [header] + [f"{stem},".encode() + ln for stem, lines in files.items() for ln in lines[1:]]
-    if split_rung(body) != files:
+    if split_rung(b"".join(body).splitlines(keepends=True)) != files:
         raise store.UsageError(f"{d}: its run files would not unpack byte for byte: nothing packed")
     store.atomic_write(d / RUNG_ROWS, lambda tmp: Path(tmp).write_bytes(b"".join(body)))
     for p in loose:
@@ -210,6 +210,8 @@ def pack_rung(d) -> int:
 
 def unpack_rung(d) -> None:
     d = Path(d)
+    if not (d / RUNG_ROWS).exists():
+        raise store.UsageError(f"{d} is not packed (it has no {RUNG_ROWS})")
     files = rung_files(d)
     (d / "runs").mkdir(exist_ok=True)
     for stem, lines in files.items():
@@ -249,15 +251,16 @@ def problems(folder) -> list:
     folder = Path(folder)
     index = json.loads((folder / INDEX).read_text())
     out = [] if index.get("format") == PACK_FORMAT else [f"{INDEX}: format {index.get('format')!r}"]
-    for merged_name, f in ((m, f) for f, m in ROW_FILES.items()):
-        n = len(lines_of(folder / merged_name)) - 1
+    merged = {name: lines_of(folder / name) for name in ROW_FILES.values()}
+    for f, merged_name in ROW_FILES.items():
+        n = len(merged[merged_name]) - 1
         blocks = sorted(tuple(e[f]) for e in index["runs"].values() if f in e)
         edges = [0] + [x for ab in blocks for x in ab] + [n]
         if any(edges[i] != edges[i + 1] for i in range(0, len(edges), 2)):
             out.append(f"{merged_name}: its {n} rows are not the runs' blocks one after the other")
     # the leading columns as written (agent, training, seed; run): names of ours, never quoted
-    rows = [tuple(ln.decode().split(",", 3)[:3]) for ln in lines_of(folder / "results.csv")[1:]]
-    curves = [ln.decode().split(",", 1)[0] for ln in lines_of(folder / "curves.csv")[1:]]
+    rows = [tuple(ln.decode().split(",", 3)[:3]) for ln in merged["results.csv"][1:]]
+    curves = [ln.decode().split(",", 1)[0] for ln in merged["curves.csv"][1:]]
     for name, e in index["runs"].items():
         a, b = e.get("episodes.csv", (0, 0))
         labels = set(rows[a:b])

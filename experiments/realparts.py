@@ -44,6 +44,7 @@ N_TEST = paper_tests.N_TEST_EPISODES
 REPLACES = (("tag_pose_0.5", "tag_pose_calibrated"), ("dropout_flight", "dropout_calibrated"),
             ("dropout_flight_slow", "dropout_calibrated_slow"), ("realistic", "realistic_calibrated"))
 BEYOND = ("nominal", "autopilot_0.5")       # the measured stock lag, beyond the ladder's 0.3 s
+LADDER_RUNGS = tuple(r for pair in (*REPLACES, BEYOND) for r in pair)
 ENGINE_WORLDS = ("pointmass", "matched", "stock")
 
 
@@ -52,10 +53,9 @@ ENGINE_WORLDS = ("pointmass", "matched", "stock")
 def engine_cells() -> dict:
     """{label: {world: {scenario: mean cell}}} of the engine study's 32-episode re-tests."""
     out = {}
-    for p in sorted(OUT.glob("engine_*__*__n32.csv")):
-        world, label, _ = p.stem.removeprefix("engine_").split("__")
-        if world in ENGINE_WORLDS:
-            out.setdefault(label, {})[world] = engine_study.mean_errors(p)
+    for (world, label, n), cell in engine_study.retest_cells(OUT).items():
+        if world in ENGINE_WORLDS and n == N_TEST:
+            out.setdefault(label, {})[world] = cell
     return out
 
 
@@ -88,9 +88,9 @@ def changes(cells: dict, old: str, new: str, claim_list_: list) -> dict:
 # --------------------------------------------------------------------------- summary
 
 def inputs() -> list:
-    files = [OUT / "detector_fit.json", *sorted(OUT.glob("engine_*__*__n32.csv"))]
+    files = [OUT / "detector_grid.csv", OUT / "detector_fit.json", *sorted(OUT.glob(f"engine_*__*__n{N_TEST}.csv"))]
     here = sorted(HERE.iterdir()) if HERE.is_dir() else []
-    files += [p for d in (SPOT / detector.RUNG_NAME, SPOT / "nominal", *here, *(LADDER / r for pair in (*REPLACES, BEYOND) for r in dict.fromkeys(pair)))
+    files += [p for d in (SPOT / detector.RUNG_NAME, SPOT / "nominal", *here, *(LADDER / r for r in LADDER_RUNGS))
               for p in (d / "baselines.csv", d / "runs.csv") if p.exists()]
     if (OUT / "timing.json").exists():
         files.append(OUT / "timing.json")
@@ -124,14 +124,17 @@ def head_on_table(fit: dict) -> list:
 
 def summary() -> str:
     fit = json.loads((OUT / "detector_fit.json").read_text())
+    grid = store.read_csv(OUT / "detector_grid.csv")
     fid = fd.Fidelity()
+    eng = engine_cells()
+    spot = tuple(map(means, spot_rows())) if (SPOT / detector.RUNG_NAME / "baselines.csv").exists() else None
     L = ["# The cheap world model against the real parts", "",
          "Made by `python -m experiments.realparts` (experiments/realparts.py) from the studies' committed "
          "measurements; each section names the command that made them.", "",
          provenance.inputs_line(inputs(), OUT), "",
          "## The camera model against a real detector", "",
          "`python -m experiments.detector_grid --grid --fit`: "
-         f"{sum(1 for _ in open(OUT / 'detector_grid.csv')) - 1} cells of 30 rendered frames over range, view angle, "
+         f"{len(grid)} cells of {'/'.join(sorted({r['frames'] for r in grid}))} rendered frames over range, view angle, "
          "blur, motion, pixel noise and detector settings (detector_summary.md has the grid's tables and the "
          "figure detector_fit.png).", ""]
     L += head_on_table(fit)
@@ -152,10 +155,10 @@ def summary() -> str:
           f"{fid.blur_fail_cells * fit['cell_px_at_1.5m']:.1f} px at 1.5 m) | {fid.blur_ok_px:g}–{fid.blur_fail_px:g} px "
           "at any range |", ""]
     L += changes_section()
-    L += engine_section()
-    L += detector_section()
+    L += engine_section(eng)
+    L += detector_section(spot)
     L += timing_section()
-    if figure(OUT / "agreement.png"):
+    if figure(OUT / "agreement.png", eng, spot):
         L += ["![agreement](agreement.png)", ""]
     md = "\n".join(L) + "\n"
     store.atomic_write(OUT / "summary.md", lambda tmp: Path(tmp).write_text(md))
@@ -163,16 +166,17 @@ def summary() -> str:
 
 
 def changes_section() -> list:
-    rungs = [r for pair in (*REPLACES, BEYOND) for r in pair]
-    if not all((LADDER / r / "baselines.csv").exists() for r in rungs):
-        return ["## What the calibration changes", "", "Not yet: re-test the calibrated rungs (`python -m "
-                "experiments.fidelity --grid results/paper20 results/fidelity/arms/* --rungs "
-                + " ".join(r for _, r in REPLACES) + "`).", ""]
-    cells = {r: verdicts.Cells(study.rung_rows(LADDER / r)) for r in rungs}
+    new = [r for _, r in (*REPLACES, BEYOND)]
+    command = ("`python -m experiments.fidelity --grid results/paper20 results/fidelity/arms/* --rungs "
+               + " ".join(new) + "`")
+    if not all((LADDER / r / "baselines.csv").exists() for r in LADDER_RUNGS):
+        return ["## What the calibration changes", "", f"Not yet: re-test the calibrated rungs ({command}).", ""]
+    rows = {r: study.rung_rows(LADDER / r) for r in LADDER_RUNGS}
+    cells = {r: verdicts.Cells(rows[r]) for r in LADDER_RUNGS}
+    actors = len({(x["agent"], x["training"], x["seed"]) for x in rows[new[0]] if x["training"] != "-"})
     claim_list_ = claim_list(cells)
     L = ["## What the calibration changes in the ladder's verdicts", "",
-         "`python -m experiments.fidelity --grid results/paper20 results/fidelity/arms/* --rungs "
-         + " ".join(r for _, r in (*REPLACES, BEYOND)) + "` (365 actors and four baselines, "
+         command + f" ({actors} actors and four baselines, "
          f"{N_TEST} episodes a scenario; the guessed rungs stay as named readings). Every claim the fidelity study "
          "judges (the paper's, against the baselines tuned in the rung, the retrained arms'), at the guessed rung "
          f"and at its calibrated one; last, the nominal world against {BEYOND[1]}, the stock autopilot's measured "
@@ -183,7 +187,6 @@ def changes_section() -> list:
         c = changes(cells, old, new, claim_list_)
         L.append(f"| {old} → {new} | {c['claims']} | {c['same']} | {c['decided']} | {c['lost']} | {c['reversed']} | "
                  f"{c['other']} |")
-    rungs = list(dict.fromkeys(rungs))
     here = sorted(d.name for d in HERE.iterdir() if (d / "baselines.csv").exists()) if HERE.is_dir() else []
     if here:
         L += ["", "The guessed rungs' committed rows of seeds 14–19 were made on another instruction-set path "
@@ -198,17 +201,17 @@ def changes_section() -> list:
             L.append(f"| {r} | {c['claims']} | {c['same']} | {c['decided']} | {c['lost']} | {c['reversed']} | "
                      f"{c['other']} |")
     L += ["", "The cells (E_y / E_z, cm; the grid's cell: the median over seeds of each seed's median, "
-          "verdicts.Cells.point):", "", "| cell | " + " | ".join(rungs) + " |", "|---|" + "---|" * len(rungs)]
+          "verdicts.Cells.point):", "", "| cell | " + " | ".join(LADDER_RUNGS) + " |",
+          "|---|" + "---|" * len(LADDER_RUNGS)]
     for agent in ("PD", "PID-tuned", "C", "CA", "MLAE"):
         for scenario in paper_tests.SCENARIOS:
-            training = "F"
             L.append(f"| {agent if agent in study.BASELINE_LABELS else agent + '-F'}, {scenario} | " + " | ".join(
-                study.cell_text(cells[r], agent, training, scenario) for r in rungs) + " |")
+                study.cell_text(cells[r], agent, "F", scenario) for r in LADDER_RUNGS) + " |")
     return L + [""]
 
 
-def engine_section() -> list:
-    cells = engine_cells()
+def engine_section(cells: dict) -> list:
+    """The engine's cells (engine_cells) beside the point mass's."""
     if not cells:
         return []
     L = ["## The point mass against a rigid-body engine", "",
@@ -225,24 +228,24 @@ def engine_section() -> list:
                 continue
             ok = "–"
             if mt is not None:
-                agree = engine_study.agrees(mt[0], pm[0]) and engine_study.agrees(mt[1], pm[1])
+                agree = engine_study.agrees(mt, pm)
                 held, total, ok = held + agree, total + 1, "yes" if agree else "**no**"
             L.append(f"| {label} | {scenario} | {cell_text(pm)} | {cell_text(mt)} | {ok} | {cell_text(st)} |")
     return L + ["", f"The matched engine agrees in {held} of {total} label × scenario cells.", ""]
 
 
-def figure(path: Path) -> Path | None:
+def figure(path: Path, eng: dict, spot: tuple | None) -> Path | None:
     """agreement.png: each real part against the cheap model, cell by cell (mean E_y and E_z over the same
     episodes, one point per label x scenario x axis, log-log): the matched and the stock engine against the
-    point mass, the real detector against the camera model; the matched engine's tolerance shaded."""
+    point mass, the real detector against the camera model; the matched engine's tolerance shaded.
+    `eng`: engine_cells(); `spot`: the means of spot_rows() (real, cheap), or None."""
     pairs = []
-    eng = engine_cells()
     for world in ("matched", "stock"):
         pairs.append((f"{world} engine vs point mass", "point mass", [
             (w["pointmass"][s][k], w[world][s][k], s) for w in eng.values() if "pointmass" in w and world in w
             for s in sc.SCENARIOS if s in w["pointmass"] and s in w[world] for k in (0, 1)]))
-    if (SPOT / detector.RUNG_NAME / "baselines.csv").exists():
-        real, cheap = (means(r) for r in spot_rows())
+    if spot is not None:
+        real, cheap = spot
         pairs.append(("real detector vs camera model", "camera model", [
             (cheap[key][s][k], real[key][s][k], s) for key in real if key in cheap
             for s in paper_tests.SCENARIOS if s in real[key] and s in cheap[key] for k in (0, 1)]))
@@ -270,12 +273,11 @@ def figure(path: Path) -> Path | None:
     return figures.save(fig, path, "python -m experiments.realparts")
 
 
-def detector_section() -> list:
-    d = SPOT / detector.RUNG_NAME
-    if not (d / "baselines.csv").exists():
+def detector_section(spot: tuple | None) -> list:
+    """The detector rung's mean cells beside the cheap model's (`spot`: the means of spot_rows(), or None)."""
+    if spot is None:
         return []
-    real, cheap = spot_rows()
-    mr, mc = means(real), means(cheap)
+    mr, mc = spot
     L = ["## The real detector in the loop (rung detector_apriltag)", "",
          "`python -m experiments.fidelity --rungs detector_apriltag nominal --out results/realparts/spot --no-summary` with one seed of "
          "every agent × F/FM (s14), one of each retrained arm (s0) and the four baselines (the PD and PID 'tuned in "

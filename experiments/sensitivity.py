@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import report, store
-from experiments.design import design_effects, design_rows, headline, render_design
+from experiments import store
+from experiments.design import design_effects, design_rows, render_design
 import rewards as rw
 import paper_tests
 import training as trn

@@ -77,10 +77,14 @@ def read_csv(path: Path) -> list:
 
 def read_rows(path: Path) -> list:
     """Test rows (episodes.csv or results.csv), refused if their columns are not RESULT_FIELDS."""
-    rows = read_csv(path)
+    return checked_rows(read_csv(path), path, f"delete {path.parent} or use another --out")
+
+
+def checked_rows(rows: list, where, fix: str) -> list:
+    """Test rows read from `where`, refused (naming `fix`) if their columns are not RESULT_FIELDS."""
     if not rows or list(rows[0]) != RESULT_FIELDS:
-        raise UsageError(f"{path} was written by an incompatible version of uavtrack (columns "
-                         f"{list(rows[0]) if rows else 'none'}): delete {path.parent} or use another --out")
+        raise UsageError(f"{where} was written by an incompatible version of uavtrack (columns "
+                         f"{list(rows[0]) if rows else 'none'}): {fix}")
     return rows
 
 

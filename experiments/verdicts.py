@@ -121,7 +121,7 @@ class Cells:
         if n_boot % 40:
             raise ValueError(f"n_boot must be a multiple of 40 (LEVEL / 2 of it a whole replicate), not {n_boot}")
         self.resample, self.seed, self.n_boot, self.paired = tuple(resample), seed, n_boot, paired
-        data, seeds_of = {}, {}
+        data = {}
         for r in rows:
             e = {"y": float(r["E_y"]), "z": float(r["E_z"])}
             e["mean"] = 0.5 * (e["y"] + e["z"])
