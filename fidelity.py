@@ -5,8 +5,9 @@ odometry, no wind, an autopilot that is exactly the model, a tag pose with small
 dropout independent of the flight.  `Fidelity` names each departure in SI units; `RUNGS` are the
 named levels of the ladder (R1-R6 and `realistic`, the middle level of each at once; R5 and R6 also
 with the laws calibrated on a real detector, and a real detector itself through `real_detector`,
-decision 31).  `Fidelity()` is `nominal`, today's simulator bit for bit: the env then consumes the same random numbers and does
-the same arithmetic (tested), because every perturbation is skipped, not applied at zero.
+decision 31).  `Fidelity()` is `nominal`, today's simulator bit for bit: the env then consumes the
+same random numbers and does the same arithmetic (tested), because every perturbation is skipped,
+not applied at zero.
 
 Pure functions hold the formulas (latency split, OU gust step, pose solve, dropout laws, pose
 errors), and `generators` the perturbations' own random streams (one per process, kept apart from

@@ -1060,8 +1060,11 @@ def test_fidelity_calibrated_dropout_is_the_detector_law_in_the_apparent_cell_an
     a_mid = np.arccos(mid / cell(1.5))                                   # the view angle alone, at 1.5 m
     assert fd.flight_miss_probability(0.0, a_mid, 1.5, fid, f_px, L) == pytest.approx(0.5)
     # blur of 1.905 cells at 1.5 m (5.08 px a cell) is half way between 1.50 and 2.31 cells
+    assert cell(1.5) == pytest.approx(5.085, abs=1e-3)
     rate = 0.5 * (fid.blur_ok_cells + fid.blur_fail_cells) * cell(1.5) / (f_px * fid.exposure_s)
     assert fd.flight_miss_probability(rate, 0.0, 1.5, fid, f_px, L) == pytest.approx(0.5)
+    # the blur is over the cell head-on: 40 deg off-axis (a 3.9 px cell, above cell_ok_px) it is still half way
+    assert fd.flight_miss_probability(rate, np.deg2rad(40), 1.5, fid, f_px, L) == pytest.approx(0.5)
     # at 3 m the cell is half as wide: the same body rate is twice the cells, missed for sure
     assert fd.flight_miss_probability(rate, 0.0, 3.0, fid, f_px, L) == 1.0
     # today's ramps are unchanged by the flag's default: 3 px blur is half way from 1 to 5 px
@@ -1072,6 +1075,9 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
     fid = fd.RUNGS["tag_pose_calibrated"]
     a, b, c = fid.pose_std_depth_abc
     assert fd.pose_std(1.5, fid.pose_std_depth_abc) == pytest.approx(a + 1.5 * b + 2.25 * c)
+    # the fit's values the docs quote: depth 3.1 / 13.9 mm at 1.5 / 3 m, lateral 1.6 mm at 5 m
+    assert fd.pose_std([1.5, 3.0], fid.pose_std_depth_abc) == pytest.approx([3.10e-3, 1.392e-2], rel=1e-3)
+    assert fd.pose_std(5.0, fid.pose_std_lateral_abc) == pytest.approx(1.644e-3, rel=1e-3)
     n = 3
     R = qd.rotation_matrix(np.zeros(n), np.zeros(n), np.array([0.0, np.pi / 2, 0.3]))
     rel = np.einsum("nij,j->ni", R, [1.5, 0.0, 0.0])                       # the tag 1.5 m along each optical axis
@@ -1140,6 +1146,8 @@ def test_fidelity_new_rungs_leave_the_randomised_arm_and_the_old_rungs_as_commit
                                    "autopilot_0.1", "autopilot_0.2", "autopilot_0.3", "tag_pose_0.3", "tag_pose_0.5",
                                    "tag_pose_1.0", "dropout_flight", "dropout_flight_slow")
     assert fd.RUNGS["autopilot_0.5"] == fd.Fidelity(tau_attitude_s=0.5)   # the stock autopilot's lag alone
+    lags = json.loads((HERE / "results" / "realparts" / "engine_lags.json").read_text())
+    assert round(lags["roll_lag_s"]["stock"], 1) == fd.RUNGS["autopilot_0.5"].tau_attitude_s   # as measured
     assert fd.LADDER["autopilot"][-1] == "autopilot_0.5"
     calibrated = fd.RUNGS["realistic_calibrated"]
     assert dataclasses.replace(calibrated, pose_noise_calibrated=False, dropout_calibrated=False,
@@ -1157,6 +1165,12 @@ def test_camera_measure_takes_another_detectors_frame_and_keeps_the_channel_miss
     meas, detected = det.measure(pos, z, z, z, tag, solved=solved)
     assert not detected[1::2].any()                                          # its misses are misses
     assert abs(detected[0::2].mean() - (1 - cfg.p_good_to_bad)) < 0.03       # and the channel's on top (first frame)
+    u = np.random.default_rng(0).random(n)                                   # the channel's first draw, exactly
+    np.testing.assert_array_equal(detected, (u >= cfg.p_good_to_bad) & solved[1])
+    away = camera.TagDetector(n, cfg, np.random.default_rng(0))
+    away.reset(np.arange(n), np.zeros((n, 3)))
+    # facing away from the tag: the geometry is not asked, the other detector's frames stand
+    np.testing.assert_array_equal(away.measure(pos, z, z, z + np.pi, tag, solved=solved)[1], detected)
     np.testing.assert_array_equal(meas[detected], np.tile([1.0, 2.0, 3.0], (int(detected.sum()), 1)))   # no noise added
     np.testing.assert_array_equal(meas[~detected], 0.0)                      # a miss holds the last fix
     again = camera.TagDetector(n, cfg, np.random.default_rng(0))
@@ -1311,15 +1325,18 @@ def test_detector_measure_is_deterministic_and_misses_a_tag_out_of_reach():
     assert not np.array_equal(other[0], runs[0][0][0])                      # the pixel noise does enter
 
 
-def test_detector_rung_without_the_extras_stops_the_study_naming_the_install_command(monkeypatch, capsys):
+def test_detector_rung_without_the_extras_stops_the_study_naming_the_install_command(monkeypatch, capsys, tmp_path):
     from experiments import detector as real
     from experiments import fidelity as study
     real.rung.cache_clear()
     monkeypatch.setitem(sys.modules, "cv2", None)                        # as if not installed
     with pytest.raises(store.UsageError, match=re.escape(real.INSTALL)):
         study.spec(real.RUNG_NAME)
-    assert study.main(["--rungs", "nominal", real.RUNG_NAME, "--out", "/nonexistent/out"]) == 2
-    assert real.INSTALL in capsys.readouterr().err
+    (tmp_path / "grid" / "runs").mkdir(parents=True)                     # a grid with no actors: nothing to fly
+    out = tmp_path / "out"
+    assert study.main(["--grid", str(tmp_path / "grid"), "--rungs", "nominal", real.RUNG_NAME, "--out", str(out)]) == 2
+    assert real.INSTALL in capsys.readouterr().err                       # the extras are named first ...
+    assert not out.exists()                                              # ... before any rung is flown or written
     real.rung.cache_clear()
     assert study.spec("tag_pose_calibrated") is fd.RUNGS["tag_pose_calibrated"]
 
@@ -1361,9 +1378,9 @@ def test_detector_rung_is_bit_identical_on_a_rerun_and_beside_another_policy():
     assert rung.real_detector is not None and dataclasses.replace(rung, real_detector=None) == fd.NOMINAL
     eps = sc.paper_test_episodes("square", 2, ut.EnvConfig())
 
-    def fly(gains):                              # one copy of the 2 episodes per gain, side by side (score_batch)
+    def fly(gains, world=rung):                  # one copy of the 2 episodes per gain, side by side (score_batch)
         k = len(gains)
-        env = ut.TrackingEnv(2 * k, sc.concat_episodes([eps] * k), fidelity=rung, draw_keys=np.tile(np.arange(2), k))
+        env = ut.TrackingEnv(2 * k, sc.concat_episodes([eps] * k), fidelity=world, draw_keys=np.tile(np.arange(2), k))
         env.reset(seed=7)
         out = []
         for j in range(12):
@@ -1371,6 +1388,7 @@ def test_detector_rung_is_bit_identical_on_a_rerun_and_beside_another_policy():
         return np.stack(out)
     one = fly([1.0])
     np.testing.assert_array_equal(one, fly([1.0]))
+    assert not np.array_equal(one, fly([1.0], fd.NOMINAL))   # the detector is in the loop, not the camera model
     two = fly([1.0, 2.0, 1.0])
     np.testing.assert_array_equal(one, two[:, :2])     # an episode's frames do not depend on who flies beside it ...
     np.testing.assert_array_equal(one, two[:, 4:])     # ... nor on its place in the batch (seeded by its key)
