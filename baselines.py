@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import fidelity as fd
+import ladder
 from scenarios import fixed_episodes, rp_starts
 from uavtrack import EnvConfig, PDGains, evaluate, pd_action
 
@@ -58,15 +58,16 @@ def _tuning_batch(cfg: EnvConfig, n_gains: int, fidelity) -> tuple:
     times under a perturbed one (its draws vary per episode), each gain flying the same draws (keys:
     the perturbations and the camera's noise and misses)."""
     starts = rp_starts()
-    replicas = 1 if fd.resolve(fidelity) == fd.NOMINAL else 4
+    world = ladder.world(fidelity)
+    replicas = 4 if world.random else 1
     per_gain = np.tile(starts, (replicas, 1))
     episodes = fixed_episodes(np.tile(per_gain, (n_gains, 1)), cfg)
     keys = np.tile(np.arange(len(per_gain)), n_gains)
-    return episodes, len(per_gain), ({} if replicas == 1 else {"fidelity": fidelity, "draw_keys": keys})
+    return episodes, len(per_gain), ({} if replicas == 1 else {"world": world, "draw_keys": keys})
 
 
 def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),
-            seed: int = 0, fidelity=fd.NOMINAL) -> PDGains:
+            seed: int = 0, fidelity="nominal") -> PDGains:
     """The tuned classical baseline: y-z PD gains by grid search on the RP starts
     (fixed target), all (kp, kd, start) combinations flown as one vectorised batch.  With `fidelity`
     (a rung) the search is flown in that world: the PD re-tuned for it, as an engineer would on the UAV."""
@@ -83,7 +84,7 @@ def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64),
 
 
 def tune_pid(cfg: EnvConfig = EnvConfig(), kp_grid=(1, 2, 4, 8, 16, 32), kd_grid=(1, 2, 4, 8),
-             ki_grid=(0.5, 1, 2, 4, 8), seed: int = 0, fidelity=fd.NOMINAL) -> PIDGains:
+             ki_grid=(0.5, 1, 2, 4, 8), seed: int = 0, fidelity="nominal") -> PIDGains:
     """The tuned PID baseline: (kp, ki, kd) for y and z by the same search as tune_pd (RP starts, fixed
     target, one vectorised batch; under `fidelity`, in that world)."""
     grid = np.array([(kp, ki, kd) for kp in kp_grid for ki in ki_grid for kd in kd_grid])    # (G, 3)

@@ -11,7 +11,7 @@ A policy is batched, as everywhere in uavtrack: `policy(s (N, 4), O (N, 9)) -> a
 with s the state vector (y, z, v_y, v_z) the agents see and O the 9-value observation (which only
 a PD needs).  `protocol=` (protocols.py) scores under another reading of the paper's test: its
 episodes, lengths, blinking camera and metric; the default is the nominal test.  Imports nothing but
-fidelity, protocols, scenarios and uavtrack (no gymnasium, no torch of its own).
+ladder, protocols, scenarios and uavtrack (no gymnasium, no torch of its own).
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-import fidelity as fd
+import ladder
 import protocols as pr
 import scenarios as sc
 import uavtrack as ut
@@ -49,9 +49,10 @@ def score(policy: Policy, n_episodes: int = N_TEST_EPISODES, agent: str = "polic
     action of the wrong shape or a non-finite one raises ValueError naming its label: nothing NaN
     is ever scored.
 
-    `fidelity` (a fidelity.RUNGS name or a fidelity.Fidelity) scores the policy in a perturbed world
-    (latency, wind, ...), its draws seeded by the test seeds too, so every policy meets the same
-    ones; a bad name raises ValueError.  `env_cfg` is the agent's (its action_history sets the state
+    `fidelity` (a world of the fidelity ladder: a name of ladder.names(), a ladder.fidelity.Fidelity or a
+    ladder.World) scores the policy in that world (latency, wind, ..., the real detector, the rigid-body
+    engine), its draws seeded by the test seeds too, so every policy meets the same ones; a bad name
+    raises ValueError, a name whose extras are missing ImportError naming the install command.  `env_cfg` is the agent's (its action_history sets the state
     the policy is given).  `protocol` (a protocols.PROTOCOLS name or a protocols.Protocol) is the
     reading of the test (the nominal test: the RMS above); a bad name raises ValueError."""
     return score_batch([policy], [(agent, training, seed)], n_episodes, fidelity, env_cfg, protocol)[0]
@@ -68,13 +69,13 @@ def score_batch(policies: list, labels: list, n_episodes: int = N_TEST_EPISODES,
     if len(policies) != len(labels) or not policies:
         raise ValueError(f"score_batch needs one (agent, training, seed) label per policy; got "
                          f"{len(policies)} policies and {len(labels)} labels")
-    fidelity, protocol = fd.resolve(fidelity), pr.resolve(protocol)
+    world, protocol = ladder.world(fidelity), pr.resolve(protocol)
     k, n = len(policies), n_episodes
     out = [[] for _ in policies]
     for scenario in SCENARIOS:
         eps = episodes(scenario, n, protocol)
         res = ut.evaluate(_SideBySide(policies, labels, n), sc.concat_episodes([eps] * k), protocol.steps(scenario),
-                          seed=sc.TEST_SEEDS[scenario], fidelity=protocol.fidelity(scenario, fidelity),
+                          seed=sc.TEST_SEEDS[scenario], world=protocol.world(scenario, world),
                           env_cfg=env_cfg, draw_keys=np.tile(np.arange(n), k))
         E, E_meas = protocol.score(res, scenario, env_cfg.dt_s)
         for j, label in enumerate(labels):

@@ -14,12 +14,11 @@ A protocol decides a scenario's episodes (`episodes`), its length (`steps`), the
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-import fidelity as fd
+import ladder
 import scenarios as sc
 from uavtrack import PDGains
 
@@ -101,15 +100,13 @@ class Protocol:
                                     speed_mps=self.square_speed_mps, blink_jump_m=tuple(self.blink_jump_m),
                                     blink_period_s=self.blink_period_s, steps=self.blinking_steps)
 
-    def fidelity(self, scenario: str, fidelity):
-        """The world a scenario is flown in: `fidelity` (a rung), with the blinking camera on the blinking
-        test.  A Randomised world cannot carry it (refused)."""
-        world = fd.resolve(fidelity)
+    def world(self, scenario: str, world="nominal") -> ladder.World:
+        """The world a scenario is flown in: `world` (ladder.world's: a name, a Fidelity, a World), with the
+        blinking camera on the blinking test.  A world drawn per batch cannot carry it (refused)."""
+        world = ladder.world(world)
         if scenario != "blinking" or not self.blink_camera_off_s:
             return world
-        if not isinstance(world, fd.Fidelity):
-            raise ValueError(f"a blinking camera needs one world, not the randomised ladder {world!r}")
-        return dataclasses.replace(world, blink_period_s=self.blink_period_s, blink_off_s=self.blink_camera_off_s)
+        return world.blinking(self.blink_period_s, self.blink_camera_off_s)
 
     def pd_gains(self) -> PDGains:
         """The paper's PD under this reading: PDGains() with the y-z gains pd_kp, pd_kd."""

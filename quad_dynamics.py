@@ -134,36 +134,41 @@ def _substep_weights(n_sub: int, dt: float, cfg: QuadConfig):
 
 
 def step(state: QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray,
-         duration_s: float, cfg: QuadConfig, wind_accel: np.ndarray | None = None,
-         thrust_gain: np.ndarray | None = None) -> QuadState:
-    """Advance N vehicles by `duration_s` with commands held constant (zero-order hold).
+         duration_s: float, cfg: QuadConfig, external_accel: np.ndarray | None = None) -> QuadState:
+    """Advance N vehicles by `duration_s` with commands held constant (zero-order hold): the
+    autopilot's inverse kinematics (Fig. 2), then the airframe's response (`respond`).
 
-    accel_cmd (N, 3) in the heading frame, yaw_rate_cmd (N,), wind_accel (N, 3)
-    an optional external acceleration (gust) in the world frame, thrust_gain (N,) an optional true
-    thrust per commanded (an autopilot whose hover-thrust estimate is off, fidelity R4).  The lags are
-    integrated exactly over each physics substep (so the first-order step
-    response is exact); the translation uses semi-implicit Euler.  The K
+    accel_cmd (N, 3) in the heading frame, yaw_rate_cmd (N,), external_accel (N, 3) an optional
+    acceleration from outside the vehicle (e.g. wind through the drag), world frame.
+    Returns a new state; the input is not modified.
+    """
+    thrust_sp, roll_sp, pitch_sp = inverse_kinematics(accel_cmd, cfg)
+    return respond(state, thrust_sp, roll_sp, pitch_sp, yaw_rate_cmd, duration_s, cfg, external_accel)
+
+
+def respond(state: QuadState, thrust_sp: np.ndarray, roll_sp: np.ndarray, pitch_sp: np.ndarray,
+            yaw_rate_cmd: np.ndarray, duration_s: float, cfg: QuadConfig,
+            external_accel: np.ndarray | None = None) -> QuadState:
+    """The airframe's response to the autopilot's set-points (thrust per mass, roll, pitch (N,), yaw
+    rate (N,)) held for `duration_s`.  The lags are integrated exactly over each physics substep (so
+    the first-order step response is exact); the translation uses semi-implicit Euler.  The K
     substeps are computed at once, not in a Python loop: the lags have closed
     forms and Euler is linear in the thrust accelerations (see _substep_weights):
     the same numbers as the loop to rounding (tested), without numpy's per-call
     overhead at small N (docs/performance.md).
-    Returns a new state; the input is not modified.
     """
     n_sub, dt = int(round(duration_s / cfg.physics_dt_s)), cfg.physics_dt_s
     w = _substep_weights(n_sub, dt, cfg)
-    thrust_sp, roll_sp, pitch_sp = inverse_kinematics(accel_cmd, cfg)
-    if thrust_gain is not None:
-        thrust_sp = thrust_sp * thrust_gain
     lag = lambda x0, sp, d: sp + (x0 - sp) * d                 # (K, N): the value after each substep
     roll, pitch = lag(state.roll, roll_sp, w["att"]), lag(state.pitch, pitch_sp, w["att"])
     thrust, yaw_rate = lag(state.thrust, thrust_sp, w["thr"]), lag(state.yaw_rate, yaw_rate_cmd, w["yaw"])
     # yaw_k = yaw_0 + dt sum_{j<=k} yaw_rate_j, with yaw_rate_j = cmd + (r_0 - cmd) d^j
     yaw = state.yaw + dt * (w["k"] * yaw_rate_cmd + (state.yaw_rate - yaw_rate_cmd) * w["yaw_sum"])
-    # m a = R [0, 0, T] - m g e_z - k_d v (+ gust): the non-drag part f_k per substep, (K, N, 3)
+    # m a = R [0, 0, T] - m g e_z - k_d v (+ external): the non-drag part f_k per substep, (K, N, 3)
     f = body_z_axis(roll, pitch, yaw) * thrust[..., None]
     f[..., 2] -= GRAVITY_MPS2
-    if wind_accel is not None:
-        f += wind_accel
+    if external_accel is not None:
+        f += external_accel
     f = f.reshape(n_sub, -1)                                    # (K, 3N): the sums over k are two dot products
     vel = w["v_from_v0"] * state.vel + (dt * w["v_from_f"] @ f).reshape(-1, 3)
     pos = state.pos + (dt * w["p_from_v0"]) * state.vel + (dt * dt * w["p_from_f"] @ f).reshape(-1, 3)

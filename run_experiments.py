@@ -25,7 +25,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import fidelity as fd
+import ladder
 import baselines
 import checkpoints
 import paper_tests
@@ -60,7 +60,7 @@ def train_and_test(job: dict) -> dict:
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
         result = trn.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
-                           progress=Progress(name, tc.total_steps))
+                           progress=Progress(name, tc.total_steps), world=ladder.world(tc.fidelity))
         store.write_csv(run.curve, [dict(zip(CURVE_FIELDS, c)) for c in result.curve], CURVE_FIELDS)
         store.write_json(run.meta, {
             "run": name, "agent": job["agent"], "training": job["training"], "seed": job["seed"],
@@ -217,9 +217,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="do not relabel multistage rewards in the replay buffer (sensitivity study)")
     p.add_argument("--exit-horizon", type=int,
                    help="leaving the area pays the worst step reward for this many steps (default: for ever)")
-    p.add_argument("--train-fidelity", default="nominal", metavar="RUNG",
-                   help="train (and select) in this rung of the fidelity ladder (fidelity.RUNGS, or 'randomised': "
-                        "a rung per episode); tests stay the paper's (default: nominal, today's simulator)")
+    p.add_argument("--train-fidelity", default="nominal", metavar="WORLD",
+                   help="train (and select) in this world of the fidelity ladder (a name of ladder.names(): a rung, "
+                        "'randomised' (a rung per episode), the real detector's or an engine's); tests stay the "
+                        "paper's (default: nominal, the paper's world)")
     p.add_argument("--action-history", type=int, default=0, metavar="K",
                    help="append the last K actions to the state vector (the remedy for delay; default: 0)")
     p.add_argument("--test-episodes", type=int,
@@ -268,8 +269,8 @@ def check_args(a: argparse.Namespace) -> None:
     if a.action_history < 0:
         raise UsageError(f"--action-history must be a non-negative number of actions, got {a.action_history}")
     try:
-        fd.resolve(a.train_fidelity)
-    except ValueError as e:
+        ladder.world(a.train_fidelity)
+    except (ValueError, ImportError) as e:
         raise UsageError(f"--train-fidelity: {e}")
     try:
         pr.resolve(a.test_protocol)

@@ -134,34 +134,41 @@ class TagDetector:
         self.channel_bad[idx] = False
         self.held[idx] = rel_pos_true
 
-    def measure(self, drone_pos, roll, pitch, yaw, tag_center, blocked=None, pose_error_m=None, solved=None):
+    def measure(self, drone_pos, roll, pitch, yaw, tag_center):
         """One camera frame: (measured relative position (N, 3), detected (N,)).
 
-        The relative position is target minus UAV in the level heading frame.
-        On a miss the last measurement is held.  `blocked` (N,) bool: frames missed for other
-        reasons (no frame at this step, or the flight's dropout: fidelity.py); `pose_error_m` (N, 3):
-        an error added to the pose of a detection (fidelity R5), heading frame.  `solved`
-        (measured (N, 3), detected (N,)): another detector's frame (fidelity.py: a real detector, or
-        the calibrated pose law), which replaces this model's geometric detection and Gaussian
-        noise; the channel's misses still apply and every draw is still made.
+        The relative position is target minus UAV in the level heading frame: the geometric
+        detection and Gaussian noise of `frame`, missed where the channel is bad (`channel`); on a
+        miss the last measurement is held (`hold`).  Another world (another detector, frames that
+        come late or not at all) composes the same three calls in its own way, in this order, so
+        the channel's and the noise's draws stay what they are.
         """
+        channel_ok = self.channel()
+        noisy, seen = self.frame(drone_pos, roll, pitch, yaw, tag_center)
+        return self.hold(noisy, channel_ok & seen)
+
+    def channel(self) -> np.ndarray:
+        """Advance the Gilbert-Elliott channel one frame (one uniform draw per vehicle): (N,) True
+        where the channel is good."""
         cfg = self.cfg
         u = self._draw(self.rng.random(self.m))
         self.channel_bad = np.where(self.channel_bad, u >= cfg.p_bad_to_good, u < cfg.p_good_to_bad)
+        return ~self.channel_bad
+
+    def frame(self, drone_pos, roll, pitch, yaw, tag_center) -> tuple:
+        """The tag's relative position (heading frame) with the noise noise_base + noise_per_m x range
+        (three normal draws per vehicle), and whether the tag is in view, (N, 3), (N,)."""
+        cfg = self.cfg
         rel_world = tag_center - drone_pos
         dist = _norm3(rel_world)
-        seen = _visible(rotation_matrix(roll, pitch, yaw), rel_world, dist, cfg) if solved is None else solved[1]
-        detected = ~self.channel_bad & seen
-        if blocked is not None:
-            detected &= ~blocked
-        rel_heading = to_heading(rel_world, yaw)
+        seen = _visible(rotation_matrix(roll, pitch, yaw), rel_world, dist, cfg)
         sigma = cfg.noise_base_m + cfg.noise_per_m * dist
-        noisy = rel_heading + sigma[:, None] * self._draw(self.rng.standard_normal((self.m, 3)))
-        if solved is not None:
-            noisy = solved[0]
-        if pose_error_m is not None:
-            noisy = noisy + pose_error_m
-        self.held = np.where(detected[:, None], noisy, self.held)
+        noisy = to_heading(rel_world, yaw) + sigma[:, None] * self._draw(self.rng.standard_normal((self.m, 3)))
+        return noisy, seen
+
+    def hold(self, measured: np.ndarray, detected: np.ndarray) -> tuple:
+        """Hold `measured` where `detected`, else the last measurement: (held (N, 3), detected (N,))."""
+        self.held = np.where(detected[:, None], measured, self.held)
         return self.held.copy(), detected
 
     def _draw(self, values: np.ndarray) -> np.ndarray:

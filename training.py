@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-import fidelity as fd
 import rewards as rw
 from scenarios import EpisodeSet, concat_episodes, scenario_episodes, training_episodes
 from td3 import TD3, TD3Config
-from uavtrack import ACTION_DIM, MAX_ACTION, EnvConfig, TrackingEnv, check_discount, evaluate, pd_action, state_dim
+from uavtrack import (ACTION_DIM, MAX_ACTION, EnvConfig, NominalWorld, TrackingEnv, check_discount, evaluate, pd_action,
+                      state_dim)
 
 
 TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then moving (Algorithm 1)
@@ -48,8 +48,8 @@ class TrainConfig:
     relabel_buffer: bool = True           # decision: ML transitions get the current stage's reward when
                                           # sampled (False: the stale reward of the stage that stored them)
     stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # decision: Algorithm 2 stage lengths, shares of the TD3 phase
-    fidelity: str = "nominal"             # the world trained (and validated) in: a fidelity.RUNGS name or
-                                          # "randomised" (a rung per episode); "nominal" = today's simulator
+    fidelity: str = "nominal"             # the name of the world trained (and validated) in (train's world=):
+                                          # "nominal" = the paper's world; others name the ladder's (ladder.names())
 
     def with_budget(self, total_steps: int) -> "TrainConfig":
         """This schedule at another budget: PDExplrStps at most a quarter of it (the rule of --steps)."""
@@ -159,7 +159,7 @@ def _flushing_denormals(fn):
 @_flushing_denormals
 def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainConfig(),
           td3_cfg: TD3Config = TD3Config(), env_cfg: EnvConfig = EnvConfig(),
-          reward_cfg: rw.RewardConfig = rw.RewardConfig(), progress=None) -> TrainResult:
+          reward_cfg: rw.RewardConfig = rw.RewardConfig(), progress=None, world=None) -> TrainResult:
     """Algorithm 1 for one agent type (Table 4 label) and training type (F or FM).
 
     The first PDExplrStps steps are flown by the PD (with noise) and only fill
@@ -174,17 +174,25 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     buffer is relabelled with the new stage's rewards (`RewardLabels`), so
     every minibatch carries the current stage's reward, unless
     `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
+
+    `world` is the world trained in (TrackingEnv's world=; the paper's by default), and its
+    `validation` the one agent selection validates in; its `name` must be tc.fidelity, the name the
+    run records (a world beyond the paper's comes from outside: ladder.world(tc.fidelity)).
     """
+    world = NominalWorld() if world is None else world
+    if getattr(world, "name", None) != tc.fidelity:
+        raise ValueError(f"TrainConfig.fidelity is {tc.fidelity!r} but the world given is {world!r}: train in "
+                         f"world=ladder.world({tc.fidelity!r}), or set TrainConfig.fidelity to the world's name")
     check_discount(env_cfg, td3_cfg.discount)
     agent_type = rw.AGENTS[agent_label]
     curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
     run = run_name(agent_label, training, seed)
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
     agent = TD3(state_dim(env_cfg), ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed)
-    env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, fidelity=fd.resolve(tc.fidelity))
+    env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, world=world)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
     buffer_stage = None                                # the stage the stored rewards were priced for
-    selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent)
+    selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent, world.validation)
     result = TrainResult(actor_state={})
     t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
     while step < tc.total_steps:
@@ -230,21 +238,15 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     return result
 
 
-def validation_fidelity(tc: TrainConfig) -> fd.Fidelity:
-    """The world agent selection validates in: the training's rung; for "randomised", "realistic"
-    (a randomised rung drawn once for the validation batch would select for that one rung)."""
-    spec = fd.resolve(tc.fidelity)
-    return fd.RUNGS["realistic"] if isinstance(spec, fd.Randomised) else spec
-
-
 class Selection:
     """Agent selection (a decision; the paper selects agents but its procedure is lost): every
     `validate_every` env steps the current actor flies the seeded validation set, and the
     selectable actor with the least mean E is kept; the validations are the learning curve."""
 
     def __init__(self, episodes: EpisodeSet, tc: TrainConfig, env_cfg: EnvConfig, reward_cfg: rw.RewardConfig,
-                 agent: TD3):
+                 agent: TD3, world=None):
         self.episodes, self.tc, self.env_cfg, self.reward_cfg = episodes, tc, env_cfg, reward_cfg
+        self.world = NominalWorld() if world is None else world         # the world validated in
         self.curve = []                       # rows: (env step, phase, stage, validation E cm)
         self.best_score, self.best_step = np.inf, 0
         self.actor_state = copy.deepcopy(agent.actor.state_dict())
@@ -252,7 +254,7 @@ class Selection:
     def validate(self, agent: TD3, step: int, phase: str, stage: int, selectable: bool) -> float:
         """Score the current actor at env step `step`; keep it if selectable and the best so far."""
         res = evaluate(actor_policy(agent), self.episodes, self.env_cfg.max_epsd_stps, self.tc.validation_seed,
-                       env_cfg=self.env_cfg, reward_cfg=self.reward_cfg, fidelity=validation_fidelity(self.tc))
+                       env_cfg=self.env_cfg, reward_cfg=self.reward_cfg, world=self.world)
         score = float(res["E"].mean())
         self.curve.append((step, phase, stage, score))
         if selectable and score < self.best_score:

@@ -11,8 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import fidelity as fd
-import worlds
 import quad_dynamics as qd
 import rewards as rw
 from scenarios import EpisodeSet, EpisodeSource
@@ -79,6 +77,47 @@ def pd_action(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -
     return np.clip(pd_accel(O, gains, cfg, kp, kd)[:, 1:] / cfg.max_accel_mps2, -1.0, 1.0)
 
 
+# --------------------------------------------------------------------------- the paper's world
+
+class NominalWorld:
+    """The paper's world: the model airframe (quad_dynamics) flies the command of this step, the
+    camera model (tag_camera) takes a frame at every step, odometry is the true velocity.  It draws
+    nothing of its own (the camera's draws are the env's), so `streams` is None.  TrackingEnv's
+    world interface (its docstring): `build` gives the world of an episode batch, whose three calls
+    the env's step delegates to."""
+    random = False
+    name = "nominal"
+
+    def __init__(self, dt_s: float = 0.1, quad_cfg: qd.QuadConfig = qd.QuadConfig()):
+        self.dt_s, self.quad_cfg = dt_s, quad_cfg
+
+    @property
+    def validation(self) -> "NominalWorld":
+        """The world agent selection validates in: this one."""
+        return self
+
+    def streams(self, seed_words: tuple) -> None:
+        return None
+
+    def build(self, n: int, streams, dt_s: float, quad_cfg: qd.QuadConfig, keys=None) -> "NominalWorld":
+        return NominalWorld(dt_s, quad_cfg)
+
+    def fly(self, quad: qd.QuadState, accel: np.ndarray, yaw_rate_cmd: np.ndarray) -> qd.QuadState:
+        """One control step of the airframe under the command (N, 3) and yaw rate (N,)."""
+        return qd.step(quad, accel, yaw_rate_cmd, self.dt_s, self.quad_cfg)
+
+    def camera_frame(self, camera: TagDetector, quad: qd.QuadState, tag: np.ndarray, step: int) -> tuple:
+        """The camera's frame at control step `step`: (measured (N, 3), detected (N,))."""
+        return camera.measure(quad.pos, quad.roll, quad.pitch, quad.yaw, tag)
+
+    def odometry(self, v_true: np.ndarray) -> np.ndarray:
+        """The UAV's velocity in the heading frame as its odometry reports it, (N, 3)."""
+        return v_true
+
+
+NOMINAL_WORLD = NominalWorld()
+
+
 # --------------------------------------------------------------------------- environment
 
 # The learner's side of the env (Sec. III.C-D): s_t = (y_rel, z_rel, vy_rel, vz_rel), a_t = (c_y, c_z) in [-1, 1]^2.
@@ -107,25 +146,30 @@ class TrackingEnv:
     so a stored transition can be priced again for another stage (`price`).
     There is no auto-reset: call reset() again.
 
-    `fidelity` (fidelity.py: a Fidelity, a rung name or a Randomised) perturbs the world: latency,
-    detection rate, odometry, wind, autopilot mismatch, tag pose, flight-driven dropout; the default
-    is today's simulator, bit for bit.  The perturbed world lives in worlds.py: each reset builds
-    `world` (worlds.world: a NominalWorld or a PerturbedWorld), which flies each control step,
-    takes each camera frame and reports the odometry; the env delegates those three to it.  The
-    perturbations draw from generators of their own, seeded by reset(seed=) (or the constructor's seed).
+    `world` is the world the UAVs fly in: the paper's (`NominalWorld`: the point mass, the camera
+    model, exact odometry) by default; any object with its interface flies instead (the fidelity
+    ladder's, ladder.world(name)):
+      * `random`: whether it draws random numbers of its own;
+      * `streams(seed_words)`: its own generators, seeded by a tuple of ints;
+      * `build(n, streams, dt_s, quad_cfg, keys)`: at each reset, the world of the episode batch,
+        with `fly(quad, accel, yaw_rate_cmd)`, `camera_frame(camera, quad, tag, step)` and
+        `odometry(v_true)`, which the env's step delegates to.
+    Seeding, the one convention: the env's generator `rng` (episodes, the camera's noise and misses)
+    is seeded by reset(seed=s) as default_rng(s), else by the constructor's seed; a world that draws
+    has streams apart from it, seeded by the words (s,) at reset(seed=s), else (seed, 1) by the
+    constructor's seed (training's), else by one word drawn from `rng` at the first reset.  Each set of
+    streams runs on over the resets that follow.
     `draw_keys` (N,) ints make vehicles with equal keys meet equal random draws, the camera's
-    (TagDetector) and the perturbations' (worlds.Perturbations): the gain searches fly every
-    gain, and paper_tests.score_batch every policy, on the same draws.  `airframe` is the flight's step
-    (quad_dynamics.step's signature; default quad_dynamics.step), e.g. a rigid-body engine's
-    (experiments.engine.Engine.step).
+    (TagDetector) and the world's: the gain searches fly every gain, and paper_tests.score_batch every
+    policy, on the same draws.
     """
 
     def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,
                  env_cfg: EnvConfig = EnvConfig(), reward_cfg: rw.RewardConfig = rw.RewardConfig(),
                  quad_cfg: qd.QuadConfig = qd.QuadConfig(), camera_cfg: CameraConfig = CameraConfig(),
                  pd_gains: PDGains = PDGains(), max_steps: int | None = None, seed: int | None = None,
-                 fidelity=fd.NOMINAL, draw_keys=None, airframe=None):
-        self.n, self.source, self.airframe = n, source, airframe
+                 world=None, draw_keys=None):
+        self.n, self.source = n, source
         self.env_steps = 0                              # steps since construction: the curriculum's clock
         self.agent = agent or rw.AGENTS["C"]
         self.cfg, self.reward_cfg, self.quad_cfg, self.camera_cfg = env_cfg, reward_cfg, quad_cfg, camera_cfg
@@ -135,17 +179,21 @@ class TrackingEnv:
         self._action_shapes = ((n, ACTION_DIM),) + (((ACTION_DIM,),) if n == 1 else ())
         self.rng = np.random.default_rng(seed)          # episodes and camera noise; reset(seed=) reseeds
         self._r_worst, self._r_best = rw.reward_bounds(self.agent, reward_cfg)
-        self.fidelity, self.draw_keys = fd.resolve(fidelity), None if draw_keys is None else np.asarray(draw_keys)
+        self.world_spec = NOMINAL_WORLD if world is None else world
+        if not all(hasattr(self.world_spec, k) for k in ("random", "streams", "build")):
+            raise ValueError(f"world must be a world (uavtrack.NominalWorld, or ladder.world(name) for the fidelity "
+                             f"ladder's), got {world!r}")
+        self.draw_keys = None if draw_keys is None else np.asarray(draw_keys)
         if draw_keys is not None and (self.draw_keys.shape != (n,) or self.draw_keys.dtype.kind not in "iu"):
             raise ValueError(f"draw_keys must be one int per UAV, shape ({n},); got {self.draw_keys.dtype} "
                              f"{self.draw_keys.shape}")
-        self.fidelity_rngs = None if seed is None or self.fidelity == fd.NOMINAL else fd.generators((seed, 1))
+        self.world_streams = None if seed is None else self._streams((seed, 1))
 
     # Gymnasium-style API ------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-            self.fidelity_rngs = None if self.fidelity == fd.NOMINAL else fd.generators((seed,))
+            self.world_streams = self._streams((seed,))
         self.episodes, self.stage = self.source.draw(self.rng, self.n, self.env_steps)     # Algorithm 2 stage
         if len(self.episodes) != self.n:
             raise ValueError(f"the episode source gave {len(self.episodes)} episodes for {self.n} UAVs")
@@ -157,17 +205,18 @@ class TrackingEnv:
         self.rel_pos = tag - self.quad.pos                # measured (first fix is exact)
         self.rel_vel = np.zeros((self.n, 3))
         self.rel_acc = np.zeros((self.n, 3))
-        if self.fidelity != fd.NOMINAL and self.fidelity_rngs is None:   # unseeded: spawned once from the env's stream
-            self.fidelity_rngs = fd.generators((int(self.rng.integers(2 ** 63)),))
-        self.world = worlds.world(self.fidelity, self.n, self.fidelity_rngs, self.cfg.dt_s, self.quad_cfg, self.draw_keys,
-                                  self.airframe)
+        if self.world_spec.random and self.world_streams is None:   # unseeded: one word from the env's stream
+            self.world_streams = self._streams((int(self.rng.integers(2 ** 63)),))
+        self.world = self.world_spec.build(self.n, self.world_streams, self.cfg.dt_s, self.quad_cfg, self.draw_keys)
         self.prev_drone_vel = self.world.odometry(self._drone_vel_heading())
         self.last_detected = np.ones(self.n, bool)      # the first fix is a detection
         self.last_actions = np.zeros((self.n, 2 * self.cfg.action_history))   # newest first
         info = self._info(self.last_detected, tag - self.quad.pos)
         return self._state(), info
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray, active: np.ndarray | None = None):
+        """One control step of every UAV; `active` (N,) bool: the UAVs whose step is a transition, the
+        only ones the curriculum's clock `env_steps` counts (default all)."""
         action = np.asarray(action, float)
         if action.shape not in self._action_shapes or not np.isfinite(action).all():
             raise ValueError(f"an action must be {self.n} finite (c_y, c_z) pair(s), shape ({self.n}, 2); got "
@@ -180,7 +229,7 @@ class TrackingEnv:
         self.quad = self.world.fly(self.quad, accel, yaw_rate_cmd)
         self.t_s += cfg.dt_s
         self.steps += 1
-        self.env_steps += self.n
+        self.env_steps += self.n if active is None else int(np.count_nonzero(active))
         tag = self.episodes.targets.position(self.t_s)
         meas, detected = self.world.camera_frame(self.camera, self.quad, tag, self.steps)
         self._estimate(meas, detected)
@@ -219,6 +268,9 @@ class TrackingEnv:
         return (self.reward_cfg.reward_scale * r).astype(np.float32)
 
     # internals ------------------------------------------------------------------
+    def _streams(self, seed_words: tuple):
+        return self.world_spec.streams(seed_words) if self.world_spec.random else None
+
     def _estimate(self, meas: np.ndarray, detected: np.ndarray) -> None:
         """Relative position / velocity / acceleration estimate from the camera.
 
@@ -277,7 +329,7 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     (steps, N, 2) in m, and "success_step" (N,), the step at which Algorithm 3's terminal state was first
     reached in the area (0: never; fixed targets only), for other readings of the metric (protocols.py).
 
-    `env_kwargs` go to TrackingEnv, e.g. fidelity= a rung (fidelity.RUNGS) to fly in a perturbed world
+    `env_kwargs` go to TrackingEnv, e.g. world= a world of the fidelity ladder (ladder.world(name)),
     whose draws are seeded by `seed` as well.  A policy with a `reset(n)` method (a stateful controller,
     e.g. PIDPolicy's integrator) is reset first.
     """

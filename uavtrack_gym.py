@@ -32,7 +32,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
-import fidelity as fd
+import ladder
 import rewards as rw
 import tag_camera
 import training as trn
@@ -132,26 +132,21 @@ class _Task:
             train_cfg = train_cfg.with_budget(total_steps)
         if pd_explr_stps is not None:
             train_cfg = dataclasses.replace(train_cfg, pd_explr_stps=pd_explr_stps)
-        if fidelity is not None:        # a rung name (fidelity.RUNGS, "randomised") or a fidelity.Fidelity
-            fd.resolve(fidelity)        # raises ValueError naming the rungs
-            train_cfg = dataclasses.replace(train_cfg, fidelity=fidelity) if isinstance(fidelity, str) else train_cfg
-        self.fidelity = fd.resolve(train_cfg.fidelity if fidelity is None else fidelity)
+        # the world: a name of ladder.names(), a ladder.fidelity.Fidelity or a ladder.World (raises on a bad name)
+        self.world = ladder.world(train_cfg.fidelity if fidelity is None else fidelity)
+        if fidelity is not None:
+            train_cfg = dataclasses.replace(train_cfg, fidelity=self.world.name)
         if discount is not None:
             env_cfg = dataclasses.replace(env_cfg, discount=discount)
         if reward_scale is not None:
             reward_cfg = dataclasses.replace(reward_cfg, reward_scale=reward_scale)
         self.agent, self.training, self.train_cfg = rw.AGENTS[agent], training, train_cfg
         self.curriculum = trn.Curriculum(training, train_cfg, env_cfg)    # raises on a training other than F/FM
-        self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg, fidelity=self.fidelity)
+        self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg, world=self.world)
         self.discount, self.reward_scale = env_cfg.discount, reward_cfg.reward_scale
         self.pd_explr_stps, self.pd_explr_noise = train_cfg.pd_explr_stps, train_cfg.pd_explr_noise
         self._high = observation_high(reward_cfg, env_cfg.action_history)
         self._warned = False
-
-    def _fidelity_generators(self, seed: int):
-        """The perturbations' own generators for a seeded reset, exactly as TrackingEnv.reset(seed=) makes
-        them (none in the nominal world, which draws nothing)."""
-        return None if self.tracking_env.fidelity == fd.NOMINAL else fd.generators((seed,))
 
     @property
     def env_steps(self) -> int:
@@ -208,7 +203,7 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     terminated   success on a fixed target, or leaving the area; truncated: MaxEpsdStps (200 steps)
     info         "O" (9,), "detected", "true_rel" (3,), "success", "area_exceeded", "stage", "moving";
                  after a step also "reward_terms" (6,), the parts of the reward (rewards.TERMS)
-    fidelity     a rung of the fidelity ladder (fidelity.RUNGS name, "randomised", or a fidelity.Fidelity) to
+    fidelity     a world of the fidelity ladder (a name of ladder.names(), a Fidelity or a ladder.World) to
                  train in (default: train_cfg.fidelity, "nominal"); env_cfg.action_history = k appends the
                  last k actions to the observation (4 + 2k values)
     Episodes come from the curriculum (reset options are not used); `reset(seed=)` seeds np_random,
@@ -233,10 +228,8 @@ class UAVTrackEnv(_Task, gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        self.tracking_env.rng = self.np_random          # one generator: Gymnasium's, seeded by reset(seed=)
-        if seed is not None:                            # the fidelity's generators as TrackingEnv.reset(seed=) seeds them
-            self.tracking_env.fidelity_rngs = self._fidelity_generators(seed)
-        s, info = self.tracking_env.reset()
+        s, info = self.tracking_env.reset(seed=seed)    # seeds the env's generator and its world's streams
+        self.np_random = self.tracking_env.rng          # one generator: Gymnasium's is the env's
         self._ended = False
         self._trail = []
         return self._observe(s[0]), self._info(info)
@@ -297,11 +290,8 @@ class UAVTrackBatch(_Task):
         return not self._active.any()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        if seed is not None or self.np_random is None:
-            self.np_random = np.random.default_rng(seed)     # the same stream as Gymnasium's seeding
-            self.tracking_env.fidelity_rngs = None if seed is None else self._fidelity_generators(seed)
-        self.tracking_env.rng = self.np_random
-        s, info = self.tracking_env.reset()
+        s, info = self.tracking_env.reset(seed=seed)    # seeds the env's generator and its world's streams
+        self.np_random = self.tracking_env.rng          # the same stream as Gymnasium's seeding
         self._active = np.ones(self.num_envs, bool)
         return self._observe(s), self._info(info, self._active.copy())
 
@@ -309,8 +299,7 @@ class UAVTrackBatch(_Task):
         if self.done:
             raise RuntimeError("every episode of the batch has ended: call reset()")
         active = self._active.copy()
-        s, r, terminated, truncated, info = self.tracking_env.step(actions)
-        self.tracking_env.env_steps -= int((~active).sum())     # the clock counts transitions only
+        s, r, terminated, truncated, info = self.tracking_env.step(actions, active)   # the clock counts transitions only
         r, terminated, truncated = np.where(active, r, 0).astype(np.float32), terminated & active, truncated & active
         self._active = active & ~(terminated | truncated)
         out = self._info(info, active)

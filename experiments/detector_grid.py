@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-import fidelity as fd
-from experiments import detector as dt
+from ladder import fidelity as fd
+from ladder import detector as dt
 from experiments import provenance
 from quad_dynamics import rotation_matrix
 from tag_camera import CameraConfig, tag_corner_pixels

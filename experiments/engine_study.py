@@ -33,7 +33,9 @@ import paper_tests
 import quad_dynamics as qd
 import scenarios as sc
 import uavtrack as ut
-from experiments import engine as eng
+import ladder
+from ladder import engine as eng
+from ladder import fidelity as fd
 from experiments import provenance, store
 from experiments.fidelity import actor_of, tuned_pd
 from experiments.store import RESULT_FIELDS, RunDir
@@ -48,7 +50,7 @@ POINT_MASSES = {"pointmass": qd.QuadConfig(),
                 # as near the stock engine as a point mass goes: its lag, no linear drag (the stock body drag is
                 # quadratic, 0.027 v|v| per unit mass), the motors' 10 ms for the thrust lag
                 "pointmass_stocklike": qd.QuadConfig(tau_attitude_s=STOCK_LAG_S, drag_coeff_kgps=0.0, tau_thrust_s=0.01)}
-ENGINE_SEED = 1
+ENGINE_SEED = eng.WORLD_SEED
 
 
 # --------------------------------------------------------------------------- lags and step responses
@@ -177,14 +179,14 @@ def policy_of(label: str):
 
 
 def score(policy, labels: tuple, n_test: int, scenarios=sc.SCENARIOS, env_cfg: ut.EnvConfig = ut.EnvConfig(),
-          quad_cfg: qd.QuadConfig = qd.QuadConfig(), airframe=None) -> list:
+          quad_cfg: qd.QuadConfig = qd.QuadConfig(), world=None) -> list:
     """paper_tests.score's rows of one policy, on the given scenarios only (each flown as score flies it),
-    in the point mass or in `airframe` (an Engine's step)."""
+    in the point mass or in `world` (a ladder.World, e.g. one an Engine flies)."""
     rows = []
     for scenario in scenarios:
         res = ut.evaluate(policy, paper_tests.episodes(scenario, n_test), sc.TEST_STEPS[scenario],
                           seed=sc.TEST_SEEDS[scenario], env_cfg=env_cfg, quad_cfg=quad_cfg,
-                          draw_keys=np.arange(n_test), airframe=airframe)
+                          draw_keys=np.arange(n_test), world=world)
         rows += paper_tests.episode_rows(labels, scenario, res["E"], res["E_meas"], res["exited"])
     return rows
 
@@ -202,8 +204,9 @@ def retest(world: str, label: str, n_test: int, scenarios=sc.SCENARIOS, out: Pat
     if world in POINT_MASSES:
         rows, per_step = score(policy, labels, n_test, scenarios, env_cfg, POINT_MASSES[world]), None
     else:
-        engine = eng.Engine(world, ENGINE_SEED)
-        rows = score(policy, labels, n_test, scenarios, env_cfg, airframe=engine.step)
+        engine = eng.Engine(world, ENGINE_SEED)         # ladder.world(f"engine_{world}")'s engine, kept for its timing
+        rows = score(policy, labels, n_test, scenarios, env_cfg,
+                     world=ladder.World(fd.NOMINAL, f"engine_{world}", airframe=lambda: engine.step))
         per_step = engine.seconds / (engine.control_steps * n_test)
         engine.close()
     seconds = time.perf_counter() - t0

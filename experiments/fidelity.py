@@ -26,17 +26,18 @@ import csv
 import itertools
 import sys
 import time
-import dataclasses
 from dataclasses import asdict
 from pathlib import Path
 
 import baselines
 import checkpoints
-import fidelity as fd
+import ladder
+from ladder import detector
+from ladder import fidelity as fd
 import paper_tests
 import rewards as rw
 import uavtrack as ut
-from experiments import claims, detector, pack, provenance, store, verdicts
+from experiments import claims, pack, provenance, store, verdicts
 from experiments.stability import ORDERED
 from experiments.store import RESULT_FIELDS, RunDir
 
@@ -55,14 +56,12 @@ def actor_of(run: RunDir) -> tuple:
 
 
 def spec(rung: str):
-    """A rung's world: a fidelity.RUNGS name, or the real detector's rung (experiments.detector.RUNG_NAME:
-    the extras of requirements-real.txt); a bad name raises ValueError, a missing extra UsageError."""
-    if rung == detector.RUNG_NAME:
-        try:
-            return detector.rung()
-        except ImportError as e:
-            raise store.UsageError(str(e)) from None
-    return fd.resolve(rung)
+    """A rung's world (ladder.world: a fidelity.RUNGS name, or the real detector's, detector.RUNG_NAME, which
+    needs the extras of requirements-real.txt); a bad name raises ValueError, a missing extra UsageError."""
+    try:
+        return ladder.world(rung)
+    except ImportError as e:
+        raise store.UsageError(str(e)) from None
 
 
 def retest_runs(runs: list, rung: str, n_test: int) -> list:
@@ -84,7 +83,7 @@ def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
     and PID tuned in the rung's world without its real detector, if it has one (for detector_apriltag
     the nominal world: the gain searches would fly every gain through the detector)."""
     world = spec(rung)
-    search = dataclasses.replace(world, real_detector=None) if isinstance(world, fd.Fidelity) else world
+    search = world.fidelity if world.detector is not None else world
     retuned, pid = baselines.tune_pd(fidelity=search), baselines.tune_pid(fidelity=search)
     policies = (ut.pd_policy(ut.PDGains()), ut.pd_policy(tuned), ut.pd_policy(retuned), baselines.PIDPolicy(pid))
     batch = paper_tests.score_batch(list(policies), [(label, "-", 0) for label in BASELINE_LABELS], n_test,
@@ -364,7 +363,7 @@ def main(argv=None) -> int:
     def body():
         for r in a.rungs:                     # a bad name stops here; a missing extra before anything is flown
             if r != detector.RUNG_NAME:
-                fd.resolve(r)
+                ladder.world(r)
         if a.n_test < 1:
             raise ValueError(f"--n-test must be positive, got {a.n_test}")
         import torch

@@ -77,7 +77,7 @@ def fly_option(scenario: str, option: dict, n: int = N_TEST) -> list:
     base = ut.PDGains()
     kp3, kd3 = np.c_[np.full(len(kp), base.kp[0]), kp, kp], np.c_[np.full(len(kd), base.kd[0]), kd, kd]
     res = ut.evaluate(lambda s, O: ut.pd_action(O, base, cfg, kp3, kd3), sc.concat_episodes([eps] * len(gains)),
-                      proto.steps(scenario), seed=sc.TEST_SEEDS[scenario], fidelity=proto.fidelity(scenario, "nominal"),
+                      proto.steps(scenario), seed=sc.TEST_SEEDS[scenario], world=proto.world(scenario),
                       draw_keys=np.tile(np.arange(n), len(gains)))
     rows = []
     for metric, error in itertools.product(SHARED["metric"], SHARED["error"]):

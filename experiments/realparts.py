@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-import fidelity as fd
+from ladder import detector
+from ladder import fidelity as fd
 import paper_tests
 import scenarios as sc
 import uavtrack as ut
 from tag_camera import CameraConfig
-from experiments import claims, detector, detector_grid, engine_study, figures, provenance, store, verdicts
+from experiments import claims, detector_grid, engine_study, figures, provenance, store, verdicts
 from experiments import fidelity as study
 from experiments.engine_study import cell_text, means
 
@@ -339,7 +340,7 @@ def measure_time() -> dict:
     per["window_check"] = detector.window_check()
     pd = ut.pd_policy(ut.PDGains())
     t = time.process_time()
-    paper_tests.score(pd, N_TEST, fidelity=detector.rung())
+    paper_tests.score(pd, N_TEST, fidelity=detector.RUNG_NAME)
     per["s_per_retest"] = time.process_time() - t
     t = time.process_time()
     paper_tests.score(pd, N_TEST)

@@ -3,7 +3,7 @@ airframe with four first-order motors, mixer and body-rate PID) on PyBullet.
 
     eng = Engine("matched")                       # or "stock"
     state = eng.step(state, accel_cmd, yaw_rate_cmd, 0.1, qd.QuadConfig())   # as qd.step
-    res = uavtrack.evaluate(policy, episodes, 200, seed=1, airframe=eng.step)   # TrackingEnv flown by the engine
+    res = uavtrack.evaluate(policy, episodes, 200, seed=1, world=ladder.world("engine_matched"))   # flown by the engine
 
 The commanded accelerations go through quad_dynamics.inverse_kinematics (thrust, roll, pitch set-points in
 the heading frame, the same block as the point mass), then an attitude loop of this module at the engine's
@@ -39,9 +39,10 @@ import time
 import numpy as np
 
 import quad_dynamics as qd
-from experiments.detector import INSTALL                    # the extras' one install command
+from ladder.detector import INSTALL                    # the extras' one install command
 
 SETTINGS = ("matched", "stock")
+WORLD_SEED = 1                              # the engine's generator in the worlds engine_matched / engine_stock
 CONTROL_HZ, PHYSICS_HZ = 120, 240      # PyFlyt's QuadX defaults (pybullet is tuned for 240 Hz)
 SPACING_M = 10.0                       # between the UAVs of one batch, along the engine's x and y
 ALTITUDE_M = 20.0                      # the batch's origin above the engine's ground plane
@@ -108,11 +109,11 @@ class Engine:
 
     # the world interface ---------------------------------------------------------------------
     def step(self, state: qd.QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray, duration_s: float,
-             cfg: qd.QuadConfig, wind_accel=None, thrust_gain=None) -> qd.QuadState:
+             cfg: qd.QuadConfig, external_accel=None) -> qd.QuadState:
         """As quad_dynamics.step: N UAVs for `duration_s` with the commands held; returns a new state."""
-        if wind_accel is not None or thrust_gain is not None:
-            raise ValueError("the engine flies the nominal world only: wind_accel and thrust_gain must be None "
-                             "(fly the fidelity rungs with quad_dynamics)")
+        if external_accel is not None:
+            raise ValueError("the engine flies without the model's wind: external_accel must be None "
+                             "(fly the wind rungs with quad_dynamics)")
         k = duration_s * CONTROL_HZ
         if abs(k - round(k)) > 1e-9 or round(k) < 1:
             raise ValueError(f"duration_s must be a whole number of the engine's {CONTROL_HZ} Hz control steps, "

@@ -3,15 +3,16 @@
 Today's simulator has no delay between the camera frame and the command, exact UAV velocity as
 odometry, no wind, an autopilot that is exactly the model, a tag pose with small Gaussian noise and
 dropout independent of the flight.  `Fidelity` names each departure in SI units; `RUNGS` are the
-named levels of the ladder (R1-R6 and `realistic`, the middle level of each at once; R5 and R6 also
-with the laws calibrated on a real detector, and a real detector itself through `real_detector`,
-decision 31).  `Fidelity()` is `nominal`, today's simulator bit for bit: the env then consumes the
+named levels of the ladder (one family a perturbation: latency, rate, odometry, wind, autopilot,
+tag pose, dropout; and `realistic`, the middle level of each at once; the tag pose and the dropout
+also with the laws calibrated on a real detector, decision 31).  `Fidelity()` is `nominal`, today's simulator bit for bit: the env then consumes the
 same random numbers and does the same arithmetic (tested), because every perturbation is skipped,
 not applied at zero.
 
 Pure functions hold the formulas (latency split, OU gust step, pose solve, dropout laws, pose
 errors), and `generators` the perturbations' own random streams (one per process, kept apart from
-the env's).  worlds.py draws the processes and flies an episode batch in a rung.
+the env's).  worlds.py draws the processes and flies an episode batch in a rung; a real detector and a
+rigid-body engine enter there, as worlds (ladder/__init__.py names them).
 """
 from __future__ import annotations
 
@@ -30,29 +31,29 @@ FIDELITY_STREAM = 17                       # seed word that keeps these generato
 @dataclass(frozen=True)
 class Fidelity:
     """The world's perturbations; every default is today's simulator (no perturbation)."""
-    # R1 perception.  PX4's EKF2_EV_DELAY (vision-to-IMU delay) defaults to 175 ms (ekf2_params);
+    # latency and rate: perception.  PX4's EKF2_EV_DELAY (vision-to-IMU delay) defaults to 175 ms (ekf2_params);
     # AprilTag detection runs at 2-15 Hz on small onboard computers, 10 Hz here.
     latency_s: float = 0.0                 # camera frame -> applied command; a multiple of the 0.01 s physics substep
     detection_rate_hz: float = 10.0        # camera frames per second; must divide the 10 Hz control rate
     blink_period_s: float = 0.0            # a camera that goes blind on a schedule (a blinking test, protocols.py):
     blink_off_s: float = 0.0               # no frame in the first blink_off_s of every blink_period_s; 0: never
-    # R2 odometry: the UAV's own velocity the tracker predicts with (TrackingEnv._estimate).
+    # odometry: the UAV's own velocity the tracker predicts with (TrackingEnv._estimate).
     odometry_noise_mps: float = 0.0        # white noise std per axis (VIO/EKF velocity: 0.01-0.1 m/s; PX4 EKF2_EVV_NOISE 0.1)
     odometry_bias_walk_mps_sqrt_s: float = 0.0   # random-walk bias: its std grows as this * sqrt(t)
-    # R3 wind, acting through the drag: a wind w adds (k_d/m) w to the acceleration.
+    # wind, acting through the drag: a wind w adds (k_d/m) w to the acceleration.
     wind_mean_mps: float = 0.0             # horizontal mean wind (light air to light breeze: 0-1.5 m/s)
     wind_direction_rad: float | None = None   # None: uniform per episode; 0 = +x, pi/2 = +y (lateral)
     gust_sigma_mps: float = 0.0            # Ornstein-Uhlenbeck gusts: stationary std per horizontal axis
     gust_tau_s: float = 1.0                # their correlation time (a 0.3-1 s range)
     gust_vertical_ratio: float = 0.5       # MIL-F-8785C low altitude: sigma_w/sigma_u = (0.177 + 0.000823 h_ft)^0.4 = 0.5 at 1 m
-    # R4 autopilot mismatch: the true airframe differs from the model the controllers were made on.
+    # autopilot mismatch: the true airframe differs from the model the controllers were made on.
     tau_attitude_s: float | None = None    # roll/pitch lag (model 0.15 s; ArduCopter input TC 0.15 s, Crazyflie 0.12-0.2 s)
     tau_thrust_s: float | None = None      # collective-thrust lag (model 0.05 s)
     hover_thrust_error: float = 0.0        # true thrust / commanded - 1, sign drawn per episode (battery sag, mass: +-5-10 %)
-    # R5 tag pose: the pose solved from noisy corner pixels, so the depth error grows as range^2.
+    # tag pose: the pose solved from noisy corner pixels, so the depth error grows as range^2.
     corner_noise_px: float = 0.0           # std of each corner coordinate (AprilTag corners: 0.3-1 px)
     camera_misalignment_rad: float = 0.0   # fixed camera-IMU misalignment, random axis per episode (~1 deg)
-    # R6 dropout from the flight: a miss probability on top of the Gilbert-Elliott bursts (tag_camera).
+    # dropout from the flight: a miss probability on top of the Gilbert-Elliott bursts (tag_camera).
     flight_dropout: bool = False           # miss = 1 - (1 - p_blur)(1 - p_angle)(1 - p_range), each a linear ramp
     exposure_s: float = 0.01               # decision: indoor exposure; blur = focal * body rate * exposure (px)
     blur_ok_px: float = 1.0                # decision: tag36h11 is 8 cells across, 5 px a cell at 1.5 m: blur
@@ -61,45 +62,33 @@ class Fidelity:
     view_angle_fail_rad: float = float(np.deg2rad(75.0))  # ... and hardly beyond ~75 deg (Olson 2011, Fig. 8)
     range_ok_m: float = 1.5                # decision: the tag is 41 px at 1.5 m (the x distance kept) ...
     range_fail_m: float = 6.0              # ... and 10 px (CameraConfig.min_tag_px) at 6 m
-    # R5 and R6 calibrated: the laws fitted to a real AprilTag 3 detector on rendered frames
-    # (experiments/detector_grid.py, results/realparts/detector_fit.json; decision 31).  R5: the solved
+    # tag pose and dropout calibrated: the laws fitted to a real AprilTag 3 detector on rendered frames
+    # (experiments/detector_grid.py, results/realparts/detector_fit.json; decision 31).  Tag pose: the solved
     # pose's error std in the camera frame, a + b r + c r^2 (m, r the range), lateral (and vertical) and
-    # along the optical axis apart, replacing the camera model's 2 mm + 2 mm/m; R6: the miss law in the
+    # along the optical axis apart, replacing the camera model's 2 mm + 2 mm/m; dropout: the miss law in the
     # apparent size of a tag cell (f L / 8 / r x cos view angle, px) and the blur in tag cells.
-    pose_noise_calibrated: bool = False    # R5 by the detector's law (corner_noise_px is then unused)
-    dropout_calibrated: bool = False       # R6 (with flight_dropout) by the detector's law, not the three ramps
+    pose_noise_calibrated: bool = False    # tag pose by the detector's law (corner_noise_px is then unused)
+    dropout_calibrated: bool = False       # dropout (with flight_dropout) by the detector's law, not the three ramps
     pose_std_lateral_abc: tuple = (3.42e-4, -1.33e-4, 7.87e-5)    # 0.3 / 0.7 / 1.6 mm at 1.5 / 3 / 5 m
     pose_std_depth_abc: tuple = (2.06e-4, -7.09e-4, 1.76e-3)      # 3.1 / 14.0 / 40.8 mm at 1.5 / 3 / 5 m
     cell_ok_px: float = 1.78               # apparent cell above this: detected; below cell_fail_px: missed
     cell_fail_px: float = 0.97
     blur_ok_cells: float = 1.50            # blur (focal x body rate x exposure) over the apparent cell
     blur_fail_cells: float = 2.31
-    # A real detector in the loop (experiments.detector's rung "detector_apriltag"): a callable
-    # (drone_pos, roll, pitch, yaw, tag_center, body_rates (N, 3), vel (N, 3), noise_seeds (N, 3), CameraConfig) ->
-    # (meas (N, 3), detected (N,)) in TagDetector.measure's frame, which replaces the camera model's
-    # geometric detection and noise; the Gilbert-Elliott misses still apply.  None: the model.
-    real_detector: object = None
-
     def __post_init__(self):
-        """Refuse a pose model or a miss law that the calibrated law or a real detector would ignore."""
-        if self.real_detector is not None:
-            who, stacked = "a real detector", ("corner_noise_px", "camera_misalignment_rad", "pose_noise_calibrated",
-                                               "flight_dropout")
-        else:
-            who, stacked = "the calibrated pose noise", ("corner_noise_px",) if self.pose_noise_calibrated else ()
-        clash = {k: getattr(self, k) for k in stacked if getattr(self, k)}
-        if clash:
-            raise ValueError(f"{who} replaces R5's pose model (a real detector R6's misses too): set "
-                             f"{', '.join(f'{k}={v!r}' for k, v in clash.items())} to its default")
+        """Refuse a pose model that the calibrated law would ignore, or a calibrated miss law without misses."""
+        if self.pose_noise_calibrated and self.corner_noise_px:
+            raise ValueError(f"the calibrated pose noise replaces the tag pose model's corner noise: set "
+                             f"corner_noise_px={self.corner_noise_px!r} to its default")
         if self.dropout_calibrated and not self.flight_dropout:
-            raise ValueError("dropout_calibrated sets R6's law: it needs flight_dropout=True")
+            raise ValueError("dropout_calibrated sets the flight dropout's law: it needs flight_dropout=True")
 
     @property
     def nominal(self) -> bool:
         return self == NOMINAL
 
     def plant(self, quad_cfg: QuadConfig) -> QuadConfig:
-        """The true airframe's configuration (R4's lags), from the model's."""
+        """The true airframe's configuration (the autopilot's lags), from the model's."""
         changes = {k: v for k, v in (("tau_attitude_s", self.tau_attitude_s), ("tau_thrust_s", self.tau_thrust_s))
                    if v is not None}
         return dataclasses.replace(quad_cfg, **changes) if changes else quad_cfg
@@ -113,9 +102,15 @@ class Randomised:
     """Domain randomisation: at each reset one of `rungs` (names of RUNGS) is drawn for the whole batch
     (one episode when training, N = 1); the perturbations of that rung are then drawn as usual."""
     rungs: tuple
+    validation: str = "realistic"          # the rung agent selection validates in (a rung drawn once would
+                                           # select for that one rung)
 
     def draw(self, rng: np.random.Generator) -> Fidelity:
         return RUNGS[self.rungs[int(rng.integers(len(self.rungs)))]]
+
+    def candidates(self) -> tuple:
+        """Every Fidelity a draw can give."""
+        return tuple(RUNGS[r] for r in self.rungs)
 
 
 MIDDLE = dict(latency_s=0.1, odometry_noise_mps=0.05, odometry_bias_walk_mps_sqrt_s=0.01, wind_mean_mps=0.75,
@@ -124,37 +119,37 @@ MIDDLE = dict(latency_s=0.1, odometry_noise_mps=0.05, odometry_bias_walk_mps_sqr
 
 RUNGS = {
     "nominal": NOMINAL,
-    # R1 perception latency and rate
+    # latency and rate of perception
     "latency_50ms": Fidelity(latency_s=0.05),
     "latency_100ms": Fidelity(latency_s=0.1),
     "latency_150ms": Fidelity(latency_s=0.15),
     "rate_5hz": Fidelity(detection_rate_hz=5.0),
     "rate_2hz": Fidelity(detection_rate_hz=2.0),
-    # R2 odometry
+    # odometry
     "odometry_0.01": Fidelity(odometry_noise_mps=0.01, odometry_bias_walk_mps_sqrt_s=0.002),
     "odometry_0.05": Fidelity(odometry_noise_mps=0.05, odometry_bias_walk_mps_sqrt_s=0.01),
     "odometry_0.1": Fidelity(odometry_noise_mps=0.1, odometry_bias_walk_mps_sqrt_s=0.02),
-    # R3 wind: mean plus gusts
+    # wind: mean plus gusts
     "wind_0.5": Fidelity(wind_mean_mps=0.0, gust_sigma_mps=0.5, gust_tau_s=1.0),
     "wind_1.0": Fidelity(wind_mean_mps=0.75, gust_sigma_mps=1.0, gust_tau_s=0.5),
     "wind_1.5": Fidelity(wind_mean_mps=1.5, gust_sigma_mps=1.5, gust_tau_s=0.3),
-    # R4 autopilot mismatch
+    # autopilot mismatch
     "autopilot_0.1": Fidelity(tau_attitude_s=0.1, tau_thrust_s=0.03, hover_thrust_error=0.05),
     "autopilot_0.2": Fidelity(tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05),
     "autopilot_0.3": Fidelity(tau_attitude_s=0.3, tau_thrust_s=0.1, hover_thrust_error=0.1),
-    # R5 tag pose
+    # tag pose
     "tag_pose_0.3": Fidelity(corner_noise_px=0.3, camera_misalignment_rad=float(np.deg2rad(0.5))),
     "tag_pose_0.5": Fidelity(corner_noise_px=0.5, camera_misalignment_rad=float(np.deg2rad(1.0))),
     "tag_pose_1.0": Fidelity(corner_noise_px=1.0, camera_misalignment_rad=float(np.deg2rad(2.0))),
-    # R6 dropout from the flight
+    # dropout from the flight
     "dropout_flight": Fidelity(flight_dropout=True),
     "dropout_flight_slow": Fidelity(flight_dropout=True, exposure_s=0.02),
     # all at once: the middle level of each
     "realistic": Fidelity(**MIDDLE),
-    # R4 at the stock autopilot's measured attitude lag alone (PyFlyt QuadX's angle loop: 0.499 s,
+    # the autopilot at PyFlyt QuadX's stock attitude lag alone (its angle loop's gain, 2 1/s: 0.499 s,
     # results/realparts/engine_lags.json; its motors are faster than the model's thrust lag, its hover exact)
     "autopilot_0.5": Fidelity(tau_attitude_s=0.5),
-    # R5, R6 and all at once with the laws calibrated on the real detector (decision 31)
+    # tag pose, dropout and all at once with the laws calibrated on the real detector (decision 31)
     "tag_pose_calibrated": Fidelity(pose_noise_calibrated=True, camera_misalignment_rad=float(np.deg2rad(1.0))),
     "dropout_calibrated": Fidelity(flight_dropout=True, dropout_calibrated=True),
     "dropout_calibrated_slow": Fidelity(flight_dropout=True, dropout_calibrated=True, exposure_s=0.02),
@@ -191,7 +186,7 @@ def resolve(fidelity) -> Fidelity | Randomised:
 
 def latency_split(latency_s: float, dt_s: float, physics_dt_s: float) -> tuple[int, int]:
     """A delay d = q dt + r as (q control steps of queue, r in physics substeps): for the first r of
-    each step the command of frame k - q - 1 still holds, then frame k - q's (R1)."""
+    each step the command of frame k - q - 1 still holds, then frame k - q's (latency)."""
     substeps = latency_s / physics_dt_s
     if latency_s < 0 or abs(substeps - round(substeps)) > 1e-6:
         raise ValueError(f"latency_s must be a non-negative multiple of the {physics_dt_s} s physics substep, "
@@ -253,7 +248,7 @@ def apparent_cell_px(range_m, view_angle_rad, focal_px: float, tag_side_m: float
 
 def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, fid: Fidelity, focal_px: float,
                             tag_side_m: float = CameraConfig.tag_side_m):
-    """R6: the probability that a frame is missed because of the flight: motion blur (focal x body rate
+    """Dropout: the probability that a frame is missed because of the flight: motion blur (focal x body rate
     x exposure, px), the view angle off the tag's normal and the range, each a linear ramp.  Calibrated
     (fid.dropout_calibrated): two ramps fitted to the real detector, one in the apparent cell
     (apparent_cell_px: range and view angle in one variable), one in the blur over the cell head-on.
@@ -280,7 +275,7 @@ def generators(seed_words: tuple) -> dict:
 
 
 def tag_pose_error(pixels, noise_px, R_believed, R_camera, rel_world, focal_px, cx_px, cy_px, tag_side_m):
-    """R5: the error of the solved tag position, world frame (N, 3).  The camera (attitude R_camera,
+    """Tag pose: the error of the solved tag position, world frame (N, 3).  The camera (attitude R_camera,
     misaligned from the autopilot's R_believed) sees the corners at `pixels` (N, 4, 2) plus `noise_px`;
     the pose solved from them is propagated as solve(noisy) - solve(true) (the solver's own
     approximation cancels), and rotated to the world with the attitude the estimator believes."""
@@ -291,14 +286,14 @@ def tag_pose_error(pixels, noise_px, R_believed, R_camera, rel_world, focal_px, 
 
 
 def pose_std(range_m, abc: tuple):
-    """The calibrated R5 law: the solved pose's error std a + b r + c r^2 (m) at range r (m)."""
+    """The calibrated tag pose law: the solved pose's error std a + b r + c r^2 (m) at range r (m)."""
     a, b, c = abc
     r = np.asarray(range_m, float)
     return a + b * r + c * r * r
 
 
 def calibrated_pose_error(normal, range_m, fid: Fidelity, R_believed, R_camera, rel_world):
-    """R5 calibrated: the solved tag position's error, world frame (N, 3).  In the misaligned camera's
+    """Tag pose calibrated: the solved tag position's error, world frame (N, 3).  In the misaligned camera's
     frame (body axes: x along the optical axis) the solved centre is the true one plus pose_std's
     depth std along x and lateral std along y and z times `normal` (N, 3) ~ N(0, 1); it is rotated
     to the world with the attitude the estimator believes (as tag_pose_error)."""

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import fidelity as fd
+from ladder import fidelity as fd
 from quad_dynamics import rotation_matrix, to_heading
 from tag_camera import CameraConfig, tag_corner_pixels
 
@@ -284,8 +284,9 @@ def window_check(n: int = 200, seed: int = 1, cfg: CameraConfig = CameraConfig()
 
 
 class AprilTagCamera:
-    """fidelity.Fidelity.real_detector: `measure` on each camera frame of a TrackingEnv, its pixel noise
-    seeded per vehicle by fidelity's noise seeds (batch word, episode key, step)."""
+    """The detector of the world detector_apriltag (ladder.worlds.PerturbedWorld's `detector`): `measure` on
+    each camera frame of a TrackingEnv, its pixel noise seeded per vehicle by the world's noise seeds
+    (batch word, episode key, step)."""
 
     def __init__(self, sensor: Sensor = RUNG_SENSOR):
         self.sensor = sensor
@@ -299,10 +300,4 @@ class AprilTagCamera:
         return f"AprilTagCamera({self.sensor})"
 
 
-RUNG_NAME = "detector_apriltag"
-
-
-@functools.lru_cache(maxsize=1)
-def rung() -> fd.Fidelity:
-    """The rung `detector_apriltag`: today's simulator with the real detector for the camera model."""
-    return fd.Fidelity(real_detector=AprilTagCamera())
+RUNG_NAME = "detector_apriltag"           # the world ladder.world(RUNG_NAME): the paper's with this camera

@@ -1,0 +1,54 @@
+"""The fidelity ladder: worlds that depart from the paper's, for `uavtrack.TrackingEnv(world=)`.
+
+Nothing of the paper's method imports this package; it plugs its worlds into the env from outside.
+
+    import ladder
+    env_world = ladder.world("latency_100ms")       # any name of ladder.names(), a Fidelity, a Randomised
+
+  * fidelity.py: `Fidelity` (each departure in SI units, with its source), the rungs `RUNGS`, the
+    pick among rungs `RANDOMISED`, and the formulas;
+  * worlds.py: the perturbation processes and `World`, a rung as TrackingEnv's world;
+  * detector.py: a real AprilTag detector behind the camera (optional extras);
+  * engine.py: a rigid-body engine (PyFlyt) as the airframe (optional extras).
+
+`world(name)` is the one place a name becomes a world, so every face that takes a world by name
+(paper_tests.score's fidelity=, UAVTrack-v0's fidelity=, --train-fidelity, the studies) takes the
+same names.  Without the extras the detector's and the engine's names raise ImportError naming
+the install command.
+"""
+from __future__ import annotations
+
+from ladder import fidelity as fd
+from ladder.worlds import World
+
+DETECTOR = "detector_apriltag"                  # the camera model replaced by AprilTag 3 on rendered frames
+ENGINES = {"engine_matched": "matched",         # PyFlyt QuadX, its attitude loop set to the model's lag
+           "engine_stock": "stock"}             # PyFlyt QuadX at its stock gains (about a 0.5 s attitude lag)
+
+
+def names() -> tuple:
+    """Every world's name."""
+    return (*fd.RUNGS, "randomised", DETECTOR, *ENGINES)
+
+
+def world(spec) -> World:
+    """The world of `spec`: a World (itself), a name (names()), a fidelity.Fidelity, or a fidelity.Randomised.  A bad name raises ValueError listing the names."""
+    if isinstance(spec, World) or (hasattr(spec, "build") and hasattr(spec, "streams")):
+        return spec
+    if isinstance(spec, fd.Fidelity):
+        name = next((k for k, v in fd.RUNGS.items() if v == spec), "custom")
+        return World(spec, name)
+    if isinstance(spec, fd.Randomised):
+        return World(spec, "randomised" if spec == fd.RANDOMISED else "randomised-custom")
+    if isinstance(spec, str):
+        if spec in fd.RUNGS or spec == "randomised":
+            return World(fd.resolve(spec), spec)
+        if spec == DETECTOR:
+            from ladder import detector
+            return World(fd.NOMINAL, spec, detector=detector.AprilTagCamera())
+        if spec in ENGINES:
+            from ladder import engine
+            engine.require_engine()              # a missing extra stops here, naming the install command
+            setting = ENGINES[spec]
+            return World(fd.NOMINAL, spec, airframe=lambda: engine.Engine(setting, seed=engine.WORLD_SEED).step)
+    raise ValueError(f"unknown world {spec!r}: use a ladder.World, a fidelity.Fidelity or one of {', '.join(names())}")
