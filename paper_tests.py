@@ -5,7 +5,9 @@ Every agent in results/ and both PD baselines are scored by `score`, so an agent
 environment UAVTrack-v0 (uavtrack_gym.py), is scored on exactly the same episodes, camera noise
 included, by the same call:
 
-    rows = paper_tests.score(lambda s, O: my_policy(s), n_episodes=32, agent="mine")
+    import paper_tests, uavtrack
+    policy = uavtrack.pd_policy(uavtrack.PDGains())      # the paper's PD; yours: any batched policy
+    rows = paper_tests.score(policy, n_episodes=32, agent="mine")
 
 A policy is batched, as everywhere in uavtrack: `policy(s (N, 4), O (N, 9)) -> action (N, 2)`,
 with s the state vector (y, z, v_y, v_z) the agents see and O the 9-value observation (which only
