@@ -108,8 +108,11 @@ class _SideBySide:
         for i, (policy, label) in enumerate(zip(self.policies, self.labels)):
             a = np.asarray(policy(s[i * n:(i + 1) * n], O[i * n:(i + 1) * n]), float)
             a = a.reshape(1, 2) if a.shape == (2,) and n == 1 else a
-            if a.shape != (n, 2) or not np.isfinite(a).all():
-                raise ValueError(f"the policy of {label} must return {n} finite (c_y, c_z) pairs, shape "
+            if a.shape != (n, 2):
+                raise ValueError(f"the policy of {label} must return {n} (c_y, c_z) pairs, shape "
                                  f"({n}, 2); got shape {a.shape}: {np.array2string(a.ravel()[:6], precision=3)}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"the policy of {label} must return finite actions; got "
+                                 f"{np.array2string(a.ravel()[:6], precision=3)}")
             actions.append(a)
         return np.concatenate(actions)

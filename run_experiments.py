@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -260,11 +261,14 @@ def check_args(a: argparse.Namespace) -> None:
         repeated = [v for i, v in enumerate(values) if v in values[:i]]
         if repeated:     # a run named twice would put its test episodes twice into every statistic
             raise UsageError(f"--{flag} {repeated[0]} is given twice: name each value once")
-    for flag in ("seeds", "steps", "test_episodes", "jobs", "reward_scale", "penalty_scale", "exit_horizon",
-                 "exit_price_factor"):
+    for flag in ("seeds", "steps", "test_episodes", "jobs", "exit_horizon"):
         v = getattr(a, flag)
         if v is not None and v <= 0:
             raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")
+    for flag in ("reward_scale", "penalty_scale", "exit_price_factor"):
+        v = getattr(a, flag)        # a NaN passes every comparison: it would stop the command steps into training
+        if not (math.isfinite(v) and v > 0):
+            raise UsageError(f"--{flag.replace('_', '-')} must be a finite positive number, got {v}")
     if a.action_history < 0:
         raise UsageError(f"--action-history must be a non-negative number of actions, got {a.action_history}")
     try:

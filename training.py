@@ -22,6 +22,37 @@ from uavtrack import ACTION_DIM, MAX_ACTION, EnvConfig, TrackingEnv, check_disco
 TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then moving (Algorithm 1)
 
 
+def check_count(name: str, value, least: int = 1) -> None:
+    """Raise unless `value` is an int (not a bool) of at least `least`: TypeError for another type,
+    ValueError for too small a value; the message names `name` and the value."""
+    need = {0: "a non-negative integer", 1: "a positive integer"}.get(least, f"an integer >= {least}")
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be {need}, got {value!r}")
+    if value < least:
+        raise ValueError(f"{name} must be {need}, got {value!r}")
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def check_real(name: str, value, low: float = 0.0, high: float = np.inf) -> None:
+    """Raise unless `value` is a finite real number (not a bool) in [low, high]: TypeError for
+    another type, ValueError for a NaN, an infinity or a value out of range."""
+    need = f"a finite number in [{low}, {high}]" if high < np.inf else f"a finite number >= {low}"
+    if not _is_real(value):
+        raise TypeError(f"{name} must be {need}, got {value!r}")
+    if not (np.isfinite(value) and low <= value <= high):
+        raise ValueError(f"{name} must be {need}, got {value!r}")
+
+
+def agent_of(label: str) -> rw.AgentType:
+    """The agent type of a Table 4 label; ValueError naming the label and the labels otherwise."""
+    if not isinstance(label, str) or label not in rw.AGENTS:
+        raise ValueError(f"unknown agent {label!r}: use one of {' '.join(rw.AGENTS)} (Table 4)")
+    return rw.AGENTS[label]
+
+
 def run_name(agent: str, training: str, seed: int) -> str:
     """A training run's name, e.g. MLAE-F-s0: its folder under runs/ and its label in every table."""
     return f"{agent}-{training}-s{seed}"
@@ -51,10 +82,33 @@ class TrainConfig:
     fidelity: str = "nominal"             # the world trained (and validated) in: a fidelity.RUNGS name or
                                           # "randomised" (a rung per episode); "nominal" = today's simulator
 
+    def __post_init__(self):
+        # Refused here, not steps into a training run (a float budget, a NaN noise, a share past 1).
+        for f, least in (("total_steps", 1), ("pd_explr_stps", 0), ("validate_every", 1), ("n_validation", 1),
+                         ("validation_seed", 0)):                 # numpy seeds are non-negative
+            check_count(f"TrainConfig.{f}", getattr(self, f), least)
+        if self.pd_explr_stps > self.total_steps:     # a run of PD steps alone, no TD3 update
+            raise ValueError(f"TrainConfig.pd_explr_stps must be at most total_steps ({self.total_steps}), "
+                             f"got {self.pd_explr_stps}")
+        for f, high in (("pd_explr_noise", np.inf), ("fm_fixed_fraction", 1.0), ("start_jitter_m", np.inf)):
+            check_real(f"TrainConfig.{f}", getattr(self, f), 0.0, high)
+        if not isinstance(self.relabel_buffer, (bool, np.bool_)):
+            raise TypeError(f"TrainConfig.relabel_buffer must be True or False, got {self.relabel_buffer!r}")
+        shares, need = self.stage_fractions, "3 finite non-negative shares adding up to 1"
+        if not isinstance(shares, (tuple, list)) or len(shares) != 3 or not all(map(_is_real, shares)):
+            raise TypeError(f"TrainConfig.stage_fractions must be {need}, got {shares!r}")
+        if not (np.isfinite(shares).all() and min(shares) >= 0 and abs(sum(shares) - 1) <= 1e-9):
+            raise ValueError(f"TrainConfig.stage_fractions must be {need}, got {shares!r}")
+        if not isinstance(self.fidelity, str):
+            raise TypeError(f"TrainConfig.fidelity must be a rung name, got {self.fidelity!r}")
+        try:
+            fd.resolve(self.fidelity)
+        except ValueError as e:
+            raise ValueError(f"TrainConfig.fidelity: {e}") from None
+
     def with_budget(self, total_steps: int) -> "TrainConfig":
         """This schedule at another budget: PDExplrStps at most a quarter of it (the rule of --steps)."""
-        if total_steps <= 0:
-            raise ValueError(f"a training budget must be a positive number of env steps, got {total_steps}")
+        check_count("total_steps", total_steps)
         return dataclasses.replace(self, total_steps=total_steps, pd_explr_stps=min(self.pd_explr_stps, total_steps // 4))
 
 
@@ -175,9 +229,10 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     every minibatch carries the current stage's reward, unless
     `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
     """
-    check_discount(env_cfg, td3_cfg.discount)
-    agent_type = rw.AGENTS[agent_label]
+    agent_type = agent_of(agent_label)
     curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
+    check_count("seed", seed, least=0)
+    check_discount(env_cfg, td3_cfg.discount)
     run = run_name(agent_label, training, seed)
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
     agent = TD3(state_dim(env_cfg), ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed)

@@ -169,9 +169,11 @@ class TrackingEnv:
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, float)
-        if action.shape not in self._action_shapes or not np.isfinite(action).all():
-            raise ValueError(f"an action must be {self.n} finite (c_y, c_z) pair(s), shape ({self.n}, 2); got "
+        if action.shape not in self._action_shapes:
+            raise ValueError(f"an action must be {self.n} (c_y, c_z) pair(s), shape ({self.n}, 2); got "
                              f"shape {action.shape}: {np.array2string(action.ravel()[:6], precision=3)}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"an action must be finite; got {np.array2string(action.ravel()[:6], precision=3)}")
         action = np.minimum(np.maximum(action.reshape(self.n, 2), -1.0), 1.0)
         cfg = self.cfg
         accel = pd_accel(self.observation(), self.pd_gains, cfg)    # PD owns x (and yaw below)

@@ -118,11 +118,8 @@ class _Task:
     def _build(self, n: int, agent: str, training: str, total_steps: int | None, pd_explr_stps: int | None,
                discount: float | None, reward_scale: float | None, train_cfg: trn.TrainConfig,
                env_cfg: ut.EnvConfig, reward_cfg: rw.RewardConfig, fidelity=None) -> None:
-        if agent not in rw.AGENTS:
-            raise ValueError(f"unknown agent {agent!r}: use one of {' '.join(rw.AGENTS)} (Table 4)")
-        for name, value, ok, need in (
-                ("total_steps", total_steps, lambda v: v > 0, "a positive number of env steps"),
-                ("pd_explr_stps", pd_explr_stps, lambda v: v >= 0, "a non-negative number of env steps"),
+        agent_type = trn.agent_of(agent)
+        for name, value, ok, need in (      # total_steps and pd_explr_stps: TrainConfig checks them
                 ("discount", discount, lambda v: 0 < v < 1, "in (0, 1)"),
                 ("reward_scale", reward_scale, lambda v: v > 0, "positive")):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.number))
@@ -140,7 +137,7 @@ class _Task:
             env_cfg = dataclasses.replace(env_cfg, discount=discount)
         if reward_scale is not None:
             reward_cfg = dataclasses.replace(reward_cfg, reward_scale=reward_scale)
-        self.agent, self.training, self.train_cfg = rw.AGENTS[agent], training, train_cfg
+        self.agent, self.training, self.train_cfg = agent_type, training, train_cfg
         self.curriculum = trn.Curriculum(training, train_cfg, env_cfg)    # raises on a training other than F/FM
         self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg, fidelity=self.fidelity)
         self.discount, self.reward_scale = env_cfg.discount, reward_cfg.reward_scale
@@ -281,6 +278,7 @@ class UAVTrackBatch(_Task):
                  pd_explr_stps: int | None = None, discount: float | None = None, reward_scale: float | None = None,
                  train_cfg: trn.TrainConfig = trn.TrainConfig(), env_cfg: ut.EnvConfig = ut.EnvConfig(),
                  reward_cfg: rw.RewardConfig = rw.RewardConfig(), fidelity=None):
+        trn.check_count("num_envs", num_envs)
         self.num_envs = num_envs
         self._build(num_envs, agent, training, total_steps, pd_explr_stps, discount, reward_scale, train_cfg,
                     env_cfg, reward_cfg, fidelity)
