@@ -1379,15 +1379,15 @@ def test_layers_every_module_imports_only_lower_layers():
 
 def readme_reading_order() -> list:
     """The modules of the README's "Read the modules in this order" list, in its order (package modules
-    under **Experiments** as experiments.<name>)."""
+    under **Experiments** as experiments.<name>, under **The fidelity ladder** as ladder.<name>)."""
     text = (HERE / "README.md").read_text()
     section = text[text.index("Read the modules in this order"):text.index("## Reproduction decisions")]
-    order, package = [], False
+    order, package = [], ""
     for line in section.splitlines():
         if line.startswith("**"):
-            package = line.startswith("**Experiments**")
+            package = {"**Experiments**": "experiments", "**The fidelity ladder**": "ladder"}.get(line.split(" (")[0], "")
         for name in re.findall(r"`([a-z_0-9]+)\.py`", line):
-            module = f"experiments.{name}" if package else name
+            module = package if name == "__init__" else f"{package}.{name}" if package else name
             if module not in order:
                 order.append(module)
     return order
@@ -1404,8 +1404,20 @@ def test_layers_the_readme_reading_order_has_no_upward_import():
 
 
 def test_layers_the_real_detector_and_its_extras_stay_off_the_reading_path():
-    graph = repository_imports()
-    extras = {"cv2", "pupil_apriltags", "experiments.detector", "experiments.detector_grid"}
-    reading = [m for m in graph if "." not in m and m not in ("experiments", "run_experiments")]
-    assert {m: graph[m] & extras for m in reading if graph[m] & extras} == {}
-    assert "cv2" not in graph["experiments.detector"]                      # imported lazily, by extras()
+    # no module imports an extra when it is imported: the detector and the engine import theirs when a
+    # frame is rendered or an engine built, and ladder.world imports those two modules by name only
+    extras = {"cv2", "pupil_apriltags", "PyFlyt", "pybullet", "ladder.detector", "ladder.engine"}
+    loaded = {}
+    for path in [p for p in HERE.rglob("*.py") if "results" not in p.parts and not p.name.startswith("test_")
+                 and not any(part.startswith(".") for part in p.relative_to(HERE).parts)]:
+        tree, names = ast.parse(path.read_text()), set()
+        for node in tree.body:
+            if isinstance(node, ast.Import):
+                names |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        loaded[str(path.relative_to(HERE))] = {n for n in names if n.split(".")[0] in extras or n in extras}
+    studies = ("experiments/detector_grid.py", "experiments/engine_study.py", "experiments/realparts.py",
+               "experiments/fidelity.py", "ladder/engine.py")
+    assert {f: v for f, v in loaded.items() if v and f not in studies} == {}
+    assert loaded["ladder/engine.py"] == {"ladder.detector"}                 # for the install command alone

@@ -4,12 +4,12 @@
     python -m experiments.detector_grid --fit      # fit, figure, detector_summary.md from the csv (byte for byte;
                                                    # --time measures detector.measure's time anew)
 
-The grid (experiments/detector.py renders, detects and solves each frame) is a union of sweeps, one
+The grid (ladder/detector.py renders, detects and solves each frame) is a union of sweeps, one
 row per cell: `settings` (three detector settings over range, head-on), `pose` (range x view angle
 x the tag's offset from the optical axis), `blur` (range x body rate during the exposure), `motion`
 (range x the UAV's lateral speed), `noise` (range x pixel noise).  Each frame of a cell jitters the
 pose a little (position +-2 cm, roll and pitch +-3 deg, yaw +-0.6 deg), so the cell averages over
-the sub-pixel phase.  The fit gives the laws fidelity.py's calibrated rungs use (decision 31): pose
+the sub-pixel phase.  The fit gives the laws ladder/fidelity.py's calibrated rungs use (decision 31): pose
 noise std a + b r + c r^2 (lateral and depth apart), the blur limit in tag cells, the apparent-cell
 ramp (and the separate view-angle and range ramps, fidelity.ramp's ok/fail), and compares them
 with today's guesses.
@@ -339,7 +339,8 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
     """results/realparts/detector_summary.md: the inputs' hashes, the grid, the fit beside today's guesses
     (results/realparts/summary.md, experiments.realparts, sets it beside the engine and the re-tests)."""
     here = Path(__file__).resolve()
-    files = [here.parent / "detector.py", here, here.parent.parent / "tag_camera.py", here.parent.parent / "fidelity.py",
+    files = [here.parent.parent / "ladder" / "detector.py", here, here.parent.parent / "tag_camera.py",
+             here.parent.parent / "ladder" / "fidelity.py",
              out / "detector_grid.csv"]
     tc, fid = CameraConfig(), fd.Fidelity()
     h = f["head_on_1.5m"]

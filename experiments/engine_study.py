@@ -1,4 +1,4 @@
-"""The point mass (quad_dynamics) against a rigid-body engine (experiments.engine, PyFlyt on PyBullet):
+"""The point mass (quad_dynamics) against a rigid-body engine (ladder.engine, PyFlyt on PyBullet):
 attitude lags, step responses, and the paper's tests re-flown in the engine, each beside the point mass
 on the same episodes (camera noise and all).
 

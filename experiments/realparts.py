@@ -95,7 +95,7 @@ def inputs() -> list:
               for p in (d / "baselines.csv", d / "runs.csv") if p.exists()]
     if (OUT / "timing.json").exists():
         files.append(OUT / "timing.json")
-    return files + [Path(__file__), ROOT / "fidelity.py", ROOT / "experiments" / "detector.py"]
+    return files + [Path(__file__), ROOT / "ladder" / "fidelity.py", ROOT / "ladder" / "detector.py"]
 
 
 def quadratic(abc: tuple) -> str:

@@ -1,6 +1,6 @@
 """A real AprilTag detector behind the simulator's camera: render the tag, detect it, solve its pose.
 
-tag_camera.py decides detection geometrically and adds Gaussian pose noise; fidelity.py's R5 and R6
+tag_camera.py decides detection geometrically and adds Gaussian pose noise; fidelity.py's tag pose and dropout laws
 add corner noise and flight-driven misses by guessed laws.  This module checks those laws against
 the detector a real UAV runs: the tag (tag36h11, id 0) is rendered into a grey image of the
 camera's size by the camera's own projection (a homography from the tag plane to the image, the
@@ -47,7 +47,7 @@ def extras():
 @dataclass(frozen=True)
 class Sensor:
     """The image a real camera makes of the tag, and the detector's settings."""
-    exposure_s: float = fd.Fidelity().exposure_s   # fidelity R6's exposure (indoor, 10 ms)
+    exposure_s: float = fd.Fidelity().exposure_s   # the dropout law's exposure (indoor, 10 ms)
     subframe_px: float = 0.5               # exposure blur: sub-frames until no corner moves more than this between two
     supersample: int = 3                   # samples per pixel side: the pixel's area integrated (box filter)
     black_dn: float = 30.0                 # decision: printed black under indoor light, 8-bit grey level (~5 % reflectance ...

@@ -600,7 +600,7 @@ def test_budget_rule_picks_the_first_budget_within_5_percent_of_the_longest():
 def test_provenance_committed_summaries_match_their_committed_inputs():
     # end to end: each run's rows -> results.csv (unmerged_rows; a packed grid's: the next test) -> tables.md
     # (the hash it records); a fidelity rung's rows -> the study's summary.md
-    root = Path(__file__).parent / "results"
+    root = HERE / "results"
     must = [root / "sensitivity" / "summary.md", root / "budget" / "summary.md", root / "calibration" / "summary.md",
             root / "paper20" / "tables.md", root / "paper" / "tables.md",
             root / "fidelity" / "arms" / "latency_100ms" / "tables.md", root / "fidelity" / "summary.md",
@@ -713,7 +713,7 @@ def test_pack_grid_keeps_one_file_per_grid_and_unpacks_byte_for_byte(tmp_path):
 def test_pack_committed_packed_grids_are_whole_and_their_runs_merge_to_their_results_byte_for_byte(tmp_path):
     # a packed grid's tables regenerate from it: its runs unpacked and merged again by run_experiments'
     # merge give its results.csv and curves.csv byte for byte (and tables.md records results.csv's hash)
-    root = Path(__file__).parent / "results"
+    root = HERE / "results"
     packed = sorted(p.parent for p in root.rglob(pack.INDEX))
     assert {root / "paper", root / "paper_128ep", root / "sensitivity" / "baseline"} <= set(packed)
     for grid in packed:

@@ -531,8 +531,11 @@ def test_detector_measure_is_deterministic_and_misses_a_tag_out_of_reach():
 def test_detector_rung_without_the_extras_stops_the_study_naming_the_install_command(monkeypatch, capsys, tmp_path):
     from ladder import detector as real
     from experiments import fidelity as study
-    real.rung.cache_clear()
     monkeypatch.setitem(sys.modules, "cv2", None)                        # as if not installed
+    with pytest.raises(ImportError, match=re.escape(real.INSTALL)):
+        ladder.world(real.RUNG_NAME)                                     # the name gives the one error
+    with pytest.raises(ImportError, match=re.escape(real.INSTALL)):
+        paper_tests.score(lambda s, O: np.zeros((len(s), 2)), 1, fidelity=real.RUNG_NAME)
     with pytest.raises(store.UsageError, match=re.escape(real.INSTALL)):
         study.spec(real.RUNG_NAME)
     (tmp_path / "grid" / "runs").mkdir(parents=True)                     # a grid with no actors: nothing to fly
@@ -540,8 +543,17 @@ def test_detector_rung_without_the_extras_stops_the_study_naming_the_install_com
     assert study.main(["--grid", str(tmp_path / "grid"), "--rungs", "nominal", real.RUNG_NAME, "--out", str(out)]) == 2
     assert real.INSTALL in capsys.readouterr().err                       # the extras are named first ...
     assert not out.exists()                                              # ... before any rung is flown or written
-    real.rung.cache_clear()
-    assert study.spec("tag_pose_calibrated") is fd.RUNGS["tag_pose_calibrated"]
+    assert study.spec("tag_pose_calibrated").fidelity is fd.RUNGS["tag_pose_calibrated"]
+
+
+def test_engine_worlds_without_the_extras_name_the_install_command(monkeypatch):
+    from ladder import engine
+    monkeypatch.delitem(sys.modules, "PyFlyt", raising=False)
+    monkeypatch.delitem(sys.modules, "PyFlyt.core", raising=False)
+    monkeypatch.setitem(sys.modules, "PyFlyt", None)                     # as if not installed
+    for name in ladder.ENGINES:
+        with pytest.raises(ImportError, match=re.escape(engine.INSTALL)):
+            ladder.world(name)
 
 
 def test_realparts_counts_what_a_calibrated_rung_does_to_each_verdict(monkeypatch):
