@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import ladder
-from scenarios import fixed_episodes, rp_starts
+from scenarios import concat_episodes, fixed_episodes, rp_starts
 from uavtrack import EnvConfig, PDGains, evaluate, pd_action
 
 
@@ -95,3 +95,55 @@ def tune_pid(cfg: EnvConfig = EnvConfig(), kp_grid=(1, 2, 4, 8, 16, 32), kd_grid
     score = res["E"].mean(axis=1).reshape(len(grid), per_gain).mean(axis=1)
     kp, ki, kd = (float(v) for v in grid[int(np.argmin(score))])
     return PIDGains(kp=(kp, kp), ki=(ki, ki), kd=(kd, kd))
+
+
+# --------------------------------------------------------------------------- tuning over a range of worlds
+
+ROBUST_PD_GRID = {"kp": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8, 11.3, 16), "kd": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8)}
+ROBUST_PID_GRID = {"kp": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8, 11.3, 16), "ki": (0.0, 0.25, 0.5, 1, 2, 4),
+                   "kd": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8)}   # half-octave steps, finer than tune_pid's
+
+
+def robust_objective(E: np.ndarray, n_gains: int, statistic: str = "median") -> np.ndarray:
+    """The robust tuner's objective of each of `n_gains` gains, (G,): E (G M, 2) holds the E_y, E_z of gain g's
+    M episodes in rows g M ... (g + 1) M - 1 (each episode in a world of its own); per gain, the `statistic`
+    ("median" or "mean") over its episodes of the episode's (E_y + E_z) / 2, the test's two axes at once."""
+    if statistic not in ("median", "mean"):
+        raise ValueError(f"statistic must be 'median' or 'mean', got {statistic!r}")
+    per_episode = E.mean(axis=1).reshape(n_gains, -1)
+    return np.median(per_episode, axis=1) if statistic == "median" else per_episode.mean(axis=1)
+
+
+def tune_robust(kind: str, episodes, world, seed: int, cfg: EnvConfig = EnvConfig(), grid: dict | None = None,
+                statistic: str = "median"):
+    """y-z gains (PDGains for kind "PD", PIDGains for "PID") that minimise `robust_objective` over `episodes`
+    flown in `world` (ladder.world's: a rung, or a range whose worlds are drawn per episode): every gain
+    flies every episode in the same drawn world and meets the same draws (keys), seeded by `seed`.  Tuned
+    over a range, the gains are the ones safe over it (robust tuning); tuned in one world, the ceiling of a
+    fixed-gain controller there.  Returns (gains, objective of the best, the grid's objectives)."""
+    if kind not in ("PD", "PID"):
+        raise ValueError(f"kind must be 'PD' or 'PID', got {kind!r}")
+    grid = grid or (ROBUST_PD_GRID if kind == "PD" else ROBUST_PID_GRID)
+    names = ("kp", "kd") if kind == "PD" else ("kp", "ki", "kd")
+    combos = np.array(np.meshgrid(*(grid[k] for k in names), indexing="ij")).reshape(len(names), -1).T   # (G, k)
+    m, g = len(episodes), len(combos)
+    batch = concat_episodes([episodes] * g)
+    rows = np.repeat(combos, m, axis=0)
+    if kind == "PD":
+        base = PDGains()
+        kp = np.c_[np.full(len(rows), base.kp[0]), rows[:, 0], rows[:, 0]]
+        kd = np.c_[np.full(len(rows), base.kd[0]), rows[:, 1], rows[:, 1]]
+        policy = lambda s, O: pd_action(O, base, cfg, kp, kd)
+    else:
+        policy = PIDPolicy(PIDGains(), cfg, kp=rows[:, [0, 0]], ki=rows[:, [1, 1]], kd=rows[:, [2, 2]])
+    res = evaluate(policy, batch, cfg.max_epsd_stps, seed, env_cfg=cfg, world=ladder.world(world),
+                   draw_keys=np.tile(np.arange(m), g))
+    objective = robust_objective(res["E"], g, statistic)
+    best = {k: float(v) for k, v in zip(names, combos[int(np.argmin(objective))])}
+    if kind == "PD":
+        base = PDGains()
+        gains = PDGains(kp=(base.kp[0], best["kp"], best["kp"]), kd=(base.kd[0], best["kd"], best["kd"]),
+                        kp_yaw=base.kp_yaw)
+    else:
+        gains = PIDGains(kp=(best["kp"],) * 2, ki=(best["ki"],) * 2, kd=(best["kd"],) * 2)
+    return gains, float(objective.min()), dict(zip(map(tuple, combos.tolist()), objective.tolist()))

@@ -61,6 +61,7 @@ def normalise_settings(settings: dict) -> dict:
         if key in s:
             for field, default in json.loads(json.dumps(asdict(cls()))).items():
                 s[key].setdefault(field, default)
+    s.setdefault("hidden", TD3Config().hidden)          # the networks' width, recorded since --hidden
     return s
 
 
@@ -69,15 +70,16 @@ def configs(settings: dict) -> tuple:
     s = normalise_settings(settings)
     fields = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     return (trn.TrainConfig(**fields(s["train_cfg"])), rw.RewardConfig(**fields(s["reward_cfg"])),
-            ut.EnvConfig(**fields(s["env_cfg"])), TD3Config(bf16_hidden=s["bf16"]))
+            ut.EnvConfig(**fields(s["env_cfg"])), TD3Config(hidden=s["hidden"], bf16_hidden=s["bf16"]))
 
 
 def arm_label(agent: str, tc: trn.TrainConfig, env_cfg: ut.EnvConfig) -> str:
     """An agent's label in the tables: its Table 4 label, marked when it was trained in another world
-    (agent@rung, TrainConfig.fidelity) or with past actions in its state (+hK, EnvConfig.action_history),
-    so that it never pools with the agents of the nominal world."""
+    (agent@rung, TrainConfig.fidelity) or with past actions in its state (+hK, EnvConfig.action_history)
+    and past states (+sJ, EnvConfig.state_history), so that it never pools with the agents of the nominal world."""
     label = agent if tc.fidelity == "nominal" else f"{agent}@{tc.fidelity}"
-    return label + (f"+h{env_cfg.action_history}" if env_cfg.action_history else "")
+    label += f"+h{env_cfg.action_history}" if env_cfg.action_history else ""
+    return label + (f"+s{env_cfg.state_history}" if env_cfg.state_history else "")
 
 
 @dataclass(frozen=True)

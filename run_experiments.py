@@ -34,6 +34,7 @@ import protocols as pr
 import rewards as rw
 import scenarios as sc
 import training as trn
+from td3 import TD3Config
 import uavtrack as ut
 from experiments import pack, store
 from experiments.store import RESULT_FIELDS, RunDir, UsageError
@@ -190,10 +191,11 @@ def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
     reward_cfg = replace(base, reward_scale=a.reward_scale, w_p=base.w_p * a.penalty_scale,
                          w0_v=base.w0_v * a.penalty_scale, w0_a=base.w0_a * a.penalty_scale,
                          exit_price_factor=a.exit_price_factor)
-    env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon, action_history=a.action_history)
+    env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon, action_history=a.action_history,
+                      state_history=a.state_history)
     tc = replace(tc, relabel_buffer=not a.stale_buffer, fidelity=a.train_fidelity)
     return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg),
-                                  "env_cfg": asdict(env_cfg), "bf16": a.bf16}))
+                                  "env_cfg": asdict(env_cfg), "bf16": a.bf16, "hidden": a.hidden}))
 
 
 # --------------------------------------------------------------------------- command line
@@ -222,6 +224,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="train (and select) in this world of the fidelity ladder (a name of ladder.names(): a rung, "
                         "'randomised' (a rung per episode), the real detector's or an engine's); tests stay the "
                         "paper's (default: nominal, the paper's world)")
+    p.add_argument("--hidden", type=int, default=TD3Config().hidden, metavar="UNITS",
+                   help="units of each hidden layer of the actor and the critics (default: 256, the paper's)")
+    p.add_argument("--state-history", type=int, default=0, metavar="J",
+                   help="append the last J states (y, z, v_y, v_z) to the state vector too (frame stacking; default: 0)")
     p.add_argument("--action-history", type=int, default=0, metavar="K",
                    help="append the last K actions to the state vector (the remedy for delay; default: 0)")
     p.add_argument("--test-episodes", type=int,
@@ -272,6 +278,10 @@ def check_args(a: argparse.Namespace) -> None:
             raise UsageError(f"--{flag.replace('_', '-')} must be a finite positive number, got {v}")
     if a.action_history < 0:
         raise UsageError(f"--action-history must be a non-negative number of actions, got {a.action_history}")
+    if a.hidden < 1:
+        raise UsageError(f"--hidden must be a positive number of units, got {a.hidden}")
+    if a.state_history < 0:
+        raise UsageError(f"--state-history must be a non-negative number of states, got {a.state_history}")
     try:
         ladder.world(a.train_fidelity)
     except (ValueError, ImportError) as e:

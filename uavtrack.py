@@ -34,11 +34,20 @@ class EnvConfig:
                                            # many steps; None = for ever, r_worst / (1 - gamma) (README)
     action_history: int = 0               # decision (the delay remedy): the last k actions appended to s_t, the
                                           # standard remedy for delay; state 4 + 2k values; 0 = the paper's s_t
+    state_history: int = 0                # the last k states (y, z, v_y, v_z) appended too, newest first (frame
+                                          # stacking): a history from which a policy can tell its world; 4k values
+
+    def __post_init__(self):
+        for name in ("action_history", "state_history"):
+            k = getattr(self, name)
+            if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+                raise ValueError(f"EnvConfig.{name} must be a non-negative integer, got {k!r}")
 
 
 def state_dim(cfg: EnvConfig) -> int:
-    """Length of the state vector s_t: (y, z, v_y, v_z) and the last `action_history` actions."""
-    return STATE_DIM + ACTION_DIM * cfg.action_history
+    """Length of the state vector s_t: (y, z, v_y, v_z), the last `action_history` actions and the last
+    `state_history` states."""
+    return STATE_DIM + ACTION_DIM * cfg.action_history + STATE_DIM * cfg.state_history
 
 
 @dataclass(frozen=True)
@@ -128,7 +137,8 @@ class TrackingEnv:
     """N UAVs tracking N tags; Gymnasium-style API without requiring gymnasium.
 
     observation = state vector s_t = (y_rel, z_rel, vy_rel, vz_rel) (Sec. III.C), (N, 4); with
-                  EnvConfig.action_history = k also the last k actions, newest first, (N, 4 + 2k)
+                  EnvConfig.action_history = k also the last k actions, newest first, (N, 4 + 2k), and
+                  EnvConfig.state_history = j the last j states, newest first, (N, 4 + 2k + 4j)
     action      = (c_y, c_z) in [-1, 1]^2 (Sec. III.D), (N, 2); the PD flies x and yaw.
     info["O"]   = the 9-value observation O_t; also "detected", "true_rel", "success", "area_exceeded".
 
@@ -211,6 +221,7 @@ class TrackingEnv:
         self.prev_drone_vel = self.world.odometry(self._drone_vel_heading())
         self.last_detected = np.ones(self.n, bool)      # the first fix is a detection
         self.last_actions = np.zeros((self.n, 2 * self.cfg.action_history))   # newest first
+        self.last_states = np.zeros((self.n, STATE_DIM * self.cfg.state_history))   # newest first; zeros before the start
         info = self._info(self.last_detected, tag - self.quad.pos)
         return self._state(), info
 
@@ -225,6 +236,8 @@ class TrackingEnv:
             raise ValueError(f"an action must be finite; got {np.array2string(action.ravel()[:6], precision=3)}")
         action = np.minimum(np.maximum(action.reshape(self.n, 2), -1.0), 1.0)
         cfg = self.cfg
+        if cfg.state_history:                                       # the state this action was taken in
+            self.last_states = np.concatenate([self._paper_state(), self.last_states[:, :-STATE_DIM]], axis=1)
         accel = pd_accel(self.observation(), self.pd_gains, cfg)    # PD owns x (and yaw below)
         accel[:, 1:] = cfg.max_accel_mps2 * action                  # TD3 (or the PD) owns y, z
         yaw_rate_cmd = -self.pd_gains.kp_yaw * self.quad.yaw
@@ -302,10 +315,14 @@ class TrackingEnv:
         """O_t (Sec. III.C): relative position, velocity, acceleration in x, y, z, (N, 9)."""
         return np.concatenate([self.rel_pos, self.rel_vel, self.rel_acc], axis=1)
 
+    def _paper_state(self) -> np.ndarray:
+        return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1)
+
     def _state(self) -> np.ndarray:
-        """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4), then the last action_history actions (N, 2k)."""
-        if self.cfg.action_history:
-            return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.last_actions],
+        """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4), then the last action_history actions (N, 2k) and the
+        last state_history states (N, 4k), each newest first."""
+        if self.cfg.action_history or self.cfg.state_history:
+            return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.last_actions, self.last_states],
                                   axis=1).astype(np.float32)
         return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1).astype(np.float32)
 

@@ -46,12 +46,13 @@ AREA_MARGIN_M = 0.5
 SPEED_BOUND_MPS = 4.0
 
 
-def observation_high(reward_cfg: rw.RewardConfig = rw.RewardConfig(), action_history: int = 0) -> np.ndarray:
-    """Upper bounds of (y, z, v_y, v_z) and of the last `action_history` actions (1 each; the lower
-    bounds are their negatives), float32."""
+def observation_high(reward_cfg: rw.RewardConfig = rw.RewardConfig(), action_history: int = 0,
+                     state_history: int = 0) -> np.ndarray:
+    """Upper bounds of (y, z, v_y, v_z), of the last `action_history` actions (1 each) and of the last
+    `state_history` states (as the state's); the lower bounds are their negatives, float32."""
     y_m, z_m = reward_cfg.max_rel_pos_m
-    return np.array([y_m + AREA_MARGIN_M, z_m + AREA_MARGIN_M, SPEED_BOUND_MPS, SPEED_BOUND_MPS]
-                    + [1.0] * (2 * action_history), np.float32)
+    state = [y_m + AREA_MARGIN_M, z_m + AREA_MARGIN_M, SPEED_BOUND_MPS, SPEED_BOUND_MPS]
+    return np.array(state + [1.0] * (2 * action_history) + state * state_history, np.float32)
 
 
 # --------------------------------------------------------------------------- the picture (render_mode="rgb_array")
@@ -142,7 +143,7 @@ class _Task:
         self.tracking_env = ut.TrackingEnv(n, self.curriculum, self.agent, env_cfg, reward_cfg, world=self.world)
         self.discount, self.reward_scale = env_cfg.discount, reward_cfg.reward_scale
         self.pd_explr_stps, self.pd_explr_noise = train_cfg.pd_explr_stps, train_cfg.pd_explr_noise
-        self._high = observation_high(reward_cfg, env_cfg.action_history)
+        self._high = observation_high(reward_cfg, env_cfg.action_history, env_cfg.state_history)
         self._warned = False
 
     @property

@@ -8,6 +8,7 @@ Nothing of the paper's method imports this package; it plugs its worlds into the
   * fidelity.py: `Fidelity` (each departure in SI units, with its source), the rungs `RUNGS`, the
     pick among rungs `RANDOMISED`, and the formulas;
   * worlds.py: the perturbation processes and `World`, a rung as TrackingEnv's world;
+  * ranges.py: worlds known only as a range, one drawn per episode (`RANGES`);
   * detector.py: a real AprilTag detector behind the camera (optional extras);
   * engine.py: a rigid-body engine (PyFlyt) as the airframe (optional extras).
 
@@ -19,6 +20,7 @@ the install command.
 from __future__ import annotations
 
 from ladder import fidelity as fd
+from ladder import ranges
 from ladder.worlds import World
 
 DETECTOR = "detector_apriltag"                  # the camera model replaced by AprilTag 3 on rendered frames
@@ -28,11 +30,12 @@ ENGINES = {"engine_matched": "matched",         # PyFlyt QuadX, its attitude loo
 
 def names() -> tuple:
     """Every world's name."""
-    return (*fd.RUNGS, "randomised", DETECTOR, *ENGINES)
+    return (*fd.RUNGS, "randomised", *ranges.RANGES, DETECTOR, *ENGINES)
 
 
 def world(spec) -> World:
-    """The world of `spec`: a World (itself), a name (names()), a fidelity.Fidelity, or a fidelity.Randomised.  A bad name raises ValueError listing the names."""
+    """The world of `spec`: a World (itself), a name (names()), a fidelity.Fidelity, a fidelity.Randomised
+    or a ranges.Ranges.  A bad name raises ValueError listing the names."""
     if isinstance(spec, World) or (hasattr(spec, "build") and hasattr(spec, "streams")):
         return spec
     if isinstance(spec, fd.Fidelity):
@@ -40,9 +43,13 @@ def world(spec) -> World:
         return World(spec, name)
     if isinstance(spec, fd.Randomised):
         return World(spec, "randomised" if spec == fd.RANDOMISED else "randomised-custom")
+    if isinstance(spec, ranges.Ranges):
+        return World(spec, next((k for k, v in ranges.RANGES.items() if v == spec), "ranges-custom"))
     if isinstance(spec, str):
         if spec in fd.RUNGS or spec == "randomised":
             return World(fd.resolve(spec), spec)
+        if spec in ranges.RANGES:
+            return World(ranges.RANGES[spec], spec)
         if spec == DETECTOR:
             from ladder import detector
             return World(fd.NOMINAL, spec, detector=detector.AprilTagCamera())

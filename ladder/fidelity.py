@@ -155,6 +155,10 @@ RUNGS = {
     "dropout_calibrated_slow": Fidelity(flight_dropout=True, dropout_calibrated=True, exposure_s=0.02),
     "realistic_calibrated": Fidelity(**{**MIDDLE, "corner_noise_px": 0.0}, pose_noise_calibrated=True,
                                      dropout_calibrated=True),
+    # just outside the training range of ranges.RANGES["ranges"] (attitude lag 0.15-0.5 s, latency 0-150 ms):
+    # where each controller fails beyond the range it was made for
+    "autopilot_0.6": Fidelity(tau_attitude_s=0.6),
+    "latency_200ms": Fidelity(latency_s=0.2),
 }
 LADDER = {                                 # the rungs of each perturbation, in order of level (for figures)
     "latency": ("nominal", "latency_50ms", "latency_100ms", "latency_150ms"),

@@ -25,6 +25,7 @@ import numpy as np
 import quad_dynamics as qd
 import uavtrack as ut
 from ladder import fidelity as fd
+from ladder import ranges
 from quad_dynamics import QuadConfig, rotation_matrix
 from tag_camera import CameraConfig, TagDetector, tag_corner_pixels, tag_visible
 
@@ -154,9 +155,11 @@ class World:
 
     def build(self, n: int, streams: dict | None, dt_s: float, quad_cfg: QuadConfig, keys=None):
         """The world of one batch of N episodes (the env's reset)."""
-        fid = self.fidelity.draw(streams["rung"]) if hasattr(self.fidelity, "draw") else self.fidelity
         if self._airframe is not None and self._step is None:
             self._step = self._airframe()
+        if isinstance(self.fidelity, ranges.Ranges):
+            return MixedWorld(self.fidelity, n, streams, dt_s, quad_cfg, keys, self._step)
+        fid = self.fidelity.draw(streams["rung"]) if hasattr(self.fidelity, "draw") else self.fidelity
         if fid.nominal and self.detector is None:
             return ut.NominalWorld(dt_s, quad_cfg) if self._step is None else FlownWorld(dt_s, quad_cfg, self._step)
         return PerturbedWorld(fid, n, streams, dt_s, quad_cfg, keys, self._step, self.detector)
@@ -229,13 +232,21 @@ class PerturbedWorld:
         return quad
 
     def camera_frame(self, camera: TagDetector, quad: qd.QuadState, tag: np.ndarray, step: int) -> tuple:
-        """The camera's frame at control step `step`: none unless one is due (`Perturbations.frame_due`,
-        the detection rate), the flight's misses (dropout), the pose solved from noisy corners by a
-        misaligned camera (tag pose).  (measured (N, 3), detected (N,)), as TagDetector.measure, whose
-        calls (channel, frame, hold) it composes in their order, so every draw of the camera is made."""
-        p, q, fid, cam = self.perturb, quad, self.fid, camera.cfg
-        rel = tag - q.pos
+        """The camera's frame at control step `step`, (measured (N, 3), detected (N,)), as TagDetector.measure,
+        whose calls (channel, frame, hold) it composes in their order, so every draw of the camera is
+        made, the frame perturbed between them (`perturb_frame`)."""
         detected = camera.channel()
+        noisy, seen = camera.frame(quad.pos, quad.roll, quad.pitch, quad.yaw, tag)
+        return camera.hold(*self.perturb_frame(detected, noisy, seen, camera.cfg, quad, tag, step))
+
+    def perturb_frame(self, detected, noisy, seen, cam: CameraConfig, quad: qd.QuadState, tag: np.ndarray,
+                      step: int) -> tuple:
+        """The camera model's frame (the channel's `detected`, the noisy `noisy` and the geometry's `seen`)
+        perturbed: none unless one is due (`Perturbations.frame_due`, the detection rate), the flight's
+        misses (dropout), the pose solved from noisy corners by a misaligned camera (tag pose), or a
+        real detector's.  (measured (N, 3), detected (N,)) for TagDetector.hold."""
+        p, q, fid = self.perturb, quad, self.fid
+        rel = tag - q.pos
         if not p.frame_due(step):
             detected = detected & False
         if fid.flight_dropout:
@@ -245,7 +256,6 @@ class PerturbedWorld:
             miss = p.flight_miss(rate, np.arccos(np.clip(rel[:, 0] / dist, -1, 1)), dist, cam.focal_px,
                                  cam.tag_side_m)
             detected = detected & ~miss
-        noisy, seen = camera.frame(q.pos, q.roll, q.pitch, q.yaw, tag)
         if self.detector is not None:           # the real detector's frame of each vehicle with a frame due
             roll0, pitch0 = self.attitude_before
             rates = np.stack([(q.roll - roll0) / self.dt_s, (q.pitch - pitch0) / self.dt_s, q.yaw_rate], -1)
@@ -266,8 +276,66 @@ class PerturbedWorld:
             err = fd.tag_pose_error(pixels, p.corner_noise(), rotation_matrix(q.roll, q.pitch, q.yaw), R_camera,
                                     rel, cam.focal_px, 0.5 * cam.image_w_px, 0.5 * cam.image_h_px, cam.tag_side_m)
             noisy = noisy + qd.to_heading(err, q.yaw)
-        return camera.hold(noisy, detected & seen)
+        return noisy, detected & seen
 
     def odometry(self, v_true: np.ndarray) -> np.ndarray:
         """The UAV's velocity in the heading frame as its odometry reports it, (N, 3)."""
         return self.perturb.odometry(v_true)
+
+
+class MixedWorld:
+    """N episodes each in a world of its own, drawn from a ranges.Ranges: one PerturbedWorld per episode
+    key (episodes with equal keys, e.g. one episode flown by several gains side by side, share it),
+    NominalWorld's three calls on the whole batch.  Each key's world and its perturbations are seeded
+    by one word drawn for it from the stream "rung", so an episode's world does not depend on who
+    flies beside it.  The camera's channel and noise are drawn once for the batch, as everywhere."""
+
+    def __init__(self, spec: ranges.Ranges, n: int, rngs: dict, dt_s: float, quad_cfg: QuadConfig, keys=None,
+                 airframe=None):
+        keys = np.arange(n) if keys is None else np.asarray(keys, int)
+        words = rngs["rung"].integers(2 ** 62, size=int(keys.max()) + 1)
+        self.groups = []                                   # (vehicle indices, the key's world)
+        for key in np.unique(keys):
+            idx = np.flatnonzero(keys == key)
+            fid = spec.draw(np.random.default_rng([int(words[key]), RANGE_STREAM]))
+            self.groups.append((idx, PerturbedWorld(fid, len(idx), fd.generators((int(words[key]),)), dt_s, quad_cfg,
+                                                    np.zeros(len(idx), int), airframe)))
+        self.n = n
+
+    @property
+    def fidelities(self) -> list:
+        """The world of each vehicle, (N,) Fidelity."""
+        out = [None] * self.n
+        for idx, w in self.groups:
+            for i in idx:
+                out[i] = w.fid
+        return out
+
+    def fly(self, quad: qd.QuadState, accel: np.ndarray, yaw_rate_cmd: np.ndarray) -> qd.QuadState:
+        parts = [(idx, w.fly(quad.index(idx), accel[idx], yaw_rate_cmd[idx])) for idx, w in self.groups]
+        fields = {}
+        for name in ("pos", "vel", "roll", "pitch", "yaw", "yaw_rate", "thrust"):
+            ref = getattr(parts[0][1], name)
+            out = np.empty((self.n,) + ref.shape[1:])
+            for idx, q in parts:
+                out[idx] = getattr(q, name)
+            fields[name] = out
+        return qd.QuadState(**fields)
+
+    def camera_frame(self, camera: TagDetector, quad: qd.QuadState, tag: np.ndarray, step: int) -> tuple:
+        detected = camera.channel()
+        noisy, seen = camera.frame(quad.pos, quad.roll, quad.pitch, quad.yaw, tag)
+        tag = np.broadcast_to(tag, (self.n, 3))
+        for idx, w in self.groups:
+            noisy[idx], detected[idx] = w.perturb_frame(detected[idx], noisy[idx], seen[idx], camera.cfg,
+                                                        quad.index(idx), tag[idx], step)
+        return camera.hold(noisy, detected)
+
+    def odometry(self, v_true: np.ndarray) -> np.ndarray:
+        out = np.empty_like(v_true)
+        for idx, w in self.groups:
+            out[idx] = w.odometry(v_true[idx])
+        return out
+
+
+RANGE_STREAM = 23                          # seed word of a key's draw of its world, apart from its perturbations'
