@@ -99,9 +99,9 @@ def tune_pid(cfg: EnvConfig = EnvConfig(), kp_grid=(1, 2, 4, 8, 16, 32), kd_grid
 
 # --------------------------------------------------------------------------- tuning over a range of worlds
 
-ROBUST_PD_GRID = {"kp": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8, 11.3, 16), "kd": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8)}
-ROBUST_PID_GRID = {"kp": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8, 11.3, 16), "ki": (0.0, 0.25, 0.5, 1, 2, 4),
-                   "kd": (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8)}   # half-octave steps, finer than tune_pid's
+HALF_OCTAVES = (0.5, 0.71, 1, 1.41, 2, 2.83, 4, 5.66, 8, 11.3, 16, 22.6, 32)
+ROBUST_PD_GRID = {"kp": HALF_OCTAVES, "kd": HALF_OCTAVES[:11]}          # half-octave steps: finer than tune_pd's
+ROBUST_PID_GRID = {"kp": HALF_OCTAVES, "ki": (0.0, 0.25, 0.5, 1, 2, 4), "kd": HALF_OCTAVES[:11]}   # and tune_pid's
 
 
 def robust_objective(E: np.ndarray, n_gains: int, statistic: str = "median") -> np.ndarray:

@@ -797,6 +797,26 @@ def test_uavtrack_estimator_tracks_a_constant_velocity_and_coasts_through_misses
     assert p_bg > 0
 
 
+def test_uavtrack_state_history_stacks_the_last_states_and_actions_newest_first():
+    cfg = ut.EnvConfig(action_history=2, state_history=2)
+    env = ut.TrackingEnv(2, sc.paper_test_episodes("fixed", 2, cfg), env_cfg=cfg)
+    s0, _ = env.reset(seed=0)
+    assert s0.shape == (2, 4 + 4 + 8) == (2, ut.state_dim(cfg)) and not s0[:, 4:].any()   # zeros before the start
+    a1, a2 = np.array([[0.1, 0.2], [0.3, 0.4]]), np.array([[-0.5, 0.6], [0.7, -0.8]])
+    s1 = env.step(a1)[0]
+    s2 = env.step(a2)[0]
+    # built by hand: (y, z, v_y, v_z) of now, the actions a2, a1, then the states a2 and a1 were taken in
+    expected = np.c_[s2[:, :4], a2, a1, s1[:, :4], s0[:, :4]]
+    np.testing.assert_allclose(s2, expected, atol=1e-6)
+    np.testing.assert_allclose(s1, np.c_[s1[:, :4], a1, np.zeros((2, 2)), s0[:, :4], np.zeros((2, 4))], atol=1e-6)
+    states_only = ut.EnvConfig(state_history=1)
+    env = ut.TrackingEnv(2, sc.paper_test_episodes("fixed", 2, states_only), env_cfg=states_only)
+    t0 = env.reset(seed=0)[0]
+    np.testing.assert_array_equal(env.step(a1)[0][:, 4:], t0[:, :4])      # no actions, the last state alone
+    with pytest.raises(ValueError, match="EnvConfig.state_history must be a non-negative integer, got -1"):
+        ut.EnvConfig(state_history=-1)
+
+
 # =============================================================================
 # nets
 # =============================================================================
@@ -1317,7 +1337,8 @@ LAYERS = {
     "quad_dynamics": 0, "rewards": 0, "tag_camera": 1, "scenarios": 1, "uavtrack": 2,             # the paper's world
     "nets": 2, "td3": 3,                                                                        # the learner
     "training": 4,                                                                              # Algorithms 1-2
-    "ladder.fidelity": 3, "ladder.detector": 4, "ladder.worlds": 4, "ladder.engine": 5, "ladder": 6,   # the ladder
+    "ladder.fidelity": 3, "ladder.detector": 4, "ladder.ranges": 4, "ladder.worlds": 5, "ladder.engine": 5,
+    "ladder": 6,                                                                                # the ladder
     "baselines": 7, "protocols": 7, "paper_tests": 8, "checkpoints": 8, "uavtrack_gym": 9,      # composed
     "experiments": 10, "experiments.claims": 10, "experiments.store": 10, "experiments.provenance": 10,
     "experiments.reference_td3": 10, "experiments.pack": 11, "experiments.reproduce": 12, "experiments.benchmark": 11,
@@ -1325,6 +1346,7 @@ LAYERS = {
     "experiments.figures": 12, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
     "experiments.budget": 14, "experiments.fidelity": 14, "experiments.protocol_search": 14, "experiments.calibration": 15,
     "experiments.detector_grid": 12, "experiments.engine_study": 15, "experiments.realparts": 16,
+    "experiments.range_study": 15,
     "run_experiments": 15,                                                                      # the command line
 }
 # The paper's method: what a reader of the method reads, importing only itself, numpy, torch and the standard library.

@@ -287,8 +287,10 @@ class MixedWorld:
     """N episodes each in a world of its own, drawn from a ranges.Ranges: one PerturbedWorld per episode
     key (episodes with equal keys, e.g. one episode flown by several gains side by side, share it),
     NominalWorld's three calls on the whole batch.  Each key's world and its perturbations are seeded
-    by one word drawn for it from the stream "rung", so an episode's world does not depend on who
-    flies beside it.  The camera's channel and noise are drawn once for the batch, as everywhere."""
+    by one word drawn for it from the stream "rung", so an episode's world and draws do not depend on
+    who flies beside it; its flight does to rounding only (numpy's matmul of the substeps, in the
+    airframe, rounds a vehicle's last bits by its place among the vehicles flown together).  The
+    camera's channel and noise are drawn once for the batch, as everywhere."""
 
     def __init__(self, spec: ranges.Ranges, n: int, rngs: dict, dt_s: float, quad_cfg: QuadConfig, keys=None,
                  airframe=None):

@@ -913,3 +913,50 @@ def test_calibration_named_protocols_are_the_committed_searchs_best_fits():
                and r["metric"] == "rms" and r["error"] == "true" and r["pd_kp"] == 1.0 and r["pd_kd"] == 1.0]
     rows32 = [r for r in paper_tests.score(ut.pd_policy(ut.PDGains()), 32, "PD") if r["scenario"] == "fixed"]
     assert nominal and nominal[0]["E_y"] == pytest.approx(np.median([float(r["E_y"]) for r in rows32]), abs=1e-4)
+
+
+# =============================================================================
+# experiments.range_study
+# =============================================================================
+
+def test_range_study_flatness_is_the_last_tenths_relative_change():
+    from experiments import range_study
+    steps = np.arange(1, 11) * 1000                          # 1 000 ... 10 000: the last fifth is 9 000 and 10 000
+    val = np.array([[9, 8, 7, 6, 5, 4, 3, 2, 2.0, 1.5], [9, 8, 7, 6, 5, 4, 3, 2, 2.0, 2.5]])
+    assert range_study.flatness(steps, val) == pytest.approx((2.0 - 2.0) / 2.0)    # (mean 2.0) vs (mean 2.0)
+    val[:, -1] = 1.0
+    assert range_study.flatness(steps, val) == pytest.approx(-0.5)                 # still falling: -50 %
+
+
+def test_range_study_summary_judges_the_arm_against_each_rival_per_world(tmp_path):
+    from experiments import range_study
+    arm = range_study.CHOSEN
+    assert len(range_study.claims_of(arm)) == 4 * 3 * 2      # four rivals x three scenarios x two axes
+    rows, rng = [], np.random.default_rng(0)
+    errors = {arm: 4.0, "PID-range": 8.0, "PD-range": 8.0, "PID-ceiling": 4.0, "MLAE-frozen": 30.0}
+    for label, e in errors.items():
+        training, seeds = ("-", (0,)) if label in range_study.BASELINES else ("F", range(5))
+        label = f"{range_study.FROZEN}-frozen" if label == "MLAE-frozen" else label
+        for s in seeds:
+            for scenario in sc.SCENARIOS:
+                for i in range(16):
+                    v = e * (1 + 0.05 * rng.standard_normal())
+                    rows.append({"agent": label, "training": training, "seed": s, "scenario": scenario, "episode": i,
+                                 "E_y": v, "E_z": v, "E_y_meas": v, "E_z_meas": v, "exited": 0})
+    (tmp_path / "worlds").mkdir()
+    store.write_csv(tmp_path / "worlds" / "nominal.csv", rows, store.RESULT_FIELDS)
+    store.write_json(tmp_path / "tuned.json", {k: {"gains": {"kp": [1.0, 1.0], "kd": [1.0, 1.0]}, "objective_cm": 1.0}
+                                               for k in ("PD-range", "PID-range")})
+    for s in range(2):
+        run = tmp_path / "arms" / arm / "runs" / f"MLAE-F-s{s}"
+        run.mkdir(parents=True)
+        store.write_csv(run / "curve.csv", [{"step": k * 1000, "phase": "F", "stage": 3, "val_E_cm": 10.0 / k}
+                                            for k in range(1, 11)], ["step", "phase", "stage", "val_E_cm"])
+    text = range_study.summary(tmp_path)
+    line = next(l for l in text.splitlines() if l.startswith("| nominal (inside)"))
+    cells = [c.strip() for c in line.split("|")[2:6]]
+    assert cells[0] == cells[1] == "H H H H H H"              # beats the range-tuned PID and PD everywhere
+    assert cells[2] == "≈ ≈ ≈ ≈ ≈ ≈"                          # equivalent to the ceiling it equals
+    assert cells[3] == "H H H H H H"                          # beats the frozen agent
+    assert "Not yet flown: latency_100ms" in text and (tmp_path / "curves.png").exists()
+    assert f"| {arm} | 2 | 10000 | 1.00 |" in text

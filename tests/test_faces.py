@@ -18,6 +18,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 import baselines
+import ladder
 import checkpoints
 from ladder import fidelity as fd
 import paper_tests
@@ -104,6 +105,29 @@ def test_baselines_tune_pd_returns_the_gains_that_flew_best():
     assert neighbours
     mine = flown(kp, kd)
     assert all(mine <= flown(a, b) for a, b in neighbours)
+
+
+def test_baselines_robust_objective_is_the_median_or_mean_episode_error_of_each_gain():
+    # 2 gains x 3 episodes: gain 0's episodes err (E_y + E_z) / 2 = 1, 2, 10 cm; gain 1's 3, 3, 3 cm
+    E = np.array([[1, 1], [1, 3], [10, 10], [2, 4], [3, 3], [4, 2]], float)
+    np.testing.assert_allclose(baselines.robust_objective(E, 2, "median"), [2.0, 3.0])   # median: gain 0
+    np.testing.assert_allclose(baselines.robust_objective(E, 2, "mean"), [13 / 3, 3.0])  # mean: gain 1
+    with pytest.raises(ValueError, match="statistic must be 'median' or 'mean', got 'max'"):
+        baselines.robust_objective(E, 2, "max")
+
+
+def test_baselines_tune_robust_returns_the_gains_of_the_least_objective_over_the_range():
+    eps = sc.scenario_episodes("fixed", 3, 10_000, ut.EnvConfig())
+    grid = {"kp": (1.0, 4.0), "kd": (1.0, 4.0)}
+    gains, best, table = baselines.tune_robust("PD", eps, "ranges", 10_000, grid=grid)
+    (kp, kd), value = min(table.items(), key=lambda kv: kv[1])
+    assert len(table) == 4 and best == value and gains.kp[1:] == (kp, kp) and gains.kd[1:] == (kd, kd)
+    # each entry is its gain's median over the three episodes, flown alone in the same drawn worlds
+    alone = ut.evaluate(ut.pd_policy(ut.PDGains(kp=(1.0, kp, kp), kd=(1.0, kd, kd))), eps, 200, 10_000,
+                        world=ladder.world("ranges"), draw_keys=np.arange(3))["E"]
+    assert value == pytest.approx(float(np.median(alone.mean(axis=1))))
+    pid, _, table = baselines.tune_robust("PID", eps, "nominal", 10_000, grid={"kp": (2.0,), "ki": (0.0, 1.0), "kd": (2.0,)})
+    assert len(table) == 2 and pid.kp == (2.0, 2.0) and pid.ki[0] in (0.0, 1.0)
 
 
 # =============================================================================

@@ -18,6 +18,7 @@ import torch
 import baselines
 import ladder
 from ladder import fidelity as fd
+from ladder import ranges
 import paper_tests
 import quad_dynamics as qd
 import scenarios as sc
@@ -439,6 +440,47 @@ def test_fidelity_action_history_appends_the_last_actions_newest_first():
     s = env.step(a2)[0]
     np.testing.assert_allclose(s[:, 4:], np.c_[a2, a1], atol=1e-6)
     assert ut.TrackingEnv(2, sc.paper_test_episodes("fixed", 2, cfg)).reset(seed=0)[0].shape == (2, 4)
+
+
+def test_ranges_draw_is_the_hand_computed_world_of_a_seeded_generator():
+    u = np.random.default_rng(7).random(11)               # the 11 uniforms a draw takes, in the fields' order
+    f = ranges.Ranges().draw(np.random.default_rng(7))
+    assert f.tau_attitude_s == pytest.approx(0.15 + 0.35 * u[0]) and f.tau_thrust_s == pytest.approx(0.05 + 0.05 * u[1])
+    assert f.hover_thrust_error == pytest.approx(0.1 * u[2])
+    assert f.latency_s == pytest.approx(round(15 * u[3]) * 0.01)          # whole 10 ms substeps, 0-150 ms
+    assert f.detection_rate_hz == (10.0 if u[4] < 0.5 else 5.0)
+    assert (f.wind_mean_mps, f.gust_sigma_mps) == pytest.approx((1.5 * u[5], 1.5 * u[6]))
+    assert f.gust_tau_s == pytest.approx(0.3 + 0.7 * u[7])
+    assert (f.odometry_noise_mps, f.odometry_bias_walk_mps_sqrt_s) == pytest.approx((0.1 * u[8], 0.02 * u[9]))
+    assert f.camera_misalignment_rad == pytest.approx(np.deg2rad(1.0) * u[10])
+    assert f.pose_noise_calibrated and f.flight_dropout and f.dropout_calibrated         # the calibrated laws on
+    # a degenerate range draws its one value; the latency is a whole number of substeps
+    one = ranges.Ranges(tau_attitude_s=(0.3, 0.3), latency_s=(0.03, 0.03), detection_rates_hz=(5.0,))
+    g = one.draw(np.random.default_rng(1))
+    assert (g.tau_attitude_s, g.latency_s, g.detection_rate_hz) == (0.3, pytest.approx(0.03), 5.0)
+    with pytest.raises(ValueError, match=r"Ranges.latency_s must be a \(low, high\) pair with 0 <= low <= high, got \(0.2, 0.1\)"):
+        ranges.Ranges(latency_s=(0.2, 0.1))
+
+
+def test_ranges_world_draws_one_world_per_episode_key_whoever_flies_beside_it():
+    cfg = qd.QuadConfig()
+    w = ladder.world("ranges")
+    alone = w.build(4, fd.generators((3,)), 0.1, cfg).fidelities
+    assert len(set(alone)) == 4                                            # each episode a world of its own
+    tiled = w.build(12, fd.generators((3,)), 0.1, cfg, keys=np.tile(np.arange(4), 3)).fidelities
+    assert tiled == alone * 3                                              # equal keys meet equal worlds
+    assert w.build(4, fd.generators((4,)), 0.1, cfg).fidelities != alone   # another seed, other worlds
+    assert w.validation is w and w.random                                  # selection validates in the range itself
+    # flown side by side, each copy's trajectory is the one it flies alone, to rounding (worlds.MixedWorld)
+    eps = sc.paper_test_episodes("fixed", 3, ut.EnvConfig())
+    pd = ut.pd_policy(ut.PDGains())
+    one = ut.evaluate(pd, eps, 40, seed=5, world=w, draw_keys=np.arange(3))["E"]
+    two = ut.evaluate(pd, sc.concat_episodes([eps] * 2), 40, seed=5, world=w, draw_keys=np.tile(np.arange(3), 2))["E"]
+    np.testing.assert_allclose(two, np.r_[one, one], rtol=1e-12)
+    assert not np.allclose(one, ut.evaluate(pd, eps, 40, seed=5, draw_keys=np.arange(3))["E"])   # not the paper's
+    # the range reaches its worlds: the attitude lag a draw gives is the lag the episode's airframe flies
+    mixed = w.build(2, fd.generators((3,)), 0.1, cfg)
+    assert [g.plant_cfg.tau_attitude_s for _, g in mixed.groups] == [f.tau_attitude_s for f in mixed.fidelities]
 
 
 # =============================================================================

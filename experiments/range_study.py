@@ -1,0 +1,328 @@
+"""A tracker for a UAV known only as a range (decision 33): agents trained across the range of worlds
+`ladder.ranges.RANGES["ranges"]` against a PD and a PID tuned over the same range, the PID tuned in
+each world (the ceiling) and the frozen agent of the nominal world, on held-out worlds.
+
+    python -m experiments.range_study tune                 # -> results/ranges/tuned.json (robust PD, PID; ceilings)
+    python -m experiments.range_study retest WORLD ...     # -> results/ranges/worlds/<WORLD>.csv (resumable)
+    python -m experiments.range_study summary              # -> results/ranges/summary.md, curves.png
+
+The arms are run_experiments grids under results/ranges/arms/<arm>/, trained in the world "ranges"
+with their own flags (`ARMS`, `arm_command`; each run's meta.json records them); the pilot that chose
+the design is their seeds 0 and 1.  Nothing held out is used in training, tuning or
+selection: the agents select on validation episodes drawn from the range (training.Selection), the
+robust PD and PID are tuned on the validation episodes of FM (fixed and square, seed 10 000) drawn
+from the range (baselines.tune_robust), the ceiling PID on the same episodes in the held-out world.
+Every held-out world is flown on the paper's test episodes (32 a scenario, seeded), every policy on
+the same draws (paper_tests.score_batch), and each claim is judged by the grid's rule
+(experiments.verdicts.judge: hierarchical bootstrap over seeds and episodes).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+import baselines
+import checkpoints
+import paper_tests
+import scenarios as sc
+import training as trn
+import uavtrack as ut
+from experiments import claims, provenance, store, verdicts
+from experiments.store import RESULT_FIELDS
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "results" / "ranges"
+RANGE = "ranges"                                  # the training distribution's world (ladder.ranges.RANGES)
+FROZEN_GRID = ROOT / "results" / "paper20"        # the frozen agents: trained in the nominal world
+FROZEN = "MLAE-F"
+# Held-out worlds, never used in training, tuning or selection; "inside" the range or just outside it.
+INSIDE = ("nominal", "latency_100ms", "latency_150ms", "autopilot_0.3", "autopilot_0.5", "wind_1.5",
+          "realistic_calibrated", "detector_apriltag", "engine_matched", "engine_stock")
+OUTSIDE = ("autopilot_0.6", "latency_200ms")
+HELD_OUT = INSIDE + OUTSIDE
+EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real parts: the chosen arm only
+# The ceiling PID is tuned in the world; where a gain search cannot fly (the detector renders every frame,
+# the engine steps a rigid body), in the cheap world that stands for it (the detector: the camera model's
+# world; the matched engine: the point mass; the stock engine: the point mass at its 0.5 s lag).
+CEILING_TUNED_IN = {"detector_apriltag": "nominal", "engine_matched": "nominal", "engine_stock": "autopilot_0.5"}
+BASELINES = ("PD-range", "PID-range", "PID-ceiling")
+ARMS = {   # arm -> (its training, its run_experiments flags beyond ARM_COMMAND's); the arm's folder arms/<arm>/
+    "MLAE-F-h8s8": ("F", "--agent MLAE --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
+    "MLAE-F-h0": ("F", "--agent MLAE --steps 100000 --hidden 64"),
+    "MLAE-FM-h8s8": ("FM", "--agent MLAE --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
+    "MLAE-F-h16s16": ("F", "--agent MLAE --action-history 16 --state-history 16 --steps 100000 --hidden 64"),
+    "MLAE-F-h8s8-20k": ("F", "--agent MLAE --action-history 8 --state-history 8 --steps 20000 --hidden 64"),
+    "CA-F-h8s8": ("F", "--agent CA --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
+    "C-F-h8s8": ("F", "--agent C --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
+}
+CHOSEN = "MLAE-F-h8s8"
+ARM_COMMAND = "python run_experiments.py {flags} --training {training} --train-fidelity ranges --seeds 10 --jobs 2 " \
+              "--out results/ranges/arms/{arm}"
+
+
+def arm_command(arm: str) -> str:
+    training, flags = ARMS[arm]
+    return ARM_COMMAND.format(flags=flags, training=training, arm=arm)
+
+
+def validation_episodes() -> sc.EpisodeSet:
+    """The tuners' episodes: FM's validation set (16 fixed, 16 square; seed 10 000), drawn from the range."""
+    return trn.validation_set("FM", ut.EnvConfig(), trn.TrainConfig())
+
+
+def tune(out: Path = OUT) -> dict:
+    """Robust PD and PID over the range, and the ceiling PID of every held-out world -> tuned.json."""
+    eps, seed, got = validation_episodes(), trn.TrainConfig().validation_seed, {}
+    for kind in ("PD", "PID"):
+        t0 = time.perf_counter()
+        gains, best, _ = baselines.tune_robust(kind, eps, RANGE, seed)
+        got[f"{kind}-range"] = {"gains": asdict(gains), "objective_cm": round(best, 4),
+                                "seconds": round(time.perf_counter() - t0, 1), "tuned_in": RANGE}
+        print(f"{kind}-range: {gains} (median episode error {best:.2f} cm)", flush=True)
+    for world in HELD_OUT:
+        where = CEILING_TUNED_IN.get(world, world)
+        gains, best, _ = baselines.tune_robust("PID", eps, where, seed)
+        got[f"PID-ceiling@{world}"] = {"gains": asdict(gains), "objective_cm": round(best, 4), "tuned_in": where}
+        print(f"PID-ceiling@{world} (tuned in {where}): {gains} ({best:.2f} cm)", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    store.write_json(out / "tuned.json", got)
+    return got
+
+
+def baseline_policies(world: str, out: Path = OUT) -> list:
+    """(policy, label, env_cfg) of the three tuned baselines flown in `world`."""
+    path = out / "tuned.json"
+    if not path.exists():
+        raise store.UsageError(f"{path} does not exist: run `python -m experiments.range_study tune` first")
+    tuned = json.loads(path.read_text())
+    pd = store.gains(ut.PDGains, tuned["PD-range"]["gains"])
+    pid = store.gains(baselines.PIDGains, tuned["PID-range"]["gains"])
+    ceiling = store.gains(baselines.PIDGains, tuned[f"PID-ceiling@{world}"]["gains"])
+    return [(ut.pd_policy(pd), ("PD-range", "-", 0), ut.EnvConfig()),
+            (baselines.PIDPolicy(pid), ("PID-range", "-", 0), ut.EnvConfig()),
+            (baselines.PIDPolicy(ceiling), ("PID-ceiling", "-", 0), ut.EnvConfig())]
+
+
+def arm_runs(arm: str, out: Path = OUT) -> list:
+    """The run folders of an arm with a selected actor, seed order."""
+    return sorted((p.parent for p in (out / "arms" / arm / "runs").glob("*/actor.pt")),
+                  key=lambda p: trn.parse_run_name(p.name)[2])
+
+
+def agent_policies(world: str, out: Path = OUT) -> list:
+    """(policy, (label, training, seed), env_cfg) of every arm's actors and the frozen agents flown in
+    `world`: in the expensive worlds the chosen arm's and the frozen agent's seed 14 only."""
+    arms = [CHOSEN] if world in EXPENSIVE else sorted(ARMS)
+    got = []
+    for arm in arms:
+        for run in arm_runs(arm, out):
+            a = checkpoints.load_agent(run)
+            got.append((a.policy, (arm, a.training, a.seed), a.env_cfg))
+    frozen = sorted((FROZEN_GRID / "runs").glob(f"{FROZEN}-s*"), key=lambda p: trn.parse_run_name(p.name)[2])
+    for run in frozen if world not in EXPENSIVE else [FROZEN_GRID / "runs" / f"{FROZEN}-s14"]:
+        a = checkpoints.load_agent(run)
+        got.append((a.policy, (f"{FROZEN}-frozen", a.training, a.seed), a.env_cfg))
+    return got
+
+
+def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT) -> Path:
+    """Every policy of `world` on its test episodes -> worlds/<world>.csv (one batch per state layout)."""
+    if world not in HELD_OUT:
+        raise store.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
+    policies = baseline_policies(world, out) + agent_policies(world, out)
+    rows, t0 = [], time.perf_counter()
+    for cfg in dict.fromkeys(p[2] for p in policies):            # a batch per state layout, in first-seen order
+        group = [p for p in policies if p[2] == cfg]
+        for batch in paper_tests.score_batch([p[0] for p in group], [p[1] for p in group], n_test, fidelity=world,
+                                             env_cfg=cfg):
+            rows += batch
+    path = out / "worlds" / f"{world}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    store.write_csv(path, rows, RESULT_FIELDS)
+    store.write_json(path.with_suffix(".timing.json"), {"n_test": n_test, "policies": len(policies),
+                                                       "seconds": round(time.perf_counter() - t0, 1)})
+    print(f"{world}: {len(policies)} policies, {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
+    return path
+
+
+# --------------------------------------------------------------------------- the claims and the summary
+
+def claims_of(arm: str) -> list:
+    """The range agent against each rival, per scenario and axis: "`arm` has less error than ..."."""
+    rivals = {"PID-range": "the PID tuned over the range", "PD-range": "the PD tuned over the range",
+              "PID-ceiling": "the PID tuned in the world (the ceiling)", f"{FROZEN}-frozen": "the frozen agent"}
+    out = []
+    for rival, words in rivals.items():
+        for scenario in sc.SCENARIOS:
+            for axis in ("y", "z"):
+                t = ARMS[arm][0] if arm in ARMS else "F"
+                out.append(claims.Claim(f"{arm} has less {axis.upper()} error than {words} on the {scenario} test",
+                                        "(ours) decision 33", "less", ((arm, t, scenario, axis),
+                                                                       (rival, t, scenario, axis)), ours=True))
+    return out
+
+
+def read_rows(path: Path) -> list:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def world_verdicts(rows: list, arm: str) -> dict:
+    """{(rival, scenario, axis): Verdict or None} of the arm's claims on one world's rows."""
+    cells = verdicts.Cells(rows)
+    return {(c.args[1][0], c.args[0][2], c.args[0][3]): verdicts.judge(cells, c) for c in claims_of(arm)}
+
+
+def cell_median(rows: list, label: str, scenario: str, axis: str) -> float | None:
+    """The grid's cell: median over seeds of each seed's median test error (cm)."""
+    per_seed = {}
+    for r in rows:
+        if r["agent"] == label and r["scenario"] == scenario:
+            per_seed.setdefault(r["seed"], []).append(float(r[f"E_{axis}"]))
+    return float(np.median([np.median(v) for v in per_seed.values()])) if per_seed else None
+
+
+SYMBOL = {"holds": "H", "does not hold": "✗", "equivalent": "≈", "inconclusive": "?"}
+
+
+def curves(out: Path = OUT) -> dict:
+    """{arm: (steps, validation E (seeds, points))} of every arm's learning curves (runs/*/curve.csv)."""
+    got = {}
+    for arm_dir in sorted((out / "arms").glob("*")):
+        runs = sorted(arm_dir.glob("runs/*/curve.csv"))
+        series = [read_rows(p) for p in runs]
+        if not series:
+            continue
+        n = min(len(s) for s in series)
+        steps = np.array([int(r["step"]) for r in series[0][:n]])
+        got[arm_dir.name] = (steps, np.array([[float(r["val_E_cm"]) for r in s[:n]]
+                                                                         for s in series]))
+    return got
+
+
+def flatness(steps: np.ndarray, val: np.ndarray) -> float:
+    """The change of the seeds' mean validation error over the last fifth of training, relative to its
+    value there (negative: still improving): (mean over the last tenth - mean over the tenth before) / the latter."""
+    t = steps[-1]
+    late, before = val[:, steps > 0.9 * t].mean(), val[:, (steps > 0.8 * t) & (steps <= 0.9 * t)].mean()
+    return float((late - before) / before)
+
+
+def plot_curves(got: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, (steps, val) in got.items():
+        ax.plot(steps / 1000, np.median(val, axis=0), label=f"{name} ({len(val)} seeds)")
+    ax.set_xlabel("env steps (thousands)")
+    ax.set_ylabel("validation E over the range, median of seeds (cm)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Learning curves in the range (python -m experiments.range_study summary)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, metadata={"Software": None})
+    plt.close(fig)
+
+
+def summary(out: Path = OUT) -> str:
+    """summary.md from the committed files: the arms, the learning curves, the claims table per held-out world."""
+    worlds = [w for w in HELD_OUT if (out / "worlds" / f"{w}.csv").exists()]
+    inputs = [Path(__file__), ROOT / "ladder" / "ranges.py", out / "tuned.json"] + \
+        [out / "worlds" / f"{w}.csv" for w in worlds]
+    L = ["# A tracker for a UAV known only as a range", "",
+         provenance.inputs_line(inputs, out / "summary.md"), "",
+         "Made by `python -m experiments.range_study summary` (experiments/range_study.py; decision 33). "
+         "Training distribution: `ladder.ranges.RANGES[\"ranges\"]` (docs/fidelity.md, \"Known only as a range\"). "
+         "Rivals: the PD and the PID tuned over the same range on the same validation draws (PD-range, PID-range), "
+         "the PID tuned in each held-out world (PID-ceiling), the frozen agent MLAE-F of results/paper20 "
+         "(trained in the nominal world). Verdicts: experiments.verdicts.judge, the grid's rule; "
+         "H holds (less error), ✗ does not hold, ≈ equivalent (±10 %), ? inconclusive.", ""]
+    tuned = json.loads((out / "tuned.json").read_text()) if (out / "tuned.json").exists() else {}
+    if tuned:
+        fmt = lambda g: ", ".join(f"{k} {v[0] if isinstance(v, list) else v}" for k, v in g.items()
+                                  if k in ("kp", "ki", "kd"))
+        L += ["## The rivals tuned over the range", "",
+              f"PD-range: {fmt(tuned['PD-range']['gains'])} (objective: median episode error "
+              f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
+              f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
+    got = curves(out)
+    if got:
+        plot_curves(got, out / "curves.png")
+        L += ["## Learning curves", "", "![learning curves](curves.png)", "",
+              "| arm | seeds | steps | final validation E (cm, median of seeds) | change over the last fifth |",
+              "| --- | --- | --- | --- | --- |"]
+        for name, (steps, val) in got.items():
+            L.append(f"| {name} | {len(val)} | {steps[-1]} | {np.median(val[:, -1]):.2f} | "
+                     f"{100 * flatness(steps, val):+.1f} % |")
+        L.append("")
+    L += ["## Claims over the held-out worlds", ""]
+    missing = [w for w in HELD_OUT if w not in worlds]
+    for arm in sorted(ARMS):
+        table, any_rows = [], False
+        for world in worlds:
+            rows = read_rows(out / "worlds" / f"{world}.csv")
+            if not any(r["agent"] == arm for r in rows):
+                continue
+            any_rows = True
+            v = world_verdicts(rows, arm)
+            cells = []
+            for rival in ("PID-range", "PD-range", "PID-ceiling", f"{FROZEN}-frozen"):
+                cells.append(" ".join(SYMBOL[v[(rival, s, a)].verdict] if v[(rival, s, a)] else "·"
+                                      for s in sc.SCENARIOS for a in ("y", "z")))
+            med = lambda label, s: "/".join(f"{cell_median(rows, label, s, a):.1f}" for a in ("y", "z"))
+            where = "inside" if world in INSIDE else "outside"
+            table.append(f"| {world} ({where}) | " + " | ".join(cells) + " | " +
+                         " | ".join(f"{med(arm, s)} vs {med('PID-range', s)} vs {med('PID-ceiling', s)}"
+                                    for s in sc.SCENARIOS) + " |")
+        if not any_rows:
+            continue
+        L += [f"### {arm}", "",
+              "Each verdict cell: fixed Y Z, square Y Z, blinking Y Z. Errors: the arm vs PID-range vs PID-ceiling, "
+              "E_y/E_z cells (median of seeds of each seed's median, cm).", "",
+              "| world | vs PID-range | vs PD-range | vs PID-ceiling | vs frozen | fixed | square | blinking |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"] + table + [""]
+    if missing:
+        L += [f"Not yet flown: {', '.join(missing)} (`python -m experiments.range_study retest {' '.join(missing)}`).", ""]
+    text = "\n".join(L)
+    (out / "summary.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("tune")
+    r = sub.add_parser("retest")
+    r.add_argument("worlds", nargs="+")
+    r.add_argument("--n-test", type=int, default=paper_tests.N_TEST_EPISODES)
+    sub.add_parser("summary")
+    a = p.parse_args(argv)
+
+    def body():
+        import torch
+        torch.set_num_threads(1)
+        if a.cmd == "tune":
+            tune()
+        elif a.cmd == "retest":
+            bad = [w for w in a.worlds if w not in HELD_OUT]
+            if bad or a.n_test < 1:
+                raise store.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}" if bad
+                                       else f"--n-test must be positive, got {a.n_test}")
+            for w in a.worlds:
+                retest(w, a.n_test)
+        else:
+            print(summary())
+    return store.run_command(body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
