@@ -10,6 +10,9 @@ Prints one table and writes it to DIR/bench.json:
       measured in the same run, and the fraction td3.py reaches;
   (d) end-to-end training env-steps/s, one run on one core and two runs on two
       cores, and the share of wall time spent inside TD3 updates;
+  (e) the range study's training setting (64-unit networks, the world "ranges", the last 8 states and
+      actions; experiments/range_study.py) against the paper's (256 units, nominal, no history): one
+      run's env steps/s each, in the same run;
 and the same (b)-(d) for the opt-in bfloat16 hidden layers (TD3Config.bf16_hidden),
 with the ceiling also from the bf16 matmul rate; that section only where the CPU multiplies
 bfloat16 natively (`native_bf16`), elsewhere it is skipped, saying so (without it a bf16 update is
@@ -117,6 +120,32 @@ def end_to_end(steps: int, bf16_hidden: bool = False, repeats: int = 1) -> dict:
     return {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
 
 
+def _setting_job(steps: int, hidden: int, world: str, history: int) -> float:
+    import ladder
+    torch.set_num_threads(1)
+    tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps, fidelity=world)
+    cfg = ut.EnvConfig(action_history=history, state_history=history)
+    t = time.perf_counter()
+    trn.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(hidden=hidden), env_cfg=cfg, world=ladder.world(world))
+    return steps / (time.perf_counter() - t)
+
+
+SETTINGS = {"paper": (256, "nominal", 0), "range_study": (64, "ranges", 8)}   # (hidden units, world, k)
+
+
+def settings_end_to_end(steps: int, repeats: int = 1) -> dict:
+    """(e): one run alone of each setting (a fresh process each), medians over repeats, and their ratio."""
+    ctx, got = mp.get_context("spawn"), {k: [] for k in SETTINGS}
+    for _ in range(repeats):
+        for name, args in SETTINGS.items():
+            with ctx.Pool(1) as pool:
+                got[name].append(pool.apply(_setting_job, (steps, *args)))
+    out = {f"{name}_setting_steps_per_s": float(np.median(v)) for name, v in got.items()}
+    out["range_study_vs_paper_setting"] = out["range_study_setting_steps_per_s"] / out["paper_setting_steps_per_s"]
+    say("    " + ", ".join(f"{k} {v:.2f}" for k, v in out.items()))
+    return out
+
+
 # The performance targets (docs/performance.md): (key, comparison, bound).
 TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", "<=", 100.0),
            ("td3_vs_plain", ">=", 1.5), ("td3_fraction_of_ceiling", ">=", 0.5),
@@ -177,6 +206,8 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
     e2e_reps = min(repeats, 3)
     say(f"(d) end to end: {e2e_reps} x (one run, then two side by side) of {e2e_steps} env steps, fp32")
     e2e = end_to_end(e2e_steps, repeats=e2e_reps)
+    say(f"(e) the range study's training setting against the paper's: {e2e_reps} x one run of {e2e_steps} env steps each")
+    e2e.update(settings_end_to_end(e2e_steps, repeats=e2e_reps))
     table = {
         "sim_vehicle_steps_per_s_N1": float(sim1), "sim_us_per_step_N1": 1e6 / float(sim1),
         "sim_vehicle_steps_per_s_N1024": float(sim1024),

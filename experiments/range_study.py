@@ -53,23 +53,25 @@ EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real
 # world; the matched engine: the point mass; the stock engine: the point mass at its 0.5 s lag).
 CEILING_TUNED_IN = {"detector_apriltag": "nominal", "engine_matched": "nominal", "engine_stock": "autopilot_0.5"}
 BASELINES = ("PD-range", "PID-range", "PID-ceiling")
-ARMS = {   # arm -> (its training, its run_experiments flags beyond ARM_COMMAND's); the arm's folder arms/<arm>/
-    "MLAE-F-h8s8": ("F", "--agent MLAE --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
-    "MLAE-F-h0": ("F", "--agent MLAE --steps 100000 --hidden 64"),
-    "MLAE-FM-h8s8": ("FM", "--agent MLAE --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
-    "MLAE-F-h16s16": ("F", "--agent MLAE --action-history 16 --state-history 16 --steps 100000 --hidden 64"),
-    "MLAE-F-h8s8-20k": ("F", "--agent MLAE --action-history 8 --state-history 8 --steps 20000 --hidden 64"),
-    "CA-F-h8s8": ("F", "--agent CA --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
-    "C-F-h8s8": ("F", "--agent C --action-history 8 --state-history 8 --steps 100000 --hidden 64"),
+H8 = "--action-history 8 --state-history 8"
+ARMS = {   # arm -> (training, world trained in, steps, its other run_experiments flags); the arm's folder arms/<arm>/
+    "MLAE-F-h8s8": ("F", RANGE, 100_000, f"--agent MLAE {H8}"),                  # the design: k = 8
+    "MLAE-F-h0": ("F", RANGE, 100_000, "--agent MLAE"),                          # ablation: no history (k = 0)
+    "MLAE-F-h16s16": ("F", RANGE, 100_000, "--agent MLAE --action-history 16 --state-history 16"),   # pilot: k = 16
+    "MLAE-FM-h8s8": ("FM", RANGE, 100_000, f"--agent MLAE {H8}"),                # pilot: FM training
+    "MLAE-F-h8s8-20k": ("F", RANGE, 20_000, f"--agent MLAE {H8}"),               # ablation: the paper's budget
+    "MLAE-F-h8s8-rungs": ("F", "randomised", 100_000, f"--agent MLAE {H8}"),     # ablation: a pick among rungs
+    "CA-F-h8s8": ("F", RANGE, 100_000, f"--agent CA {H8}"),                      # reward: combined + achievement
+    "C-F-h8s8": ("F", RANGE, 100_000, f"--agent C {H8}"),                        # reward: classical
 }
 CHOSEN = "MLAE-F-h8s8"
-ARM_COMMAND = "python run_experiments.py {flags} --training {training} --train-fidelity ranges --seeds 10 --jobs 2 " \
-              "--out results/ranges/arms/{arm}"
 
 
-def arm_command(arm: str) -> str:
-    training, flags = ARMS[arm]
-    return ARM_COMMAND.format(flags=flags, training=training, arm=arm)
+def arm_command(arm: str, seeds: str = "--seeds 10") -> str:
+    """The command that trains (or resumes) an arm and merges its report."""
+    training, world, steps, flags = ARMS[arm]
+    return (f"python run_experiments.py {flags} --training {training} --train-fidelity {world} --hidden 64 "
+            f"--steps {steps} {seeds} --out results/ranges/arms/{arm}")
 
 
 def validation_episodes() -> sc.EpisodeSet:
@@ -254,6 +256,20 @@ def summary(out: Path = OUT) -> str:
               f"PD-range: {fmt(tuned['PD-range']['gains'])} (objective: median episode error "
               f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
               f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
+    arms = [a for a in ARMS if arm_runs(a, out)]
+    if arms:
+        L += ["## The arms", "",
+              "Each arm is 64-unit networks (`--hidden 64`) trained in its world; seeds 0 and 1 of every arm are the "
+              "pilot that chose the design. Training time: the median over seeds of `train_wall_s` (meta.json), one "
+              "core each, two runs at once on this machine's two cores.", "",
+              "| arm | training | world | steps | seeds | training time (min) | command |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for a in arms:
+            runs = arm_runs(a, out)
+            walls = [json.loads((r / "meta.json").read_text()).get("train_wall_s") for r in runs]
+            wall = np.median([w for w in walls if w is not None]) / 60 if any(walls) else float("nan")
+            training, world, steps, _ = ARMS[a]
+            L.append(f"| {a} | {training} | {world} | {steps} | {len(runs)} | {wall:.1f} | `{arm_command(a)}` |")
+        L.append("")
     got = curves(out)
     if got:
         plot_curves(got, out / "curves.png")
