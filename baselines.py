@@ -63,7 +63,8 @@ def _tuning_batch(cfg: EnvConfig, n_gains: int, fidelity) -> tuple:
     per_gain = np.tile(starts, (replicas, 1))
     episodes = fixed_episodes(np.tile(per_gain, (n_gains, 1)), cfg)
     keys = np.tile(np.arange(len(per_gain)), n_gains)
-    return episodes, len(per_gain), ({} if replicas == 1 else {"world": world, "draw_keys": keys})
+    paper = not world.random and world.name == "nominal"        # the paper's world: today's search, bit for bit
+    return episodes, len(per_gain), ({} if paper else {"world": world, "draw_keys": keys})
 
 
 def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),

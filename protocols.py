@@ -106,6 +106,8 @@ class Protocol:
         world = ladder.world(world)
         if scenario != "blinking" or not self.blink_camera_off_s:
             return world
+        if not hasattr(world, "blinking"):
+            raise ValueError(f"a blinking camera needs a world of the ladder (ladder.World), not {world!r}")
         return world.blinking(self.blink_period_s, self.blink_camera_off_s)
 
     def pd_gains(self) -> PDGains:

@@ -226,8 +226,8 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
 
     `world` is the world trained in (TrackingEnv's world=; the paper's by default), and its
-    `validation` the one agent selection validates in; its `name` must be tc.fidelity, the name the
-    run records (a world beyond the paper's comes from outside: ladder.world(tc.fidelity)).
+    `validation` (if it has one; else itself) the one agent selection validates in; its `name` must
+    be tc.fidelity, the name the run records (a world beyond the paper's comes from outside: ladder.world(tc.fidelity)).
     """
     agent_type = agent_of(agent_label)
     world = NominalWorld() if world is None else world
@@ -243,7 +243,8 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, world=world)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
     buffer_stage = None                                # the stage the stored rewards were priced for
-    selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent, world.validation)
+    selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent,
+                          getattr(world, "validation", world))
     result = TrainResult(actor_state={})
     t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
     while step < tc.total_steps:

@@ -203,7 +203,7 @@ class UAVTrackEnv(_Task, gymnasium.Env):
                  after a step also "reward_terms" (6,), the parts of the reward (rewards.TERMS)
     fidelity     a world of the fidelity ladder (a name of ladder.names(), a Fidelity or a ladder.World) to
                  train in (default: train_cfg.fidelity, "nominal"); env_cfg.action_history = k appends the
-                 last k actions to the observation (4 + 2k values)
+                 last k actions to the observation and state_history = j the last j states (4 + 2k + 4j values)
     Episodes come from the curriculum (reset options are not used); `reset(seed=)` seeds np_random,
     which draws the episodes and the camera's noise.  The defaults are the paper's run: 20 000 steps,
     5 000 of PD exploration; `total_steps` alone also sets pd_explr_stps = min(5 000, total_steps / 4).
@@ -227,7 +227,7 @@ class UAVTrackEnv(_Task, gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         s, info = self.tracking_env.reset(seed=seed)    # seeds the env's generator and its world's streams
-        self.np_random = self.tracking_env.rng          # one generator: Gymnasium's is the env's
+        self._np_random = self.tracking_env.rng         # one generator: Gymnasium's is the env's (its seed kept)
         self._ended = False
         self._trail = []
         return self._observe(s[0]), self._info(info)

@@ -347,8 +347,8 @@ def figure(cells: dict, path: Path, command: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--grid", nargs="+", default=["results/paper20"], help="results folders whose runs/*/actor.pt to re-test (default: %(default)s)")
-    p.add_argument("--rungs", nargs="+", default=list(fd.RUNGS),
-                   help=f"rungs (fidelity.RUNGS, or {detector.RUNG_NAME}: the real detector, the extras; default: fidelity.RUNGS)")
+    p.add_argument("--rungs", nargs="+", default=list(fd.STUDY_RUNGS),
+                   help=f"rungs (fidelity.RUNGS, or {detector.RUNG_NAME}: the real detector, the extras; default: fidelity.STUDY_RUNGS, every rung but the two beyond the range study's range)")
     p.add_argument("--runs", nargs="+", help="only these runs (e.g. MLAE-F-s0)")
     p.add_argument("--n-test", type=int, default=paper_tests.N_TEST_EPISODES,
                    help="test episodes per scenario (default: %(default)s)")
@@ -363,7 +363,10 @@ def main(argv=None) -> int:
     def body():
         for r in a.rungs:                     # a bad name stops here; a missing extra before anything is flown
             if r != detector.RUNG_NAME:
-                ladder.world(r)
+                try:
+                    ladder.world(r)
+                except ImportError as e:
+                    raise store.UsageError(str(e)) from None
         if a.n_test < 1:
             raise ValueError(f"--n-test must be positive, got {a.n_test}")
         import torch

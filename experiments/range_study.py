@@ -165,9 +165,10 @@ def claims_of(arm: str) -> list:
         for scenario in sc.SCENARIOS:
             for axis in ("y", "z"):
                 t = ARMS[arm][0] if arm in ARMS else "F"
+                rt = "F" if rival.endswith("-frozen") else t          # the frozen agent is MLAE-F
                 out.append(claims.Claim(f"{arm} has less {axis.upper()} error than {words} on the {scenario} test",
                                         "(ours) decision 33", "less", ((arm, t, scenario, axis),
-                                                                       (rival, t, scenario, axis)), ours=True))
+                                                                       (rival, rt, scenario, axis)), ours=True))
     return out
 
 

@@ -9,10 +9,10 @@ of K sub-frame renders), defocused, given pixel noise, quantised to 8 bits, dete
 pupil_apriltags (AprilTag 3) and its pose solved from the four corners by OpenCV's IPPE_SQUARE.
 
 `measure(pos, roll, pitch, yaw, tag_center, rng, ...)` takes TagDetector.measure's inputs and
-returns (meas (N, 3), detected (N,)) in its frame and signs.  `rung()` is the fidelity rung
-`detector_apriltag` (decision 31): today's simulator with `AprilTagCamera` (measure on every camera
-frame, in a window of the image, its pixel noise seeded per episode and step) for the camera model,
-which experiments.fidelity re-tests actors in.  The grid over poses, blur and noise, and the fit of
+returns (meas (N, 3), detected (N,)) in its frame and signs.  `AprilTagCamera` is the detector of
+the world `detector_apriltag` (ladder.world; decision 31): the paper's world with measure on every
+camera frame (in a window of the image, its pixel noise seeded per episode and step) for the
+camera model, which experiments.fidelity re-tests actors in.  The grid over poses, blur and noise, and the fit of
 the cheap model's laws to it: experiments/detector_grid.py.
 
 opencv-python-headless and pupil-apriltags are optional extras (requirements-real.txt), imported

@@ -169,6 +169,8 @@ LADDER = {                                 # the rungs of each perturbation, in 
     "tag_pose": ("nominal", "tag_pose_0.3", "tag_pose_0.5", "tag_pose_1.0"),
     "dropout": ("nominal", "dropout_flight", "dropout_flight_slow"),
 }
+# the rungs of the fidelity study (experiments/fidelity.py); the two beyond the range study's range are not its
+STUDY_RUNGS = tuple(RUNGS)[:list(RUNGS).index("autopilot_0.6")]
 # "randomised": a rung per episode, drawn from the rungs before realistic (the committed arm's 20; later rungs join no draw)
 RANDOMISED = Randomised(tuple(RUNGS)[:list(RUNGS).index("realistic")])
 

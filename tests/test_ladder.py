@@ -34,7 +34,7 @@ torch.set_num_threads(1)
 
 
 # =============================================================================
-# experiments.engine (quad_dynamics' interface flown by a rigid-body engine; skipped without the extras)
+# ladder.engine (quad_dynamics' interface flown by a rigid-body engine; skipped without the extras)
 # =============================================================================
 
 def test_engine_missing_extra_names_the_install_command(monkeypatch):
