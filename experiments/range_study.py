@@ -53,18 +53,18 @@ EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real
 # world; the matched engine: the point mass; the stock engine: the point mass at its 0.5 s lag).
 CEILING_TUNED_IN = {"detector_apriltag": "nominal", "engine_matched": "nominal", "engine_stock": "autopilot_0.5"}
 BASELINES = ("PD-range", "PID-range", "PID-ceiling")
-H8 = "--action-history 8 --state-history 8"
+H16 = "--action-history 16 --state-history 16"
 ARMS = {   # arm -> (training, world trained in, steps, its other run_experiments flags); the arm's folder arms/<arm>/
-    "MLAE-F-h8s8": ("F", RANGE, 100_000, f"--agent MLAE {H8}"),                  # the design: k = 8
+    "MLAE-F-h16s16": ("F", RANGE, 100_000, f"--agent MLAE {H16}"),               # the design: k = 16
     "MLAE-F-h0": ("F", RANGE, 100_000, "--agent MLAE"),                          # ablation: no history (k = 0)
-    "MLAE-F-h16s16": ("F", RANGE, 100_000, "--agent MLAE --action-history 16 --state-history 16"),   # pilot: k = 16
-    "MLAE-FM-h8s8": ("FM", RANGE, 100_000, f"--agent MLAE {H8}"),                # pilot: FM training
-    "MLAE-F-h8s8-20k": ("F", RANGE, 20_000, f"--agent MLAE {H8}"),               # ablation: the paper's budget
-    "MLAE-F-h8s8-rungs": ("F", "randomised", 100_000, f"--agent MLAE {H8}"),     # ablation: a pick among rungs
-    "CA-F-h8s8": ("F", RANGE, 100_000, f"--agent CA {H8}"),                      # reward: combined + achievement
-    "C-F-h8s8": ("F", RANGE, 100_000, f"--agent C {H8}"),                        # reward: classical
+    "MLAE-F-h16s16-20k": ("F", RANGE, 20_000, f"--agent MLAE {H16}"),            # ablation: the paper's budget
+    "MLAE-F-h16s16-rungs": ("F", "randomised", 100_000, f"--agent MLAE {H16}"),  # ablation: a pick among rungs
+    "MLAE-F-h8s8": ("F", RANGE, 100_000, "--agent MLAE --action-history 8 --state-history 8"),   # pilot: k = 8
+    "MLAE-FM-h8s8": ("FM", RANGE, 100_000, "--agent MLAE --action-history 8 --state-history 8"),  # pilot: FM
+    "CA-F-h16s16": ("F", RANGE, 100_000, f"--agent CA {H16}"),                   # reward: combined + achievement
+    "C-F-h16s16": ("F", RANGE, 100_000, f"--agent C {H16}"),                     # reward: classical
 }
-CHOSEN = "MLAE-F-h8s8"
+CHOSEN = "MLAE-F-h16s16"
 
 
 def arm_command(arm: str, seeds: str = "--seeds 10") -> str:
