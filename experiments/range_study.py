@@ -236,6 +236,35 @@ def plot_curves(got: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def scenario_wins(v: dict, rival: str) -> list:
+    """The scenarios where the claim against `rival` holds on both axes (Y and Z)."""
+    return [s for s in sc.SCENARIOS if all(v[(rival, s, a)] is not None and v[(rival, s, a)].verdict == "holds"
+                                           for a in ("y", "z"))]
+
+
+def answer(out: Path, worlds: list, arm: str = CHOSEN) -> list:
+    """The answer to the user's question, from the chosen arm's verdicts: in how many of the held-out worlds
+    inside the range it beats the range-tuned PID (both axes) on at least 2 of the 3 scenarios, and the
+    ceiling PID likewise; where it falls short."""
+    inside = [w for w in worlds if w in INSIDE]
+    if not inside:
+        return []
+    rows = {w: read_rows(out / "worlds" / f"{w}.csv") for w in inside}
+    v = {w: world_verdicts(r, arm) for w, r in rows.items() if any(x["agent"] == arm for x in r)}
+    L = ["## The answer", "",
+         f"Does `{arm}` (one policy, trained across the range) beat the PID tuned over the same range, and the PID "
+         f"tuned for each world, on worlds it never saw? The goal: on at least 2 of the 3 scenarios (both axes "
+         f"holding) in every held-out world inside the range. Flown so far: {len(v)} of the {len(INSIDE)} inside "
+         "worlds.", "", "| rival | worlds where the goal is met | worlds where it is not (scenarios won) |",
+         "| --- | --- | --- |"]
+    for rival in ("PID-range", "PD-range", "PID-ceiling", f"{FROZEN}-frozen"):
+        won = {w: scenario_wins(x, rival) for w, x in v.items()}
+        met = [w for w, s in won.items() if len(s) >= 2]
+        short = [f"{w} ({', '.join(s) or 'none'})" for w, s in won.items() if len(s) < 2]
+        L.append(f"| {rival} | {len(met)} of {len(v)}: {', '.join(met) or '—'} | {'; '.join(short) or '—'} |")
+    return L + [""]
+
+
 def summary(out: Path = OUT) -> str:
     """summary.md from the committed files: the arms, the learning curves, the claims table per held-out world."""
     worlds = [w for w in HELD_OUT if (out / "worlds" / f"{w}.csv").exists()]
@@ -281,6 +310,7 @@ def summary(out: Path = OUT) -> str:
             L.append(f"| {name} | {len(val)} | {steps[-1]} | {np.median(val[:, -1]):.2f} | "
                      f"{100 * flatness(steps, val):+.1f} % |")
         L.append("")
+    L += answer(out, worlds)
     L += ["## Claims over the held-out worlds", ""]
     missing = [w for w in HELD_OUT if w not in worlds]
     for arm in sorted(ARMS):

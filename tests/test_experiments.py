@@ -958,5 +958,7 @@ def test_range_study_summary_judges_the_arm_against_each_rival_per_world(tmp_pat
     assert cells[0] == cells[1] == "H H H H H H"              # beats the range-tuned PID and PD everywhere
     assert cells[2] == "≈ ≈ ≈ ≈ ≈ ≈"                          # equivalent to the ceiling it equals
     assert cells[3] == "H H H H H H"                          # beats the frozen agent
+    assert "| PID-range | 1 of 1: nominal | — |" in text                # the answer, from the verdicts
+    assert "| PID-ceiling | 0 of 1: — | nominal (none) |" in text         # a tie is no win
     assert "Not yet flown: latency_100ms" in text and (tmp_path / "curves.png").exists()
     assert f"| {arm} | 2 | 10000 | 1.00 |" in text
