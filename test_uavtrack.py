@@ -1152,6 +1152,7 @@ def test_td3_state_dict_round_trip_in_process():
     _assert_same_future(a, b)
 
 
+@pytest.mark.slow
 def test_td3_learns_double_integrator():
     # Deterministic for a seed (training is bit-reproducible).  At this budget TD3 reaches a near-optimal
     # policy on 6 of 8 seeds (measured for seeds 0-7; seeds 6 and 7 are still oscillating), so one seed
@@ -1225,6 +1226,16 @@ def priced_by_hand(steps, agent, stage=None, cfg=rw.RewardConfig(), g=0.99):
     return np.array(out, np.float32)
 
 
+@pytest.mark.slow
+def test_training_pd_exploration_boost_lasts_exactly_pd_explr_stps(monkeypatch):
+    # Algorithm 1: the PD (with noise) flies the first PDExplrStps steps, TD3 every step after, one update each
+    explored, real = [], td3_module.TD3.explore
+    monkeypatch.setattr(td3_module.TD3, "explore", lambda agent, s, rng: explored.append(1) or real(agent, s, rng))
+    tc = trn.TrainConfig(total_steps=300, pd_explr_stps=120, validate_every=300, n_validation=2)
+    result = trn.train("C", "F", 0, tc, TD3Config(hidden=16, batch_size=16))
+    assert len(explored) == 300 - 120 == sum(result.updates_per_stage)       # a boost of 2 x 120 would leave 60
+
+
 def test_training_curriculum_stage_clock_runs_over_the_td3_phase():
     c = trn.Curriculum("F", trn.TrainConfig(total_steps=20_000, pd_explr_stps=5_000))
     # the PD exploration steps are all stage 1; the 15 000 TD3 steps split 5 000 / 5 000 / 5 000
@@ -1240,6 +1251,7 @@ def test_training_curriculum_stage_clock_runs_over_the_td3_phase():
         trn.Curriculum("M")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("relabel", [True, False])
 def test_training_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(monkeypatch, relabel):
     seen = spy_training(monkeypatch)
@@ -1265,6 +1277,7 @@ def test_training_multistage_buffer_relabelled_and_stage_shares_of_td3_updates(m
     assert all(abs(n - n_td3 / 3) <= 200 for n in res.updates_per_stage), res.updates_per_stage
 
 
+@pytest.mark.slow
 def test_training_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeypatch):
     # A validation stand-in under which the fixed-phase actors look best: FM must still keep a moving-phase one.
     real = trn.evaluate
@@ -1287,6 +1300,7 @@ def test_training_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeyp
             assert res.best_step > SMALL_RUN.total_steps * SMALL_RUN.fm_fixed_fraction
 
 
+@pytest.mark.slow
 def test_training_validation_flies_with_the_runs_own_reward_config(monkeypatch):
     seen = []
     real = ut.evaluate
@@ -1296,6 +1310,7 @@ def test_training_validation_flies_with_the_runs_own_reward_config(monkeypatch):
     assert seen and all(r is rc for r in seen)
 
 
+@pytest.mark.slow
 def test_training_is_bit_identical_for_a_seed_and_differs_across_seeds():
     a, b, c = (trn.train("MLAE", "F", seed, TINY) for seed in (0, 0, 1))
     assert a.curve == b.curve

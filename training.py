@@ -23,8 +23,7 @@ TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then mo
 
 
 def check_count(name: str, value, least: int = 1) -> None:
-    """Raise unless `value` is an int (not a bool) of at least `least`: TypeError for another type,
-    ValueError for too small a value; the message names `name` and the value."""
+    """TypeError unless `value` is an int (not a bool), ValueError if below `least`, naming `name` and the value."""
     need = {0: "a non-negative integer", 1: "a positive integer"}.get(least, f"an integer >= {least}")
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be {need}, got {value!r}")
@@ -37,8 +36,7 @@ def _is_real(value) -> bool:
 
 
 def check_real(name: str, value, low: float = 0.0, high: float = np.inf) -> None:
-    """Raise unless `value` is a finite real number (not a bool) in [low, high]: TypeError for
-    another type, ValueError for a NaN, an infinity or a value out of range."""
+    """TypeError unless `value` is a real number (not a bool), ValueError unless finite and in [low, high]."""
     need = f"a finite number in [{low}, {high}]" if high < np.inf else f"a finite number >= {low}"
     if not _is_real(value):
         raise TypeError(f"{name} must be {need}, got {value!r}")

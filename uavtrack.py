@@ -89,21 +89,13 @@ def pd_action(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -
 # --------------------------------------------------------------------------- the paper's world
 
 class NominalWorld:
-    """The paper's world: the model airframe (quad_dynamics) flies the command of this step, the
-    camera model (tag_camera) takes a frame at every step, odometry is the true velocity.  It draws
-    nothing of its own (the camera's draws are the env's), so `streams` is None.  TrackingEnv's
-    world interface (its docstring): `build` gives the world of an episode batch, whose three calls
-    the env's step delegates to."""
-    random = False
-    name = "nominal"
+    """The paper's world, TrackingEnv's world interface (its docstring): the model airframe
+    (quad_dynamics) flies this step's command, the camera model (tag_camera) takes a frame every
+    step, odometry is the true velocity.  It draws nothing of its own (the camera's draws are the env's)."""
+    random, name = False, "nominal"
 
     def __init__(self, dt_s: float = 0.1, quad_cfg: qd.QuadConfig = qd.QuadConfig()):
         self.dt_s, self.quad_cfg = dt_s, quad_cfg
-
-    @property
-    def validation(self) -> "NominalWorld":
-        """The world agent selection validates in: this one."""
-        return self
 
     def streams(self, seed_words: tuple) -> None:
         return None
@@ -112,15 +104,15 @@ class NominalWorld:
         return NominalWorld(dt_s, quad_cfg)
 
     def fly(self, quad: qd.QuadState, accel: np.ndarray, yaw_rate_cmd: np.ndarray) -> qd.QuadState:
-        """One control step of the airframe under the command (N, 3) and yaw rate (N,)."""
+        """One control step under the command (N, 3) and yaw rate (N,)."""
         return qd.step(quad, accel, yaw_rate_cmd, self.dt_s, self.quad_cfg)
 
     def camera_frame(self, camera: TagDetector, quad: qd.QuadState, tag: np.ndarray, step: int) -> tuple:
-        """The camera's frame at control step `step`: (measured (N, 3), detected (N,))."""
+        """The frame of control step `step`: (measured (N, 3), detected (N,))."""
         return camera.measure(quad.pos, quad.roll, quad.pitch, quad.yaw, tag)
 
     def odometry(self, v_true: np.ndarray) -> np.ndarray:
-        """The UAV's velocity in the heading frame as its odometry reports it, (N, 3)."""
+        """The UAV's heading-frame velocity as its odometry reports it, (N, 3)."""
         return v_true
 
 
@@ -156,22 +148,16 @@ class TrackingEnv:
     so a stored transition can be priced again for another stage (`price`).
     There is no auto-reset: call reset() again.
 
-    `world` is the world the UAVs fly in: the paper's (`NominalWorld`: the point mass, the camera
-    model, exact odometry) by default; any object with its interface flies instead (the fidelity
-    ladder's, ladder.world(name)):
-      * `random`: whether it draws random numbers of its own;
-      * `streams(seed_words)`: its own generators, seeded by a tuple of ints;
-      * `build(n, streams, dt_s, quad_cfg, keys)`: at each reset, the world of the episode batch,
-        with `fly(quad, accel, yaw_rate_cmd)`, `camera_frame(camera, quad, tag, step)` and
-        `odometry(v_true)`, which the env's step delegates to.
-    Seeding, the one convention: the env's generator `rng` (episodes, the camera's noise and misses)
-    is seeded by reset(seed=s) as default_rng(s), else by the constructor's seed; a world that draws
-    has streams apart from it, seeded by the words (s,) at reset(seed=s), else (seed, 1) by the
-    constructor's seed (training's), else by one word drawn from `rng` at the first reset.  Each set of
-    streams runs on over the resets that follow.
-    `draw_keys` (N,) ints make vehicles with equal keys meet equal random draws, the camera's
-    (TagDetector) and the world's: the gain searches fly every gain, and paper_tests.score_batch every
-    policy, on the same draws.
+    `world`, the world the UAVs fly in (default the paper's, `NominalWorld`; the ladder's: ladder.world),
+    has `random` (whether it draws numbers of its own), `streams(seed_words)` (its generators) and
+    `build(n, streams, dt_s, quad_cfg, keys)`, at each reset the batch's world, whose `fly(quad, accel,
+    yaw_rate_cmd)`, `camera_frame(camera, quad, tag, step)` and `odometry(v_true)` the step delegates to.
+    Seeding, the one convention: `rng` (episodes, the camera's noise and misses) is default_rng(s) of
+    reset(seed=s), else of the constructor's seed; a world's streams are seeded by (s,) at
+    reset(seed=s), else (seed, 1) by the constructor's seed, else by one word drawn from `rng` at the
+    first reset, and run on over the resets that follow.  `draw_keys` (N,) ints: vehicles with equal
+    keys meet equal draws (the camera's and the world's), so the gain searches and
+    paper_tests.score_batch fly every gain or policy on the same draws.
     """
 
     def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,

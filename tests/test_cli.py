@@ -28,6 +28,7 @@ from experiments import (pack, store)
 from test_uavtrack import HERE, run_cli  # the shared helpers
 
 torch.set_num_threads(1)
+pytestmark = pytest.mark.slow                 # every test here runs the command line end to end
 
 
 # =============================================================================
