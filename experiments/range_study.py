@@ -280,7 +280,7 @@ def summary(out: Path = OUT) -> str:
          "H holds (less error), ✗ does not hold, ≈ equivalent (±10 %), ? inconclusive.", ""]
     tuned = json.loads((out / "tuned.json").read_text()) if (out / "tuned.json").exists() else {}
     if tuned:
-        fmt = lambda g: ", ".join(f"{k} {v[0] if isinstance(v, list) else v}" for k, v in g.items()
+        fmt = lambda g: ", ".join(f"{k} {v[-1] if isinstance(v, list) else v}" for k, v in g.items()
                                   if k in ("kp", "ki", "kd"))
         L += ["## The rivals tuned over the range", "",
               f"PD-range: {fmt(tuned['PD-range']['gains'])} (objective: median episode error "
