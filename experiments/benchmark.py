@@ -10,7 +10,7 @@ Prints one table and writes it to DIR/bench.json:
       measured in the same run, and the fraction td3.py reaches;
   (d) end-to-end training env-steps/s, one run on one core and two runs on two
       cores, and the share of wall time spent inside TD3 updates;
-  (e) the range study's training setting (64-unit networks, the world "ranges", the last 8 states and
+  (e) the range study's training setting (64-unit networks, the world "ranges", the last 16 states and
       actions; experiments/range_study.py) against the paper's (256 units, nominal, no history): one
       run's env steps/s each, in the same run;
 and the same (b)-(d) for the opt-in bfloat16 hidden layers (TD3Config.bf16_hidden),
@@ -130,7 +130,7 @@ def _setting_job(steps: int, hidden: int, world: str, history: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-SETTINGS = {"paper": (256, "nominal", 0), "range_study": (64, "ranges", 8)}   # (hidden units, world, k)
+SETTINGS = {"paper": (256, "nominal", 0), "range_study": (64, "ranges", 16)}   # (hidden units, world, k)
 
 
 def settings_end_to_end(steps: int, repeats: int = 1) -> dict:
