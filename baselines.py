@@ -67,6 +67,20 @@ def _tuning_batch(cfg: EnvConfig, n_gains: int, fidelity) -> tuple:
     return episodes, len(per_gain), ({} if paper else {"world": world, "draw_keys": keys})
 
 
+def _pd_search_policy(kp_yz: np.ndarray, kd_yz: np.ndarray, cfg: EnvConfig):
+    """The paper's PD with per-vehicle y-z gains (N,) (x and yaw as PDGains()), as a policy of `evaluate`."""
+    base = PDGains()
+    kp = np.c_[np.full(len(kp_yz), base.kp[0]), kp_yz, kp_yz]
+    kd = np.c_[np.full(len(kd_yz), base.kd[0]), kd_yz, kd_yz]
+    return lambda s, O: pd_action(O, base, cfg, kp, kd)
+
+
+def _pd_gains(kp_yz, kd_yz) -> PDGains:
+    """PDGains() with the y-z gains kp_yz, kd_yz."""
+    base = PDGains()
+    return PDGains(kp=(base.kp[0], kp_yz, kp_yz), kd=(base.kd[0], kd_yz, kd_yz), kp_yaw=base.kp_yaw)
+
+
 def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64), kd_grid=(0.5, 1, 2, 4, 8, 16),
             seed: int = 0, fidelity="nominal") -> PDGains:
     """The tuned classical baseline: y-z PD gains by grid search on the RP starts
@@ -75,13 +89,10 @@ def tune_pd(cfg: EnvConfig = EnvConfig(), kp_grid=(0.5, 1, 2, 4, 8, 16, 32, 64),
     grid = np.array([(kp, kd) for kp in kp_grid for kd in kd_grid])       # (G, 2)
     episodes, per_gain, fid_kwargs = _tuning_batch(cfg, len(grid), fidelity)
     g_idx = np.repeat(np.arange(len(grid)), per_gain)
-    base = PDGains()
-    kp = np.c_[np.full(len(g_idx), base.kp[0]), grid[g_idx, 0], grid[g_idx, 0]]
-    kd = np.c_[np.full(len(g_idx), base.kd[0]), grid[g_idx, 1], grid[g_idx, 1]]
-    res = evaluate(lambda s, O: pd_action(O, base, cfg, kp, kd), episodes, cfg.max_epsd_stps, seed, **fid_kwargs)
+    res = evaluate(_pd_search_policy(grid[g_idx, 0], grid[g_idx, 1], cfg), episodes, cfg.max_epsd_stps, seed, **fid_kwargs)
     score = res["E"].mean(axis=1).reshape(len(grid), per_gain).mean(axis=1)
     kp_best, kd_best = grid[int(np.argmin(score))]
-    return PDGains(kp=(base.kp[0], kp_best, kp_best), kd=(base.kd[0], kd_best, kd_best), kp_yaw=base.kp_yaw)
+    return _pd_gains(kp_best, kd_best)
 
 
 def tune_pid(cfg: EnvConfig = EnvConfig(), kp_grid=(1, 2, 4, 8, 16, 32), kd_grid=(1, 2, 4, 8),
@@ -131,10 +142,7 @@ def tune_robust(kind: str, episodes, world, seed: int, cfg: EnvConfig = EnvConfi
     batch = concat_episodes([episodes] * g)
     rows = np.repeat(combos, m, axis=0)
     if kind == "PD":
-        base = PDGains()
-        kp = np.c_[np.full(len(rows), base.kp[0]), rows[:, 0], rows[:, 0]]
-        kd = np.c_[np.full(len(rows), base.kd[0]), rows[:, 1], rows[:, 1]]
-        policy = lambda s, O: pd_action(O, base, cfg, kp, kd)
+        policy = _pd_search_policy(rows[:, 0], rows[:, 1], cfg)
     else:
         policy = PIDPolicy(PIDGains(), cfg, kp=rows[:, [0, 0]], ki=rows[:, [1, 1]], kd=rows[:, [2, 2]])
     res = evaluate(policy, batch, cfg.max_epsd_stps, seed, env_cfg=cfg, world=ladder.world(world),
@@ -142,9 +150,7 @@ def tune_robust(kind: str, episodes, world, seed: int, cfg: EnvConfig = EnvConfi
     objective = robust_objective(res["E"], g, statistic)
     best = {k: float(v) for k, v in zip(names, combos[int(np.argmin(objective))])}
     if kind == "PD":
-        base = PDGains()
-        gains = PDGains(kp=(base.kp[0], best["kp"], best["kp"]), kd=(base.kd[0], best["kd"], best["kd"]),
-                        kp_yaw=base.kp_yaw)
+        gains = _pd_gains(best["kp"], best["kd"])
     else:
         gains = PIDGains(kp=(best["kp"],) * 2, ki=(best["ki"],) * 2, kd=(best["kd"],) * 2)
     return gains, float(objective.min()), dict(zip(map(tuple, combos.tolist()), objective.tolist()))

@@ -19,8 +19,8 @@ the install command.
 """
 from __future__ import annotations
 
-from ladder import fidelity as fd
-from ladder import ranges
+import ladder.fidelity as fd
+import ladder.ranges as ranges
 from ladder.worlds import World
 
 DETECTOR = "detector_apriltag"                  # the camera model replaced by AprilTag 3 on rendered frames
@@ -51,10 +51,10 @@ def world(spec) -> World:
         if spec in ranges.RANGES:
             return World(ranges.RANGES[spec], spec)
         if spec == DETECTOR:
-            from ladder import detector
+            import ladder.detector as detector
             return World(fd.NOMINAL, spec, detector=detector.AprilTagCamera())
         if spec in ENGINES:
-            from ladder import engine
+            import ladder.engine as engine
             engine.require_engine()              # a missing extra stops here, naming the install command
             setting = ENGINES[spec]
             return World(fd.NOMINAL, spec, airframe=lambda: engine.Engine(setting, seed=engine.WORLD_SEED).step)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ladder import fidelity as fd
+import ladder.fidelity as fd
 from quad_dynamics import rotation_matrix, to_heading
 from tag_camera import CameraConfig, tag_corner_pixels
 

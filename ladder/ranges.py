@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ladder import fidelity as fd
+import ladder.fidelity as fd
 
 
 @dataclass(frozen=True)

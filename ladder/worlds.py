@@ -24,8 +24,8 @@ import numpy as np
 
 import quad_dynamics as qd
 import uavtrack as ut
-from ladder import fidelity as fd
-from ladder import ranges
+import ladder.fidelity as fd
+import ladder.ranges as ranges
 from quad_dynamics import QuadConfig, rotation_matrix
 from tag_camera import CameraConfig, TagDetector, tag_corner_pixels, tag_visible
 
@@ -248,7 +248,7 @@ class PerturbedWorld:
         p, q, fid = self.perturb, quad, self.fid
         rel = tag - q.pos
         if not p.frame_due(step):
-            detected = detected & False
+            detected = np.zeros(self.n, bool)
         if fid.flight_dropout:
             roll0, pitch0 = self.attitude_before                  # the attitude before this step's flight
             dist = np.sqrt(np.sum(rel * rel, axis=1))
