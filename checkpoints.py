@@ -62,6 +62,7 @@ def normalise_settings(settings: dict) -> dict:
             for field, default in json.loads(json.dumps(asdict(cls()))).items():
                 s[key].setdefault(field, default)
     s.setdefault("hidden", TD3Config().hidden)          # the networks' width, recorded since --hidden
+    s.setdefault("batch_size", TD3Config().batch_size)  # TD3's minibatch, recorded since --batch-size
     return s
 
 
@@ -70,7 +71,8 @@ def configs(settings: dict) -> tuple:
     s = normalise_settings(settings)
     fields = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     return (trn.TrainConfig(**fields(s["train_cfg"])), rw.RewardConfig(**fields(s["reward_cfg"])),
-            ut.EnvConfig(**fields(s["env_cfg"])), TD3Config(hidden=s["hidden"], bf16_hidden=s["bf16"]))
+            ut.EnvConfig(**fields(s["env_cfg"])), TD3Config(hidden=s["hidden"], batch_size=s["batch_size"],
+                                                                   bf16_hidden=s["bf16"]))
 
 
 def arm_label(agent: str, tc: trn.TrainConfig, env_cfg: ut.EnvConfig) -> str:

@@ -193,9 +193,10 @@ def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
                          exit_price_factor=a.exit_price_factor)
     env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon, action_history=a.action_history,
                       state_history=a.state_history)
-    tc = replace(tc, relabel_buffer=not a.stale_buffer, fidelity=a.train_fidelity)
-    return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg),
-                                  "env_cfg": asdict(env_cfg), "bf16": a.bf16, "hidden": a.hidden}))
+    tc = replace(tc, relabel_buffer=not a.stale_buffer, fidelity=a.train_fidelity, vehicles=a.vehicles,
+                 update_every=a.update_every)
+    return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg), "env_cfg": asdict(env_cfg),
+                                  "bf16": a.bf16, "hidden": a.hidden, "batch_size": a.batch_size}))
 
 
 # --------------------------------------------------------------------------- command line
@@ -226,6 +227,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "paper's (default: nominal, the paper's world)")
     p.add_argument("--hidden", type=int, default=TD3Config().hidden, metavar="UNITS",
                    help="units of each hidden layer of the actor and the critics (default: 256, the paper's)")
+    p.add_argument("--vehicles", type=int, default=1, metavar="N",
+                   help="UAVs flown in lockstep in training, a transition each per step (default: 1, Algorithm 1)")
+    p.add_argument("--update-every", type=int, default=1, metavar="K",
+                   help="transitions per TD3 update (default: 1, Algorithm 1's one update per env step)")
+    p.add_argument("--batch-size", type=int, default=TD3Config().batch_size, metavar="B",
+                   help="TD3's minibatch (default: %(default)s, Fujimoto's)")
     p.add_argument("--state-history", type=int, default=0, metavar="J",
                    help="append the last J states (y, z, v_y, v_z) to the state vector too (frame stacking; default: 0)")
     p.add_argument("--action-history", type=int, default=0, metavar="K",
@@ -268,7 +275,7 @@ def check_args(a: argparse.Namespace) -> None:
         repeated = [v for i, v in enumerate(values) if v in values[:i]]
         if repeated:     # a run named twice would put its test episodes twice into every statistic
             raise UsageError(f"--{flag} {repeated[0]} is given twice: name each value once")
-    for flag in ("seeds", "steps", "test_episodes", "jobs", "exit_horizon"):
+    for flag in ("seeds", "steps", "test_episodes", "jobs", "exit_horizon", "vehicles", "update_every", "batch_size"):
         v = getattr(a, flag)
         if v is not None and v <= 0:
             raise UsageError(f"--{flag.replace('_', '-')} must be positive, got {v}")

@@ -1198,8 +1198,8 @@ def spy_training(monkeypatch):
             seen["episode_start"].append(start)
         return out
 
-    def step(env, action):
-        out = real_step(env, action)
+    def step(env, action, active=None):
+        out = real_step(env, action, active)
         if isinstance(env.source, trn.Curriculum):         # the training env (validation envs fly an EpisodeSet)
             info = out[4]
             seen["steps"].append((env.rel_pos[0, 1:].copy(), env.rel_vel[0, 1:].copy(), env.rel_acc[0, 1:].copy(),
@@ -1234,6 +1234,33 @@ def test_training_pd_exploration_boost_lasts_exactly_pd_explr_stps(monkeypatch):
     tc = trn.TrainConfig(total_steps=300, pd_explr_stps=120, validate_every=300, n_validation=2)
     result = trn.train("C", "F", 0, tc, TD3Config(hidden=16, batch_size=16))
     assert len(explored) == 300 - 120 == sum(result.updates_per_stage)       # a boost of 2 x 120 would leave 60
+
+
+@pytest.mark.slow
+def test_training_lockstep_uavs_store_a_transition_per_flying_uav_and_update_every_k(monkeypatch):
+    # Beyond Algorithm 1 (decision 33): N UAVs fly their episodes in lockstep; a UAV whose episode has
+    # ended adds nothing more, the budget is exact in transitions, and a TD3 update follows every K of
+    # the transitions after the PD's boost.
+    flown, added, real_step, real_add = [], [], ut.TrackingEnv.step, td3_module.ReplayBuffer.add
+
+    def step(env, action, active=None):
+        out = real_step(env, action, active)
+        if isinstance(env.source, trn.Curriculum):
+            flown.append((env.steps, np.array(active), out[2] | out[3]))
+        return out
+    monkeypatch.setattr(ut.TrackingEnv, "step", step)
+    monkeypatch.setattr(td3_module.ReplayBuffer, "add",
+                        lambda buf, s, *rest: added.append(len(s)) or real_add(buf, s, *rest))
+    tc = trn.TrainConfig(total_steps=700, pd_explr_stps=200, validate_every=350, n_validation=2, vehicles=3,
+                         update_every=3)
+    result = trn.train("ML", "F", 0, tc, TD3Config(hidden=16, batch_size=16))
+    n_active = [int(a.sum()) for _, a, _ in flown]
+    assert added == n_active and sum(added) == 700                  # one row per flying UAV, none past the budget
+    assert any(0 < k < 3 for k in n_active)                         # the UAVs' episodes did end apart
+    for (t0, a0, end0), (t1, a1, _) in zip(flown, flown[1:]):
+        if t1 == t0 + 1:                                            # the same episode: an ended UAV stays out
+            assert not (a1 & ~(a0 & ~end0)).any()
+    assert sum(result.updates_per_stage) == (700 - 200) // 3
 
 
 def test_training_curriculum_stage_clock_runs_over_the_td3_phase():

@@ -79,11 +79,13 @@ class TrainConfig:
     stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # decision: Algorithm 2 stage lengths, shares of the TD3 phase
     fidelity: str = "nominal"             # the name of the world trained (and validated) in (train's world=):
                                           # "nominal" = the paper's world; others name the ladder's (ladder.names())
+    vehicles: int = 1                     # UAVs flown in lockstep, a transition each per env step (1: Algorithm 1)
+    update_every: int = 1                 # transitions per TD3 update (1: Algorithm 1's one update per env step)
 
     def __post_init__(self):
         # Refused here, not steps into a training run (a float budget, a NaN noise, a share past 1).
         for f, least in (("total_steps", 1), ("pd_explr_stps", 0), ("validate_every", 1), ("n_validation", 1),
-                         ("validation_seed", 0)):                 # numpy seeds are non-negative
+                         ("validation_seed", 0), ("vehicles", 1), ("update_every", 1)):                 # numpy seeds are non-negative
             check_count(f"TrainConfig.{f}", getattr(self, f), least)
         if self.pd_explr_stps > self.total_steps:     # a run of PD steps alone, no TD3 update
             raise ValueError(f"TrainConfig.pd_explr_stps must be at most total_steps ({self.total_steps}), "
@@ -166,11 +168,12 @@ class RewardLabels:
         self.exited = np.zeros(capacity, bool)
         self.count = 0
 
-    def add(self, info: dict) -> None:
-        i = self.count
-        self.terms[i], self.success[i], self.exited[i] = info["reward_terms"][0], info["success"][0], \
-            info["area_exceeded"][0]
-        self.count += 1
+    def add(self, info: dict, rows: np.ndarray) -> None:
+        """The labels of the transitions of the UAVs `rows` (N,) bool, in the order the buffer stores them."""
+        i, k = self.count, int(np.count_nonzero(rows))
+        self.terms[i:i + k], self.success[i:i + k], self.exited[i:i + k] = info["reward_terms"][rows], \
+            info["success"][rows], info["area_exceeded"][rows]
+        self.count += k
 
     def relabel(self, env: TrackingEnv, buffer, stage: int) -> None:
         """Every stored transition priced again as stage `stage` would price it (the same `env.price`)."""
@@ -223,6 +226,11 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     every minibatch carries the current stage's reward, unless
     `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
 
+    Beyond the paper, a cheaper schedule (decision 33): `tc.vehicles` UAVs fly their episodes in
+    lockstep, each UAV still flying adding a transition per env step (the budget and every
+    schedule count transitions), and a TD3 update follows every `tc.update_every` transitions;
+    the defaults (1, 1) are Algorithm 1.
+
     `world` is the world trained in (TrackingEnv's world=; the paper's by default), and its
     `validation` (if it has one; else itself) the one agent selection validates in; its `name` must
     be tc.fidelity, the name the run records (a world beyond the paper's comes from outside: ladder.world(tc.fidelity)).
@@ -235,57 +243,83 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
     check_count("seed", seed, least=0)
     check_discount(env_cfg, td3_cfg.discount)
-    run = run_name(agent_label, training, seed)
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
     agent = TD3(state_dim(env_cfg), ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed)
-    env = TrackingEnv(1, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, world=world)
+    env = TrackingEnv(tc.vehicles, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, world=world)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
-    buffer_stage = None                                # the stage the stored rewards were priced for
     selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent,
                           getattr(world, "validation", world))
-    result = TrainResult(actor_state={})
-    t0, step, episode, next_val = time.perf_counter(), 0, 0, tc.validate_every
-    while step < tc.total_steps:
-        s, info = env.reset()                          # the curriculum picks targets and stage at env.env_steps
-        episode += 1
-        if labels is not None and env.stage != buffer_stage:
-            if buffer_stage is not None:
-                labels.relabel(env, agent.buffer, env.stage)      # Algorithm 2: the new stage's rewards
-            buffer_stage = env.stage
-        # FM's agent is selected among the actors that have flown moving targets only.
-        selectable = training == "F" or env.episodes.moving
-        phase = "M" if env.episodes.moving else "F"
-        done = False
-        while not done and step < tc.total_steps:
-            if step < tc.pd_explr_stps:      # Algorithm 1: PD exploration boost
-                a = pd_action(info["O"], env.pd_gains, env_cfg)
-                a = np.clip(a + rng.normal(0, tc.pd_explr_noise, a.shape), -1, 1)
-            else:
-                a = agent.explore(s, rng)
-            s2, r, terminated, truncated, info = env.step(a)
-            check_finite(run, step + 1, observation=s2, reward=r)    # never train on a NaN
-            agent.buffer.add(s, a, s2, r, terminated)                 # Algorithm 1: AddExperienceToBuffer
-            if labels is not None:
-                labels.add(info)
-            s, step = s2, step + 1
-            done = bool(terminated[0] or truncated[0])
-            if step > tc.pd_explr_stps:
-                t_update = time.perf_counter()
-                losses = agent.train()                                # Algorithm 1: TD3 update
-                result.update_s += time.perf_counter() - t_update
-                result.updates_per_stage[env.stage - 1] += 1
-                check_finite(run, step, **losses)
-            if step >= next_val:
-                next_val += tc.validate_every
-                score = selection.validate(agent, step, phase, env.stage, selectable)
-                if progress is not None:
-                    progress(step=step, episode=episode, stage=env.stage, phase=phase,
-                             score=score, best=selection.best_score, elapsed=time.perf_counter() - t0)
-    selection.finish(agent, step, phase, env.stage, selectable)
+    run = _Run(run_name(agent_label, training, seed), training, tc, agent, env, labels, selection, rng, progress)
+    while run.step < tc.total_steps:
+        run.episode()
+    selection.finish(agent, run.step, run.phase, env.stage, run.selectable)
+    result = run.result
     result.actor_state, result.curve = selection.actor_state, selection.curve
     result.best_step, result.best_score = selection.best_step, selection.best_score
-    result.wall_s = time.perf_counter() - t0
+    result.wall_s = time.perf_counter() - run.t0
     return result
+
+
+class _Run:
+    """Algorithm 1's loop, one episode (of every UAV, in lockstep) at a time; `step` counts transitions."""
+
+    def __init__(self, name, training, tc, agent, env, labels, selection, rng, progress):
+        self.name, self.training, self.tc, self.agent, self.env, self.labels = name, training, tc, agent, env, labels
+        self.selection, self.rng, self.progress = selection, rng, progress
+        self.result = TrainResult(actor_state={})
+        self.t0, self.step, self.episodes, self.next_val = time.perf_counter(), 0, 0, tc.validate_every
+        self.owed = 0                                  # transitions not yet followed by their TD3 update
+        self.buffer_stage = None                       # the stage the stored rewards were priced for
+        self.phase, self.selectable = "F", True
+
+    def episode(self) -> None:
+        tc, agent, env = self.tc, self.agent, self.env
+        s, info = env.reset()                          # the curriculum picks targets and stage at env.env_steps
+        self.episodes += env.n
+        if self.labels is not None and env.stage != self.buffer_stage:
+            if self.buffer_stage is not None:
+                self.labels.relabel(env, agent.buffer, env.stage)      # Algorithm 2: the new stage's rewards
+            self.buffer_stage = env.stage
+        # FM's agent is selected among the actors that have flown moving targets only.
+        self.selectable = self.training == "F" or env.episodes.moving
+        self.phase = "M" if env.episodes.moving else "F"
+        flying = np.ones(env.n, bool)                  # the UAVs whose episode goes on
+        while flying.any() and self.step < tc.total_steps:
+            room = tc.total_steps - self.step          # the budget is exact: no transition past it
+            flying &= np.cumsum(flying) <= room
+            if self.step < tc.pd_explr_stps:           # Algorithm 1: PD exploration boost
+                a = pd_action(info["O"], env.pd_gains, env.cfg)
+                a = np.clip(a + self.rng.normal(0, tc.pd_explr_noise, a.shape), -1, 1)
+            else:
+                a = agent.explore(s, self.rng)
+            s2, r, terminated, truncated, info = env.step(a, flying)
+            check_finite(self.name, self.step + 1, observation=s2[flying], reward=r[flying])   # never train on a NaN
+            agent.buffer.add(s[flying], a[flying], s2[flying], r[flying], terminated[flying])   # AddExperienceToBuffer
+            if self.labels is not None:
+                self.labels.add(info, flying)
+            before, self.step = self.step, self.step + int(np.count_nonzero(flying))
+            s, flying = s2, flying & ~(terminated | truncated)
+            self.owed += max(self.step - max(before, tc.pd_explr_stps), 0)    # TD3 learns after the boost
+            while self.owed >= tc.update_every:
+                self.owed -= tc.update_every
+                self.update()
+            if self.step >= self.next_val:
+                self.validate()
+
+    def update(self) -> None:
+        """Algorithm 1: one TD3 update."""
+        t_update = time.perf_counter()
+        losses = self.agent.train()
+        self.result.update_s += time.perf_counter() - t_update
+        self.result.updates_per_stage[self.env.stage - 1] += 1
+        check_finite(self.name, self.step, **losses)
+
+    def validate(self) -> None:
+        self.next_val += self.tc.validate_every
+        score = self.selection.validate(self.agent, self.step, self.phase, self.env.stage, self.selectable)
+        if self.progress is not None:
+            self.progress(step=self.step, episode=self.episodes, stage=self.env.stage, phase=self.phase,
+                          score=score, best=self.selection.best_score, elapsed=time.perf_counter() - self.t0)
 
 
 class Selection:
