@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import copy
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import rewards as rw
 import training as trn
 import uavtrack as ut
-from td3 import TD3Config
+from td3 import TD3, TD3Config
 
 # 2: networks in nets.py (flat parameter vectors; format 1 was torch.nn state dicts)
 # 3: a checkpoint carries its run's settings and results version
@@ -100,6 +100,22 @@ class Agent:
         return {"agent": self.agent, "training": self.training, "seed": self.seed}
 
 
+def parse_run_name(name: str) -> tuple[str, str, int]:
+    """(agent, training, seed) of a run_name."""
+    agent, training, seed = name.split("-")
+    if not seed.startswith("s") or not seed[1:].isdigit():
+        raise ValueError(f"{name!r} is not a run name (agent-training-sSEED)")
+    return agent, training, int(seed[1:])
+
+
+def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config(), env_cfg: ut.EnvConfig = ut.EnvConfig()) -> TD3:
+    """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of); `env_cfg`
+    the run's (its action_history sets the state size)."""
+    agent = TD3(ut.state_dim(env_cfg), ut.ACTION_DIM, ut.MAX_ACTION, replace(td3_cfg, buffer_size=1))
+    agent.actor.load_state_dict(actor_state)
+    return agent
+
+
 def load_agent(path) -> Agent:
     """The selected actor of a run as a policy: `path` is a run folder (results/<grid>/runs/<run>,
     holding actor.pt) or an actor.pt file.  A missing path, a folder without actor.pt, or a file
@@ -115,7 +131,7 @@ def load_agent(path) -> Agent:
     ckpt = read_checkpoint(path)
     try:
         tc, _, env_cfg, td3_cfg = configs(ckpt["settings"])
-        actor = trn.load_actor(ckpt["actor"], td3_cfg, env_cfg)
+        actor = load_actor(ckpt["actor"], td3_cfg, env_cfg)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:     # settings or parameters that do not fit
         raise CheckpointError(f"{path} holds an actor that cannot be rebuilt ({type(e).__name__}: {e})") from None
     return Agent(trn.actor_policy(actor), env_cfg, arm_label(ckpt["agent"], tc, env_cfg), ckpt["training"],

@@ -1,19 +1,12 @@
 """TD3's networks with the chain rule written out, and Adam on a flat parameter vector.
 
-Why by hand: at TD3's sizes (batch 256, two hidden layers of 256) one update
-is about a dozen 256x256x256 matmuls, and autograd plus torch.optim add
-bookkeeping of the same order around them (`python run_experiments.py --bench`
-compares the two; docs/performance.md has the numbers).
-A network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2: the
-twin critics Q1 and Q2) whose parameters are views into one flat tensor, so
-that Adam and the soft target update are a few vector operations each.
-`test_uavtrack.py` checks every gradient against autograd and whole TD3
-iterations against the autograd reference (experiments/reference_td3.py).
-
-The backward pass reads the activations its forward pass kept, so it takes the
-forward's output as a receipt: if another forward of the same network ran in
-between (and replaced those activations), backward raises instead of returning
-wrong gradients.
+Why by hand: at TD3's sizes an update is about a dozen 256x256x256 matmuls, and autograd plus
+torch.optim add bookkeeping of the same order (`run_experiments.py --bench`; docs/performance.md).
+A network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2: the twin critics) whose
+parameters are views into one flat tensor, so Adam and the soft update are a few vector operations.
+The tests check every gradient against autograd, and TD3 iterations against experiments/reference_td3.py.
+backward() takes the forward's output as a receipt: if another forward ran in between (replacing
+the activations it reads), it raises instead of returning wrong gradients.
 
 Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out),
 biases b_l (G, 1, out); layer l computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l)

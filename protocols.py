@@ -31,6 +31,7 @@ METRICS = {
     "sum_abs_dt": "sum |e| dt, cm s: the accumulated error as a time integral",
 }
 ERRORS = ("true", "measured")       # the simulator's error, or the estimator's (what the state vector holds)
+STARTS = ("offset", "rp")           # where a test UAV starts: around the tag, or the RP starts in turn
 
 
 @dataclass(frozen=True)
@@ -70,8 +71,8 @@ class Protocol:
     pd_kd: float = 1.0
 
     def __post_init__(self):
-        choices = {"metric": tuple(METRICS), "error": ERRORS, "fixed_starts": sc.STARTS, "square_starts": sc.STARTS,
-                   "blinking_starts": sc.STARTS}
+        choices = {"metric": tuple(METRICS), "error": ERRORS, "fixed_starts": STARTS, "square_starts": STARTS,
+                   "blinking_starts": STARTS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
@@ -93,12 +94,24 @@ class Protocol:
         return {"fixed": self.fixed_steps, "square": self.square_steps, "blinking": self.blinking_steps}[scenario]
 
     def episodes(self, scenario: str, n: int, cfg: sc.World) -> sc.EpisodeSet:
-        """The scenario's n test episodes (seeded by scenarios.TEST_SEEDS: the same for every agent)."""
+        """The scenario's n test episodes, seeded by scenarios.TEST_SEEDS (the same for every agent), drawn
+        as scenarios.scenario_episodes draws them, under this reading.  Starts "rp": episode i starts at
+        the RP start i mod 9 (the offsets are still drawn, so the blinking jumps stay those of "offset")."""
+        if scenario not in sc.TEST_SEEDS:
+            raise ValueError(f"unknown scenario {scenario!r}; expected fixed, square or blinking")
+        rng = np.random.default_rng(sc.TEST_SEEDS[scenario])
+        if scenario == "fixed":
+            eps = sc.fixed_test_episodes(rng, n, cfg, self.fixed_start_m)
+        else:
+            offset = sc.moving_test_offsets(rng, n)
+            eps = (sc.square_episodes(np.full(n, self.square_side_m), self.square_speed_mps, offset, cfg)
+                   if scenario == "square" else
+                   sc.blinking_episodes(sc.blink_jumps(rng, n, self.blinking_steps, tuple(self.blink_jump_m),
+                                                       self.blink_period_s, cfg.dt_s), offset, cfg, self.blink_period_s))
         starts = {"fixed": self.fixed_starts, "square": self.square_starts, "blinking": self.blinking_starts}[scenario]
-        return sc.scenario_episodes(scenario, n, sc.TEST_SEEDS[scenario], cfg, starts=starts,
-                                    fixed_start_m=self.fixed_start_m, side_m=self.square_side_m,
-                                    speed_mps=self.square_speed_mps, blink_jump_m=tuple(self.blink_jump_m),
-                                    blink_period_s=self.blink_period_s, steps=self.blinking_steps)
+        if starts == "rp":
+            eps.drone_start = sc.rp_starts()[np.arange(n) % len(sc.rp_starts())]
+        return eps
 
     def world(self, scenario: str, world="nominal") -> ladder.World:
         """The world a scenario is flown in: `world` (ladder.world's: a name, a Fidelity, a World), with the

@@ -149,14 +149,11 @@ def step(state: QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray,
 def respond(state: QuadState, thrust_sp: np.ndarray, roll_sp: np.ndarray, pitch_sp: np.ndarray,
             yaw_rate_cmd: np.ndarray, duration_s: float, cfg: QuadConfig,
             external_accel: np.ndarray | None = None) -> QuadState:
-    """The airframe's response to the autopilot's set-points (thrust per mass, roll, pitch (N,), yaw
-    rate (N,)) held for `duration_s`.  The lags are integrated exactly over each physics substep (so
-    the first-order step response is exact); the translation uses semi-implicit Euler.  The K
-    substeps are computed at once, not in a Python loop: the lags have closed
-    forms and Euler is linear in the thrust accelerations (see _substep_weights):
-    the same numbers as the loop to rounding (tested), without numpy's per-call
-    overhead at small N (docs/performance.md).
-    """
+    """The airframe's response to the autopilot's set-points (thrust per mass, roll, pitch, yaw rate,
+    each (N,)) held for `duration_s`.  The lags are exact over each physics substep; the translation
+    is semi-implicit Euler.  The K substeps are computed at once (the lags have closed forms and Euler
+    is linear in the thrust accelerations, _substep_weights): the loop's numbers to rounding (tested),
+    without numpy's per-call overhead at small N (docs/performance.md)."""
     n_sub, dt = int(round(duration_s / cfg.physics_dt_s)), cfg.physics_dt_s
     w = _substep_weights(n_sub, dt, cfg)
     lag = lambda x0, sp, d: sp + (x0 - sp) * d                 # (K, N): the value after each substep

@@ -73,12 +73,9 @@ def _squared_norm(yz: np.ndarray) -> np.ndarray:
 
 
 def normalised_terms(rel_pos, rel_vel, rel_acc, cfg: RewardConfig):
-    """Eq. (2)-(4): r̄_p, r̄_v, r̄_a, each (N,).
-
-    Inputs are (N, 2) arrays of (y, z).  Each term is clipped at 1, its value
-    at the normalising maximum, so a step reward is bounded below by
-    -(w_p + w_v + w_a); the exit penalty relies on that bound.
-    """
+    """Eq. (2)-(4): r̄_p, r̄_v, r̄_a, each (N,), from (N, 2) arrays of (y, z).  Each term is clipped at 1,
+    its value at the normalising maximum, so a step reward is at least -(w_p + w_v + w_a): the exit
+    penalty relies on that bound."""
     r_p = _squared_norm(rel_pos) / cfg.R_p
     r_v = _squared_norm(rel_vel) / cfg.R_v
     r_a = _squared_norm(rel_acc) / cfg.R_a
@@ -111,12 +108,9 @@ def stage_at(progress: float, stage_fractions: tuple) -> int:
 
 
 def achievement_bonus(rel_pos, cfg: RewardConfig) -> np.ndarray:
-    """Eq. (7): c_k of the innermost frame f_k that contains the target, else 0. (N,)
-
-    Frame f_k is the square |y|, |z| <= half_width_k around the UAV's aim point.
-    The frames are nested (f_1 outermost), so the target lies in exactly the
-    first `count` of them, and the innermost is f_count.
-    """
+    """Eq. (7): c_k of the innermost frame f_k that contains the target, else 0. (N,)  Frame f_k is the
+    square |y|, |z| <= half_width_k around the aim point; the frames are nested (f_1 outermost), so the
+    target lies in exactly the first `count` of them, and the innermost is f_count."""
     m = np.maximum(np.abs(rel_pos[:, 0]), np.abs(rel_pos[:, 1]))          # in f_k iff m <= half_width_k
     count = (m <= np.asarray(cfg.frame_half_widths_m)[:, None]).sum(axis=0)
     return np.asarray((0.0,) + tuple(cfg.frame_bonuses))[count]
@@ -147,23 +141,16 @@ def stage_reward(terms: np.ndarray, agent: AgentType, stage: int, cfg: RewardCon
 
 
 def reward(rel_pos, rel_vel, rel_acc, agent: AgentType, stage: int, cfg: RewardConfig) -> np.ndarray:
-    """Step reward of `agent` (unscaled), shape (N,).
-
-    Eq. (1): r = -w_p r̄_p - w_v r̄_v - w_a r̄_a; E agents weight velocity and
-    acceleration by Eq. (5)-(6); A agents add the Eq. (7) bonus; ML agents use
-    only the terms of their Algorithm 2 stage, C agents always all three.
-    The env computes the same in two steps (reward_terms in TrackingEnv.step, stage_reward in
-    TrackingEnv.price), so that a stored step can be priced again for another stage.
-    """
+    """Step reward of `agent` (unscaled), (N,).  Eq. (1): r = -w_p r̄_p - w_v r̄_v - w_a r̄_a; E agents
+    weight velocity and acceleration by Eq. (5)-(6); A agents add the Eq. (7) bonus; ML agents use only
+    the terms of their Algorithm 2 stage, C agents all three.  The env computes the same in two steps
+    (reward_terms in TrackingEnv.step, stage_reward in TrackingEnv.price), to price a stored step again."""
     return stage_reward(reward_terms(rel_pos, rel_vel, rel_acc, agent, cfg), agent, stage, cfg)
 
 
 def reward_bounds(agent: AgentType, cfg: RewardConfig) -> tuple:
-    """(worst, best) possible unscaled step reward of `agent`.
-
-    Used for the episode endings (see uavtrack.TrackingEnv): leaving the area
-    pays the worst discounted return, success pays the best one.
-    """
+    """(worst, best) possible unscaled step reward of `agent`, for the endings (uavtrack.TrackingEnv):
+    leaving the area pays the worst discounted return, success the best one."""
     worst = -(cfg.w_p + cfg.w0_v + cfg.w0_a)
     best = max(cfg.frame_bonuses) if agent.achievement else 0.0
     return worst, best

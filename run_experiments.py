@@ -32,12 +32,12 @@ import checkpoints
 import paper_tests
 import protocols as pr
 import rewards as rw
-import scenarios as sc
 import training as trn
 from td3 import TD3Config
 import uavtrack as ut
-from experiments import pack, store
-from experiments.store import RESULT_FIELDS, RunDir, UsageError
+from experiments import files, merge, pack, provenance, store
+from experiments.files import RESULT_FIELDS, UsageError
+from experiments.store import RunDir
 
 QUICK = trn.TrainConfig(total_steps=600, pd_explr_stps=200, validate_every=200, n_validation=4)
 
@@ -53,7 +53,7 @@ def train_and_test(job: dict) -> dict:
     run.path.mkdir(parents=True, exist_ok=True)
     run.remove_temporaries()                  # left by a run that was killed: it restarts from zero
     settings = job["settings"]
-    tc, reward_cfg, env_cfg, td3_cfg = store.configs(settings)
+    tc, reward_cfg, env_cfg, td3_cfg = checkpoints.configs(settings)
     name = trn.run_name(job["agent"], job["training"], job["seed"])
     t_start = time.perf_counter()
     if run.actor.exists():
@@ -63,11 +63,11 @@ def train_and_test(job: dict) -> dict:
     else:
         result = trn.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
                            progress=Progress(name, tc.total_steps), world=ladder.world(tc.fidelity))
-        store.write_csv(run.curve, [dict(zip(CURVE_FIELDS, c)) for c in result.curve], CURVE_FIELDS)
-        store.write_json(run.meta, {
+        files.write_csv(run.curve, [dict(zip(merge.CURVE_FIELDS, c)) for c in result.curve], merge.CURVE_FIELDS)
+        files.write_json(run.meta, {
             "run": name, "agent": job["agent"], "training": job["training"], "seed": job["seed"],
-            "results_version": store.RESULTS_VERSION, "commit": store.git_commit(),
-            "machine": store.machine(), "settings": settings,
+            "results_version": store.RESULTS_VERSION, "commit": provenance.git_commit(),
+            "machine": provenance.machine(), "settings": settings,
             "best_step": result.best_step, "best_val_E_cm": result.best_score,
             "updates_per_stage": result.updates_per_stage, "train_wall_s": round(result.wall_s, 1)})
         store.save_checkpoint(run, result.actor_state, job["agent"], job["training"], job["seed"],
@@ -75,18 +75,15 @@ def train_and_test(job: dict) -> dict:
         actor_state = result.actor_state
         note = (f"trained {result.wall_s / 60:.1f} min, selected step {result.best_step}, "
                 f"val E {result.best_score:.2f} cm")
-    policy = trn.actor_policy(trn.load_actor(actor_state, td3_cfg, env_cfg))
+    policy = trn.actor_policy(checkpoints.load_actor(actor_state, td3_cfg, env_cfg))
     rows = paper_tests.score(policy, job["n_test"], job["agent"], job["training"], job["seed"], env_cfg=env_cfg,
                              protocol=job["protocol"])
     if job["protocol"] != "nominal":                  # meta.json names the test protocol of episodes.csv
-        store.write_json(run.meta, {**run.read_meta(), "test_protocol": job["protocol"]})
-    store.write_csv(run.episodes, rows, RESULT_FIELDS)    # last: its presence marks the run finished
+        files.write_json(run.meta, {**run.read_meta(), "test_protocol": job["protocol"]})
+    files.write_csv(run.episodes, rows, RESULT_FIELDS)    # last: its presence marks the run finished
     wall = time.perf_counter() - t_start
     print(f"[{name}] done in {wall / 60:.1f} min ({note})", flush=True)
     return {"name": name, "wall_s": wall}
-
-
-CURVE_FIELDS = ["step", "phase", "stage", "val_E_cm"]
 
 
 class Progress:
@@ -117,72 +114,11 @@ def fly_baselines(base: RunDir, n_test: int, protocol: str = "nominal") -> None:
     rows = []
     for label, gains in zip(paper_tests.BASELINES, (pr.resolve(protocol).pd_gains(), tuned)):
         rows += paper_tests.score(ut.pd_policy(gains), n_test, label, "-", 0, protocol=protocol)
-    store.write_json(base.path / "tuned_pd.json", asdict(tuned))
-    store.write_json(base.meta, {"results_version": store.RESULTS_VERSION, "commit": store.git_commit(),
-                                 "machine": store.machine(), "n_test": n_test, "tuned_pd": asdict(tuned),
+    files.write_json(base.path / "tuned_pd.json", asdict(tuned))
+    files.write_json(base.meta, {"results_version": store.RESULTS_VERSION, "commit": provenance.git_commit(),
+                                 "machine": provenance.machine(), "n_test": n_test, "tuned_pd": asdict(tuned),
                                  **({} if protocol == "nominal" else {"test_protocol": protocol})})
-    store.write_csv(base.episodes, rows, RESULT_FIELDS)
-
-
-# --------------------------------------------------------------------------- merged outputs
-
-def write_outputs(out: Path, runs: list, n_test: int, wall_s: float, command: str, reused: int = 0,
-                  fresh_from: int | None = None, independent: str | None = None) -> str:
-    """Merge: results.csv, tables.md, curves.csv and figures/ from the finished runs under out/runs/."""
-    from experiments import figures, provenance, report
-    runs_dir = out / "runs"
-    rows = merged_rows(out, runs)
-    store.write_csv(out / "results.csv", rows, RESULT_FIELDS)
-    agents, trainings, n_seeds = report.labels_present(runs)
-    md, cells = report.tables_markdown(rows, agents, trainings, n_seeds, n_test, command, wall_s, reused,
-                                       compute=store.training_compute(runs_dir, runs),
-                                       inputs=provenance.inputs_line([out / "results.csv"] + ([independent] if
-                                                                                             independent else []), out),
-                                       fresh_from=fresh_from,
-                                       independent=(independent, store.read_csv(independent)) if independent else None)
-    store.atomic_write(out / "tables.md", lambda tmp: Path(tmp).write_text(md))
-    fig_dir = out / "figures"
-    fig_dir.mkdir(exist_ok=True)
-    figures.boxplots(cells, agents, trainings, fig_dir, command)
-    curve_rows = merged_curves(out, runs)
-    store.write_csv(out / "curves.csv", curve_rows, ["run"] + CURVE_FIELDS)
-    val = trn.validation_set("F", ut.EnvConfig(), trn.TrainConfig())
-    tuned = store.read_tuned_pd(out)
-    references = {name: float(ut.evaluate(ut.pd_policy(g), val, ut.EnvConfig().max_epsd_stps,
-                                          trn.TrainConfig().validation_seed)["E"].mean())
-                  for name, g in zip(paper_tests.BASELINES, (ut.PDGains(), tuned))}
-    figures.learning_curves(figures.curves_by_run(curve_rows), fig_dir, command, references)
-    for scenario in sc.SCENARIOS:
-        # Figs. 7, 12, 17 show "the best agent": least mean of its E_y and E_z cells; its first seed's checkpoint.
-        agent, training = min(((ag, t) for ag in agents for t in trainings),
-                              key=lambda at: cells.point((*at, scenario, "mean")))
-        run = RunDir(runs_dir / next(r for r in runs if trn.parse_run_name(r)[:2] == (agent, training)))
-        if not run.actor.exists():
-            print(f"timeseries_{scenario}.png not redrawn: {run.name}'s checkpoint is not here (retrain it to redraw)")
-            continue
-        try:
-            best = checkpoints.load_agent(run.path)
-        except checkpoints.CheckpointError as e:
-            raise UsageError(f"{e}: delete {run.path} and rerun to retrain it") from None
-        episodes = sc.scenario_episodes(scenario, 1, sc.TEST_SEEDS[scenario], ut.EnvConfig())
-        res = ut.evaluate(best.policy, episodes, sc.TEST_STEPS[scenario], seed=sc.TEST_SEEDS[scenario], record=True,
-                          env_cfg=best.env_cfg)
-        figures.time_series(res, run.name, scenario, fig_dir, command)
-    return md
-
-
-def merged_rows(out: Path, runs: list) -> list:
-    """results.csv's rows: the baselines' episodes.csv, then each run's in `runs`' order (each episode once)."""
-    rows = store.read_rows(out / "runs" / "baselines" / "episodes.csv")
-    for r in runs:
-        rows += store.read_rows(RunDir(out / "runs" / r).episodes)
-    store.check_unique_episodes(rows, out / "results.csv")
-    return rows
-
-
-def merged_curves(out: Path, runs: list) -> list:
-    """curves.csv's rows: each run's curve.csv in `runs`' order, with its name in a leading `run` column."""
-    return [{"run": r, **c} for r in runs for c in store.read_csv(RunDir(out / "runs" / r).curve)]
+    files.write_csv(base.episodes, rows, RESULT_FIELDS)
 
 
 def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
@@ -300,7 +236,7 @@ def check_args(a: argparse.Namespace) -> None:
     if a.seed is not None and min(a.seed) < 0:
         raise UsageError(f"--seed must be non-negative, got {min(a.seed)}")
     if a.checkpoints_from is not None:
-        store.results_folder(a.checkpoints_from, "--checkpoints-from ")
+        files.results_folder(a.checkpoints_from, "--checkpoints-from ")
         pack.refuse_packed(a.checkpoints_from, "--checkpoints-from ")
     if a.quick and a.steps is not None:
         raise UsageError("--quick and --steps conflict: --quick fixes its own tiny budget")
@@ -313,7 +249,7 @@ def check_args(a: argparse.Namespace) -> None:
     if a.independent_check is not None:          # refused now, not after hours of training
         mine = {str(x) for x in (a.seed if a.seed is not None else range(a.seeds))}
         path = Path(a.independent_check)
-        if not path.is_file() or not {r["seed"] for r in store.read_csv(path) if r["training"] != "-"} - mine:
+        if not path.is_file() or not {r["seed"] for r in files.read_csv(path) if r["training"] != "-"} - mine:
             raise UsageError(f"--independent-check {path}: not a results.csv with training seeds this command lacks")
     a.out = a.out or ("results/quick" if a.quick else "results")
     out = Path(a.out)
@@ -401,7 +337,7 @@ def run(a: argparse.Namespace, argv) -> int:
     runs = [trn.run_name(ag, tr, s) for ag in a.agent for tr in a.training for s in seeds]
     for name in runs:
         run = RunDir(out / "runs" / name)
-        agent, training, seed = trn.parse_run_name(name)
+        agent, training, seed = checkpoints.parse_run_name(name)
         if run.finished():
             run.check_finished(settings, n_test, a.test_protocol)
             print(f"[{name}] finished earlier: skipped")
@@ -421,7 +357,7 @@ def run(a: argparse.Namespace, argv) -> int:
         print(f"trained and tested {len(jobs)} run(s); --no-report: merge later by rerunning without it")
         return 0
     command = "python run_experiments.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    print(write_outputs(out, runs, n_test, time.perf_counter() - t0, command, reused=len(runs) - len(jobs),
+    print(merge.write_outputs(out, runs, n_test, time.perf_counter() - t0, command, reused=len(runs) - len(jobs),
                         fresh_from=a.fresh_from, independent=a.independent_check))
     print(f"wrote {out}/results.csv, tables.md, figures/ in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0

@@ -1,10 +1,8 @@
 """The paper's tag trajectories and episode sets (Sec. IV): fixed, square and
 blinking targets, the RP training starts, and the seeded test scenarios.
 
-Everything is vectorised over N episodes.  `cfg` is anything with the fields of
-`World` (uavtrack.EnvConfig has them): the tag plane x_tag_m, the nominal tag
-height tag_center_z_m and the control step dt_s.  This module imports nothing of
-uavtrack's, so the import graph stays a DAG.
+Vectorised over N episodes.  `cfg` is anything with the fields of `World` (uavtrack.EnvConfig has
+them); this module imports nothing of uavtrack's, so the import graph stays a DAG.
 """
 from __future__ import annotations
 
@@ -146,42 +144,42 @@ MOVING_START_M = 0.1                                          # decision 21: squ
 BLINK_JUMP_M = (0.4, 0.3)                                     # decision 21: the blinking tag's jumps, +- (y, z)
 TRAIN_SQUARE_SIDES_M = (0.5, 1.0, 1.5)                         # paper: FM squares of 0.5, 1 and 1.5 m
 TRAIN_SQUARE_SPEED_MPS = 0.2                                   # decision: same speed as the test square
-STARTS = ("offset", "rp")                                      # where a test UAV starts (scenario_episodes)
 
 
-def scenario_episodes(scenario: str, n: int, seed: int, cfg: World, starts: str = "offset",
-                      fixed_start_m: float = FIXED_START_M, side_m: float = SQUARE_TEST["side_m"],
-                      speed_mps: float = SQUARE_TEST["speed_mps"], blink_jump_m: tuple = BLINK_JUMP_M,
-                      blink_period_s: float = BLINK_PERIOD_S, steps: int | None = None) -> EpisodeSet:
-    """The seeded episodes of a test (or validation) scenario: the same for every agent.  The keywords
-    are the test's readings (protocols.Protocol); their defaults are the nominal test.  `starts`:
-    "offset" draws each UAV's start around the tag (within +-fixed_start_m of it for the fixed target,
-    +-MOVING_START_M of the tag's first position otherwise); "rp" starts episode i at the RP start
-    i mod 9 (the offsets are still drawn, so the blinking jumps stay those of "offset").  `steps`
-    (default TEST_STEPS) sets how many blink periods of jumps are drawn."""
-    if starts not in STARTS:
-        raise ValueError(f"unknown starts {starts!r}; expected one of {', '.join(STARTS)}")
+def fixed_test_episodes(rng: np.random.Generator, n: int, cfg: World, start_m: float = FIXED_START_M) -> EpisodeSet:
+    """The fixed test's episodes: each UAV starts within +-start_m (y, z) of the tag."""
+    start = nominal_center(cfg, n) + np.c_[np.zeros(n), rng.uniform(-start_m, start_m, (n, 2))]
+    start[:, 0] = 0.0
+    return fixed_episodes(start, cfg)
+
+
+def moving_test_offsets(rng: np.random.Generator, n: int) -> np.ndarray:
+    """The square's and the blinking test's starts: within +-MOVING_START_M of the tag's first position."""
+    return np.c_[np.zeros(n), rng.uniform(-MOVING_START_M, MOVING_START_M, (n, 2))]
+
+
+def blink_jumps(rng: np.random.Generator, n: int, steps: int, jump_m: tuple, period_s: float, dt_s: float):
+    """The blinking tag's jumps (N, periods, 2), uniform in +-jump_m (y, z), over `steps` (the first: none)."""
+    periods = int(np.ceil(steps * dt_s / period_s)) + 1
+    jy, jz = jump_m
+    jumps = np.stack([rng.uniform(-jy, jy, (n, periods)), rng.uniform(-jz, jz, (n, periods))], -1)
+    jumps[:, 0] = 0.0
+    return jumps
+
+
+def scenario_episodes(scenario: str, n: int, seed: int, cfg: World) -> EpisodeSet:
+    """The seeded episodes of a test (or validation) scenario: the same for every agent.  These are
+    the nominal test's readings; protocols.Protocol.episodes draws the same way under the others."""
     rng = np.random.default_rng(seed)
     if scenario == "fixed":
-        start = nominal_center(cfg, n) + np.c_[np.zeros(n), rng.uniform(-fixed_start_m, fixed_start_m, (n, 2))]
-        start[:, 0] = 0.0
-        eps = fixed_episodes(start, cfg)
-    elif scenario in ("square", "blinking"):
-        offset = np.c_[np.zeros(n), rng.uniform(-MOVING_START_M, MOVING_START_M, (n, 2))]
-        if scenario == "square":
-            eps = square_episodes(np.full(n, side_m), speed_mps, offset, cfg)
-        else:
-            steps = TEST_STEPS["blinking"] if steps is None else steps
-            periods = int(np.ceil(steps * cfg.dt_s / blink_period_s)) + 1
-            jy, jz = blink_jump_m
-            jumps = np.stack([rng.uniform(-jy, jy, (n, periods)), rng.uniform(-jz, jz, (n, periods))], -1)
-            jumps[:, 0] = 0.0
-            eps = blinking_episodes(jumps, offset, cfg, blink_period_s)
-    else:
+        return fixed_test_episodes(rng, n, cfg)
+    if scenario not in ("square", "blinking"):
         raise ValueError(f"unknown scenario {scenario!r}; expected fixed, square or blinking")
-    if starts == "rp":
-        eps.drone_start = rp_starts()[np.arange(n) % len(rp_starts())]
-    return eps
+    offset = moving_test_offsets(rng, n)
+    if scenario == "square":
+        return square_episodes(np.full(n, SQUARE_TEST["side_m"]), SQUARE_TEST["speed_mps"], offset, cfg)
+    jumps = blink_jumps(rng, n, TEST_STEPS["blinking"], BLINK_JUMP_M, BLINK_PERIOD_S, cfg.dt_s)
+    return blinking_episodes(jumps, offset, cfg)
 
 
 def paper_test_episodes(scenario: str, n: int, cfg: World) -> EpisodeSet:

@@ -1,16 +1,11 @@
 """Pinhole camera on the airframe and AprilTag detection (replaces Gazebo's camera).
 
-The camera looks along body +x and rotates with the airframe, so roll and
-pitch move the tag in the image and can push it out of view.  A tag is
-detected when all four corners project inside the image, it is within range
-and it appears at least a few pixels wide; on top of that geometry, detection
-fails in bursts (a two-state Gilbert-Elliott Markov chain), which gives the
-"pulses" of sensor failure in the paper's time-series figures (Figs. 7, 12, 17).
-
-The tag detector's pose estimate (tag position in the camera frame) is rotated
-back to the level heading frame with the autopilot's known roll and pitch,
-as an on-board estimator would, and noise that grows with distance is added.
-Vectorised over a leading vehicle axis N.
+The camera looks along body +x and rotates with the airframe, so roll and pitch move the tag in
+the image and can push it out of view.  A tag is detected when its four corners project inside the
+image, within range and a few pixels wide; on top of that, detection fails in bursts (a two-state
+Gilbert-Elliott chain): the "pulses" of sensor failure in the paper's Figs. 7, 12, 17.  The pose
+estimate is rotated back to the level heading frame with the autopilot's known attitude, as an
+on-board estimator would, with noise that grows with range.  Vectorised over a leading axis N.
 """
 from __future__ import annotations
 

@@ -1,15 +1,10 @@
 """TD3: Twin Delayed Deep Deterministic policy gradient (Fujimoto et al., 2018).
 
-Depends on nothing of uavtrack's but nets.py (the networks, with their
-gradients written out for speed): any continuous-control environment with
-Gymnasium's `reset`/`step` can be trained with it (see README).  The update in
-`TD3.train` reads in the order of the TD3 algorithm:
-target policy smoothing -> clipped double-Q target -> critic step ->
-delayed actor step -> soft target updates.
-
-Ending semantics follow Gymnasium: a transition stores `terminated` (a true
-terminal: no bootstrap) and never `truncated` (a time limit: bootstrap from
-the next state as usual).
+Depends on nothing of uavtrack's but nets.py: any continuous-control environment with Gymnasium's
+`reset`/`step` can be trained with it (see README).  `TD3.train` reads in the algorithm's order:
+target policy smoothing -> clipped double-Q target -> critic step -> delayed actor step -> soft
+target updates.  Endings follow Gymnasium: a transition stores `terminated` (no bootstrap), never
+`truncated` (a time limit: bootstrap from the next state).
 """
 from __future__ import annotations
 

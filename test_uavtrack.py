@@ -1349,8 +1349,8 @@ def test_training_non_finite_observation_is_caught_at_its_step(monkeypatch):
     real_step = ut.TrackingEnv.step
     calls = {"n": 0}
 
-    def poisoned(self, action):
-        s, r, te, tr, info = real_step(self, action)
+    def poisoned(self, action, active=None):
+        s, r, te, tr, info = real_step(self, action, active)
         calls["n"] += 1
         if calls["n"] == 37:
             s = s.copy()
@@ -1382,14 +1382,15 @@ LAYERS = {
     "ladder.fidelity": 3, "ladder.detector": 4, "ladder.ranges": 4, "ladder.worlds": 5, "ladder.engine": 5,
     "ladder": 6,                                                                                # the ladder
     "baselines": 7, "protocols": 7, "paper_tests": 8, "checkpoints": 8, "uavtrack_gym": 9,      # composed
-    "experiments": 10, "experiments.claims": 10, "experiments.store": 10, "experiments.provenance": 10,
+    "experiments": 10, "experiments.claims": 10, "experiments.files": 9, "experiments.store": 10,
+    "experiments.provenance": 9,
     "experiments.reference_td3": 10, "experiments.pack": 11, "experiments.reproduce": 12, "experiments.benchmark": 11,
     "experiments.animate": 11, "experiments.verdicts": 11, "experiments.stability": 12, "experiments.design": 12,
-    "experiments.figures": 12, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
+    "experiments.figures": 12, "experiments.merge": 15, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
     "experiments.budget": 14, "experiments.fidelity": 14, "experiments.protocol_search": 14, "experiments.calibration": 15,
     "experiments.detector_grid": 12, "experiments.engine_study": 15, "experiments.realparts": 16,
     "experiments.range_study": 15,
-    "run_experiments": 15,                                                                      # the command line
+    "run_experiments": 16,                                                                      # the command line
 }
 # The paper's method: what a reader of the method reads, importing only itself, numpy, torch and the standard library.
 METHOD = ("quad_dynamics", "tag_camera", "rewards", "scenarios", "uavtrack", "nets", "td3", "training")
@@ -1465,6 +1466,16 @@ def test_layers_the_readme_reading_order_has_no_upward_import():
     # the check catches what it is for: the benchmark listed above the reference update it imports
     swapped = {**position, "experiments.benchmark": position["experiments.reference_td3"] - 0.5}
     assert upward_imports(graph, swapped) == {"experiments.benchmark": {"experiments.reference_td3"}}
+
+
+def test_layers_the_papers_method_reads_in_at_most_1800_lines():
+    # the README's blocks before the fidelity ladder (World, Learner, Training) are the paper's method;
+    # what goes beyond the paper plugs in from outside them, so they stay one sitting's reading
+    text = (HERE / "README.md").read_text()
+    block = text[text.index("Read the modules in this order"):text.index("**The fidelity ladder**")]
+    method = re.findall(r"`([a-z_0-9]+)\.py`", block)
+    assert sorted(method) == sorted(METHOD)
+    assert sum(len((HERE / f"{m}.py").read_text().splitlines()) for m in method) <= 1800
 
 
 def test_layers_the_real_detector_and_its_extras_stay_off_the_reading_path():

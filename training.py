@@ -25,10 +25,9 @@ TRAININGS = ("F", "FM")          # Sec. IV: fixed targets only, or fixed then mo
 def check_count(name: str, value, least: int = 1) -> None:
     """TypeError unless `value` is an int (not a bool), ValueError if below `least`, naming `name` and the value."""
     need = {0: "a non-negative integer", 1: "a positive integer"}.get(least, f"an integer >= {least}")
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be {need}, got {value!r}")
-    if value < least:
-        raise ValueError(f"{name} must be {need}, got {value!r}")
+    wrong_type = isinstance(value, bool) or not isinstance(value, (int, np.integer))
+    if wrong_type or value < least:
+        raise (TypeError if wrong_type else ValueError)(f"{name} must be {need}, got {value!r}")
 
 
 def _is_real(value) -> bool:
@@ -38,10 +37,8 @@ def _is_real(value) -> bool:
 def check_real(name: str, value, low: float = 0.0, high: float = np.inf) -> None:
     """TypeError unless `value` is a real number (not a bool), ValueError unless finite and in [low, high]."""
     need = f"a finite number in [{low}, {high}]" if high < np.inf else f"a finite number >= {low}"
-    if not _is_real(value):
-        raise TypeError(f"{name} must be {need}, got {value!r}")
-    if not (np.isfinite(value) and low <= value <= high):
-        raise ValueError(f"{name} must be {need}, got {value!r}")
+    if not (_is_real(value) and np.isfinite(value) and low <= value <= high):
+        raise (ValueError if _is_real(value) else TypeError)(f"{name} must be {need}, got {value!r}")
 
 
 def agent_of(label: str) -> rw.AgentType:
@@ -56,14 +53,6 @@ def run_name(agent: str, training: str, seed: int) -> str:
     return f"{agent}-{training}-s{seed}"
 
 
-def parse_run_name(name: str) -> tuple[str, str, int]:
-    """(agent, training, seed) of a run_name."""
-    agent, training, seed = name.split("-")
-    if not seed.startswith("s") or not seed[1:].isdigit():
-        raise ValueError(f"{name!r} is not a run name (agent-training-sSEED)")
-    return agent, training, int(seed[1:])
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     total_steps: int = 20_000             # decision: env steps per training run (both phases); see docs/results.md (budget)
@@ -74,8 +63,7 @@ class TrainConfig:
     n_validation: int = 16                # decision: validation episodes per target type
     validation_seed: int = 10_000         # seeded validation set, disjoint from the test seeds
     start_jitter_m: float = 0.05          # decision: uniform jitter on the RP starts
-    relabel_buffer: bool = True           # decision: ML transitions get the current stage's reward when
-                                          # sampled (False: the stale reward of the stage that stored them)
+    relabel_buffer: bool = True           # decision: ML transitions get the current stage's reward (False: their own's)
     stage_fractions: tuple = (1 / 3, 1 / 3, 1 / 3)   # decision: Algorithm 2 stage lengths, shares of the TD3 phase
     fidelity: str = "nominal"             # the name of the world trained (and validated) in (train's world=):
                                           # "nominal" = the paper's world; others name the ladder's (ladder.names())
@@ -193,10 +181,8 @@ def validation_set(training: str, cfg: EnvConfig, tc: TrainConfig) -> tuple:
 
 
 def _flushing_denormals(fn):
-    """Run fn with denormal floats flushed to zero (x86 FTZ/DAZ), then restore the default.
-
-    Denormals appear late in training and slow the updates (docs/performance.md); the
-    flag is per thread and affects numpy too, so it is not left on."""
+    """Run fn with denormals flushed to zero (x86 FTZ/DAZ): they appear late in training and slow the
+    updates (docs/performance.md); the flag is per thread and affects numpy too, so it is restored after."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         torch.set_flush_denormal(True)
@@ -226,10 +212,8 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     every minibatch carries the current stage's reward, unless
     `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
 
-    Beyond the paper, a cheaper schedule (decision 33): `tc.vehicles` UAVs fly their episodes in
-    lockstep, each UAV still flying adding a transition per env step (the budget and every
-    schedule count transitions), and a TD3 update follows every `tc.update_every` transitions;
-    the defaults (1, 1) are Algorithm 1.
+    Beyond the paper, a cheaper schedule (decision 33): `tc.vehicles` UAVs in lockstep, a TD3 update
+    every `tc.update_every` transitions (the budget and every schedule count transitions).
 
     `world` is the world trained in (TrackingEnv's world=; the paper's by default), and its
     `validation` (if it has one; else itself) the one agent selection validates in; its `name` must
@@ -253,11 +237,11 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     while run.step < tc.total_steps:
         run.episode()
     selection.finish(agent, run.step, run.phase, env.stage, run.selectable)
-    result = run.result
-    result.actor_state, result.curve = selection.actor_state, selection.curve
-    result.best_step, result.best_score = selection.best_step, selection.best_score
-    result.wall_s = time.perf_counter() - run.t0
-    return result
+    res = run.result
+    res.actor_state, res.curve, res.best_step, res.best_score = (selection.actor_state, selection.curve,
+                                                                 selection.best_step, selection.best_score)
+    res.wall_s = time.perf_counter() - run.t0
+    return res
 
 
 class _Run:
@@ -265,12 +249,10 @@ class _Run:
 
     def __init__(self, name, training, tc, agent, env, labels, selection, rng, progress):
         self.name, self.training, self.tc, self.agent, self.env, self.labels = name, training, tc, agent, env, labels
-        self.selection, self.rng, self.progress = selection, rng, progress
-        self.result = TrainResult(actor_state={})
+        self.selection, self.rng, self.progress, self.result = selection, rng, progress, TrainResult(actor_state={})
         self.t0, self.step, self.episodes, self.next_val = time.perf_counter(), 0, 0, tc.validate_every
         self.owed = 0                                  # transitions not yet followed by their TD3 update
-        self.buffer_stage = None                       # the stage the stored rewards were priced for
-        self.phase, self.selectable = "F", True
+        self.buffer_stage, self.phase, self.selectable = None, "F", True   # buffer_stage: the stored rewards' stage
 
     def episode(self) -> None:
         tc, agent, env = self.tc, self.agent, self.env
@@ -300,19 +282,15 @@ class _Run:
             before, self.step = self.step, self.step + int(np.count_nonzero(flying))
             s, flying = s2, flying & ~(terminated | truncated)
             self.owed += max(self.step - max(before, tc.pd_explr_stps), 0)    # TD3 learns after the boost
-            while self.owed >= tc.update_every:
+            while self.owed >= tc.update_every:                  # Algorithm 1: TD3 update
                 self.owed -= tc.update_every
-                self.update()
+                t_update = time.perf_counter()
+                losses = agent.train()
+                self.result.update_s += time.perf_counter() - t_update
+                self.result.updates_per_stage[env.stage - 1] += 1
+                check_finite(self.name, self.step, **losses)
             if self.step >= self.next_val:
                 self.validate()
-
-    def update(self) -> None:
-        """Algorithm 1: one TD3 update."""
-        t_update = time.perf_counter()
-        losses = self.agent.train()
-        self.result.update_s += time.perf_counter() - t_update
-        self.result.updates_per_stage[self.env.stage - 1] += 1
-        check_finite(self.name, self.step, **losses)
 
     def validate(self) -> None:
         self.next_val += self.tc.validate_every
@@ -368,12 +346,3 @@ def check_finite(run: str, step: int, **quantities) -> None:
 def actor_policy(agent: TD3):
     """A TD3 actor as a policy of uavtrack.evaluate: the deterministic mu(s), no exploration noise."""
     return lambda s, O: agent.select_action(s)
-
-
-def load_actor(actor_state: dict, td3_cfg: TD3Config = TD3Config(), env_cfg: EnvConfig = EnvConfig()) -> TD3:
-    """A TD3 agent holding a selected actor, for evaluation (no replay buffer to speak of); `env_cfg`
-    the run's (its action_history sets the state size)."""
-    agent = TD3(state_dim(env_cfg), ACTION_DIM, MAX_ACTION, dataclasses.replace(td3_cfg, buffer_size=1))
-    agent.actor.load_state_dict(actor_state)
-    return agent
-

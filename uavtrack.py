@@ -30,12 +30,9 @@ class EnvConfig:
     vel_filter_beta: float = 0.3          # decision: alpha-beta tracker velocity gain
     acc_filter_alpha: float = 0.3         # decision: EMA weight of the finite-difference acceleration
     discount: float = 0.99                # must equal TD3Config.discount: prices the terminal endings
-    exit_horizon_steps: int | None = None  # decision: leaving the area pays the worst step reward for this
-                                           # many steps; None = for ever, r_worst / (1 - gamma) (README)
-    action_history: int = 0               # decision (the delay remedy): the last k actions appended to s_t, the
-                                          # standard remedy for delay; state 4 + 2k values; 0 = the paper's s_t
-    state_history: int = 0                # the last k states (y, z, v_y, v_z) appended too, newest first (frame
-                                          # stacking): a history from which a policy can tell its world; 4k values
+    exit_horizon_steps: int | None = None  # decision: an exit pays r_worst this many steps (None: for ever)
+    action_history: int = 0               # decision: the last k actions appended to s_t (a delay remedy)
+    state_history: int = 0                # the last k states (y, z, v_y, v_z) too: frame stacking
 
     def __post_init__(self):
         for name in ("action_history", "state_history"):
@@ -324,15 +321,13 @@ class TrackingEnv:
 def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool = False, **env_kwargs) -> dict:
     """Fly `policy(s (N, 4), O (N, 9)) -> action (N, 2)` on all episodes at once.
 
-    Test metric (Sec. IV): E_y, E_z = RMS of the true y and z tracking error
-    over the episode, in cm (also the measured error).  Tests run the full
-    horizon (no success ending).  A UAV that leaves the area has lost the
-    target: from its exit step on, both axes count at the area bound
-    (MaxRelPos, 100 cm in y and 80 cm in z), the largest error any UAV still
-    in the area can have, so losing the target never scores better than
-    tracking it, on either axis.  Also returned: the scored errors of every step, "err" and "err_meas"
-    (steps, N, 2) in m, and "success_step" (N,), the step at which Algorithm 3's terminal state was first
-    reached in the area (0: never; fixed targets only), for other readings of the metric (protocols.py).
+    Test metric (Sec. IV): E_y, E_z = RMS of the true y and z tracking error over the episode, in cm
+    (also the measured error).  Tests run the full horizon (no success ending).  A UAV that leaves the
+    area has lost the target: from its exit step on, both axes count at the area bound (MaxRelPos,
+    100 cm in y, 80 cm in z), the largest error a UAV still in the area can have, so losing the target
+    never scores better than tracking it.  For other readings of the metric (protocols.py): the scored
+    errors of every step, "err" and "err_meas" (steps, N, 2) in m, and "success_step" (N,), the step of
+    the first Algorithm 3 terminal state in the area (0: never; fixed targets only).
 
     `env_kwargs` go to TrackingEnv, e.g. world= a world of the fidelity ladder (ladder.world(name)),
     whose draws are seeded by `seed` as well.  A policy with a `reset(n)` method (a stateful controller,
@@ -348,7 +343,7 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     err_true = np.zeros((steps, n, 2))
     err_meas = np.zeros((steps, n, 2))
     bound = np.asarray(env.reward_cfg.max_rel_pos_m, float)          # (2,): y, z
-    series = {"t_s": [], "true_rel": [], "meas_rel": [], "scored": [], "detected": [], "tag": [], "drone": []}
+    series = []                                     # per step, with record: what happened, what E_y, E_z count
     for k in range(steps):
         s, _, terminated, _, info = env.step(policy(s, info["O"]))
         alive &= ~info["area_exceeded"]
@@ -356,18 +351,14 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
         err_true[k] = np.where(alive[:, None], info["true_rel"][:, 1:], bound)
         err_meas[k] = np.where(alive[:, None], info["O"][:, 1:3], bound)
         if record:
-            series["t_s"].append(env.t_s)
-            series["true_rel"].append(info["true_rel"][:, 1:].copy())     # what happened
-            series["meas_rel"].append(info["O"][:, 1:3].copy())
-            series["scored"].append(err_true[k].copy())                 # what E_y, E_z count
-            series["detected"].append(info["detected"].copy())
-            series["tag"].append(env.episodes.targets.position(env.t_s)[:, 1:])
-            series["drone"].append(env.quad.pos[:, 1:].copy())
+            series.append(dict(t_s=env.t_s, true_rel=info["true_rel"][:, 1:].copy(), meas_rel=info["O"][:, 1:3].copy(),
+                               scored=err_true[k].copy(), detected=info["detected"].copy(),
+                               tag=env.episodes.targets.position(env.t_s)[:, 1:], drone=env.quad.pos[:, 1:].copy()))
     rms = lambda e: 100.0 * np.sqrt(np.mean(e ** 2, axis=0))    # (n, 2), cm
     out = {"E": rms(err_true), "E_meas": rms(err_meas), "exited": ~alive,
            "err": err_true, "err_meas": err_meas, "success_step": success_step}
     if record:
-        out["series"] = {k: np.asarray(v) for k, v in series.items()}
+        out["series"] = {key: np.asarray([row[key] for row in series]) for key in series[0]}
     return out
 
 

@@ -18,7 +18,7 @@ import scenarios as sc
 import training as trn
 import uavtrack as ut
 import uavtrack_gym as ug
-from experiments import store
+from experiments import files
 
 
 def fly(policy, scenario: str, env_cfg: ut.EnvConfig = ut.EnvConfig()) -> list:
@@ -56,7 +56,7 @@ def animate(rows: list, titles: list, path: Path, command: str, fps: int = 10, e
         return images
 
     anim = FuncAnimation(fig, draw, frames=steps, blit=True)
-    store.atomic_write(path, lambda tmp: anim.save(tmp, writer=PillowWriter(fps=fps // every)))
+    files.atomic_write(path, lambda tmp: anim.save(tmp, writer=PillowWriter(fps=fps // every)))
     plt.close(fig)
     return path
 

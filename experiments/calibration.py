@@ -28,11 +28,11 @@ import paper_tests
 import protocols as pr
 import scenarios as sc
 import uavtrack as ut
-from experiments import claims, provenance, store
+from experiments import claims, files, provenance, store
 from experiments.protocol_search import (FAMILY, N_TEST, OPTIONS, PAPER_PD, RATIOS, RULES, SHARED, TOP_K, best_under,
                                          candidate, in_family, order_matches, parse_protocol, protocol_text,
                                          read_scenarios, scenario_options, search, shared_key)
-from experiments.store import RESULT_FIELDS
+from experiments.files import RESULT_FIELDS
 
 
 # --------------------------------------------------------------------------- the re-test
@@ -48,7 +48,7 @@ def retest(protocol_names: list, out: Path, grids=GRIDS, n: int = N_TEST, log=pr
     from experiments.fidelity import actor_of, tuned_pd
     runs = [store.RunDir(p.parent) for g in grids for p in sorted((Path(g) / "runs").glob("*/actor.pt"))]
     if not runs:
-        raise store.UsageError(f"no runs/*/actor.pt in {' '.join(map(str, grids))}: nothing to re-test")
+        raise files.UsageError(f"no runs/*/actor.pt in {' '.join(map(str, grids))}: nothing to re-test")
     tuned = tuned_pd(Path(grids[0]))
     (out / "retest").mkdir(parents=True, exist_ok=True)
     for name in protocol_names:
@@ -67,7 +67,7 @@ def retest(protocol_names: list, out: Path, grids=GRIDS, n: int = N_TEST, log=pr
                                                  env_cfg=cfg, protocol=proto):
                     rows += r
             log(f"[{name}] {min(i + BATCH_RUNS, len(runs))}/{len(runs)} actors, {time.perf_counter() - t0:.0f} s", flush=True)
-        store.write_csv(path, [{"protocol": name, **r} for r in rows], ["protocol", *RESULT_FIELDS])
+        files.write_csv(path, [{"protocol": name, **r} for r in rows], ["protocol", *RESULT_FIELDS])
 
 
 # --------------------------------------------------------------------------- the out-of-sample check
@@ -197,7 +197,7 @@ def ruled_out(rows: list) -> list:
 
 def retest_cells(out: Path, names: list) -> dict:
     from experiments.verdicts import Cells
-    return {n: Cells(store.read_csv(out / "retest" / f"{n}.csv")) for n in names if (out / "retest" / f"{n}.csv").exists()}
+    return {n: Cells(files.read_csv(out / "retest" / f"{n}.csv")) for n in names if (out / "retest" / f"{n}.csv").exists()}
 
 
 def machine_check(nominal_csv: Path, fidelity_nominal: Path) -> str:
@@ -208,17 +208,17 @@ def machine_check(nominal_csv: Path, fidelity_nominal: Path) -> str:
         return ""
     key = lambda r: (r["agent"], r["training"], r["seed"], r["scenario"], r["episode"])
     theirs = {key(r): [r[c] for c in RESULT_FIELDS] for r in rung_rows(fidelity_nominal)}
-    ours = [r for r in store.read_csv(nominal_csv) if key(r) in theirs]
+    ours = [r for r in files.read_csv(nominal_csv) if key(r) in theirs]
     same = sum([r[c] for c in RESULT_FIELDS] == theirs[key(r)] for r in ours)
     return (f"The nominal re-test gives {same} of the {len(ours)} rows it shares with the fidelity study's nominal "
-            f"rung (results/fidelity/nominal) byte for byte ({store.machine()['torch_cpu_capability']} here; a row "
+            f"rung (results/fidelity/nominal) byte for byte ({provenance.machine()['torch_cpu_capability']} here; a row "
             "differs where its actor's arithmetic took another instruction-set path, docs/results.md, \"Machines\").")
 
 
 def summary(out: Path, command: str) -> str:
     from experiments.fidelity import verdict_of, verdict_table
     rows = read_scenarios(out / "scenarios.csv")
-    fit = store.read_csv(out / "fit.csv")
+    fit = files.read_csv(out / "fit.csv")
     names = ["nominal", *RULES]
     cells = retest_cells(out, names)
     inputs = [out / "scenarios.csv", out / "fit.csv", *sorted((out / "retest").glob("*.csv"))]
@@ -296,7 +296,7 @@ def summary(out: Path, command: str) -> str:
         L += ["", "The sections beside the nominal test need its re-test: "
               "`python -m experiments.calibration --protocols nominal`."] if cells else []
         md = "\n".join(L) + "\n"
-        store.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
+        files.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
         return md
     have = [n for n in names if n in cells]
     L += ["", "## Out of sample: the paper's RL cells", "",
@@ -355,7 +355,7 @@ def summary(out: Path, command: str) -> str:
         L.append(f"- {n}: {len(changed)} verdicts differ from nominal ({len(rev)} reversed between holds and does "
                  "not hold)" + (": " + "; ".join(rev) if rev else "."))
     md = "\n".join(L) + "\n"
-    store.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    files.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
     return md
 
 
@@ -387,7 +387,7 @@ def main(argv=None) -> int:
             return 0
         try:
             retest(a.protocols, out, a.grid, a.n_test)
-        except store.UsageError as e:
+        except files.UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     print(summary(out, command.replace(" --summary-only", "").strip()))

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 import rewards as rw
-from experiments import store
+from experiments import files
 from experiments.verdicts import LEVEL, MARGIN, Cells, order_stat, verdict as rule
 from scenarios import SCENARIOS
 
@@ -43,7 +43,7 @@ def design_rows(root: Path) -> tuple:
             if (arm, fam) in have:
                 continue
             have[(arm, fam)] = True
-            rows += [{**r, "agent": f"{r['agent']}@{arm}"} for r in store.read_csv(paths[fam])
+            rows += [{**r, "agent": f"{r['agent']}@{arm}"} for r in files.read_csv(paths[fam])
                      if r["training"] == "F" and r["agent"] in agents]
     return rows, present
 

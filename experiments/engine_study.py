@@ -36,9 +36,10 @@ import uavtrack as ut
 import ladder
 from ladder import engine as eng
 from ladder import fidelity as fd
-from experiments import provenance, store
+from experiments import files, provenance
 from experiments.fidelity import actor_of, tuned_pd
-from experiments.store import RESULT_FIELDS, RunDir
+from experiments.files import RESULT_FIELDS
+from experiments.store import RunDir
 
 OUT = Path(__file__).resolve().parent.parent / "results" / "realparts"
 GRID = Path(__file__).resolve().parent.parent / "results" / "paper20"
@@ -167,13 +168,13 @@ def policy_of(label: str):
         return ut.pd_policy(tuned_pd(GRID)), ("PD-tuned", "-", 0), ut.EnvConfig()
     tuned = lambda rung, name: json.loads((GRID.parent / "fidelity" / rung / "tuned.json").read_text())[name]
     if label == LAG_PD:
-        return ut.pd_policy(store.gains(ut.PDGains, tuned("autopilot_0.5", "PD-retuned"))), (LAG_PD, "-", 0), ut.EnvConfig()
+        return ut.pd_policy(files.gains(ut.PDGains, tuned("autopilot_0.5", "PD-retuned"))), (LAG_PD, "-", 0), ut.EnvConfig()
     if label == "PID-tuned":
-        pid = store.gains(baselines.PIDGains, tuned("nominal", "PID-tuned"))
+        pid = files.gains(baselines.PIDGains, tuned("nominal", "PID-tuned"))
         return baselines.PIDPolicy(pid), ("PID-tuned", "-", 0), ut.EnvConfig()
     path = GRID / "runs" / label
     if not (path / "actor.pt").exists():
-        raise store.UsageError(f"no actor for {label!r}: {path / 'actor.pt'} does not exist (give one of "
+        raise files.UsageError(f"no actor for {label!r}: {path / 'actor.pt'} does not exist (give one of "
                                f"{(*BASELINE_LABELS, LAG_PD)} or a run of {GRID / 'runs'})")
     return actor_of(RunDir(path))
 
@@ -195,10 +196,10 @@ def retest(world: str, label: str, n_test: int, scenarios=sc.SCENARIOS, out: Pat
     """One label's rows on the scenarios' test episodes in one world, written to
     engine_<world>__<label>__n<n_test>.csv, its cost beside it (.timing.json)."""
     if world not in WORLDS:
-        raise store.UsageError(f"world must be one of {WORLDS}, got {world!r}")
+        raise files.UsageError(f"world must be one of {WORLDS}, got {world!r}")
     bad = [x for x in scenarios if x not in sc.SCENARIOS]
     if bad:
-        raise store.UsageError(f"unknown scenario(s) {bad}: choose from {sc.SCENARIOS}")
+        raise files.UsageError(f"unknown scenario(s) {bad}: choose from {sc.SCENARIOS}")
     policy, labels, env_cfg = policy_of(label)
     t0 = time.perf_counter()
     if world in POINT_MASSES:
@@ -212,8 +213,8 @@ def retest(world: str, label: str, n_test: int, scenarios=sc.SCENARIOS, out: Pat
     seconds = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"engine_{world}__{label}__n{n_test}.csv"
-    store.write_csv(path, rows, RESULT_FIELDS)
-    store.write_json(path.with_suffix(".timing.json"), {"n_test": n_test, "scenarios": list(scenarios),
+    files.write_csv(path, rows, RESULT_FIELDS)
+    files.write_json(path.with_suffix(".timing.json"), {"n_test": n_test, "scenarios": list(scenarios),
                                                        "seconds": round(seconds, 1),
                                                        "s_per_control_step_per_uav": per_step})
     print(f"[{world}] {label}: {n_test} episodes of {', '.join(scenarios)} in {seconds:.0f} s", flush=True)
@@ -233,9 +234,9 @@ def means(rows: list) -> dict:
 
 def mean_errors(path: Path) -> dict:
     """{scenario: (mean E_y, mean E_z, exits, episodes)} of one re-test file (one label's rows)."""
-    found = means(store.read_rows(path))
+    found = means(files.read_rows(path))
     if len(found) != 1:
-        raise store.UsageError(f"{path} holds the rows of {len(found)} labels, not one: re-test it")
+        raise files.UsageError(f"{path} holds the rows of {len(found)} labels, not one: re-test it")
     return next(iter(found.values()))
 
 
@@ -247,9 +248,9 @@ def cell_text(m) -> str:
 def committed_diff(path: Path, committed: Path) -> float | None:
     """The largest |E| difference (cm) between a point-mass re-test file and the committed rows of the same
     agent, training and seed on the same episodes (None when the committed file has none)."""
-    mine = store.read_rows(path)
+    mine = files.read_rows(path)
     key = lambda r: (r["agent"], r["training"], str(r["seed"]), r["scenario"], str(r["episode"]))
-    ref = {key(r): r for r in store.read_rows(committed)} if committed.exists() else {}
+    ref = {key(r): r for r in files.read_rows(committed)} if committed.exists() else {}
     pairs = [(r, ref[key(r)]) for r in mine if key(r) in ref]
     if not pairs or len(pairs) != len(mine):
         return None
@@ -368,11 +369,11 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)                  # the actors' small matmuls: one thread is fastest on a shared machine
     if a.cmd == "cost":
         OUT.mkdir(parents=True, exist_ok=True)
-        store.write_json(OUT / "engine_batch_cost.json", batch_cost())
+        files.write_json(OUT / "engine_batch_cost.json", batch_cost())
         print((OUT / "engine_batch_cost.json").read_text())
     elif a.cmd == "lags":
         OUT.mkdir(parents=True, exist_ok=True)
-        store.write_json(OUT / "engine_lags.json", lags_and_steps())
+        files.write_json(OUT / "engine_lags.json", lags_and_steps())
         print(json.dumps(json.loads((OUT / "engine_lags.json").read_text()), indent=1))
     elif a.cmd == "retest":
         for label in a.labels:
@@ -384,5 +385,5 @@ def main(argv=None) -> None:
 if __name__ == "__main__":
     try:
         main()
-    except store.UsageError as e:
+    except files.UsageError as e:
         sys.exit(f"error: {e}")

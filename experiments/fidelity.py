@@ -12,7 +12,7 @@ paper's PD, the tuned PD of the grid (tuned in the nominal world), the PD re-tun
 the rung (baselines.tune_pid).
 Written resumably, one file per rung x run (a finished file is skipped):
   <out>/<rung>/runs/<grid>__<run>.csv, <out>/<rung>/baselines.csv, <out>/<rung>/tuned.json
-  (rows of results.csv, store.RESULT_FIELDS); a finished rung packs its run files into <out>/<rung>/runs.csv
+  (rows of results.csv, files.RESULT_FIELDS); a finished rung packs its run files into <out>/<rung>/runs.csv
   (experiments.pack: a leading `run` column, <grid>__<run>), and `rung_rows` reads both,
 then <out>/summary.md (each claim's verdict at each rung; the baselines' and arms' cells)
 and <out>/error_vs_level.png.  A run trained in another world (TrainConfig.fidelity, or
@@ -37,9 +37,10 @@ from ladder import fidelity as fd
 import paper_tests
 import rewards as rw
 import uavtrack as ut
-from experiments import claims, pack, provenance, store, verdicts
+from experiments import claims, files, pack, provenance, store, verdicts
 from experiments.stability import ORDERED
-from experiments.store import RESULT_FIELDS, RunDir
+from experiments.files import RESULT_FIELDS
+from experiments.store import RunDir
 
 BASELINE_LABELS = (*paper_tests.BASELINES, "PD-retuned", "PID-tuned")
 BATCH_RUNS = 64           # actors flown side by side (paper_tests.score_batch); a file per run is written after each batch
@@ -51,7 +52,7 @@ def actor_of(run: RunDir) -> tuple:
     try:
         agent = checkpoints.load_agent(run.path)
     except checkpoints.CheckpointError as e:
-        raise store.UsageError(str(e)) from None
+        raise files.UsageError(str(e)) from None
     return agent.policy, (agent.agent, agent.training, agent.seed), agent.env_cfg
 
 
@@ -61,7 +62,7 @@ def spec(rung: str):
     try:
         return ladder.world(rung)
     except ImportError as e:
-        raise store.UsageError(str(e)) from None
+        raise files.UsageError(str(e)) from None
 
 
 def retest_runs(runs: list, rung: str, n_test: int) -> list:
@@ -93,11 +94,11 @@ def baseline_rows(rung: str, n_test: int, tuned: ut.PDGains) -> tuple:
 
 def rung_rows(d: Path) -> list:
     """A rung's rows: its baselines' and every re-tested run's (each test episode once)."""
-    rows = store.read_rows(d / "baselines.csv")
+    rows = files.read_rows(d / "baselines.csv")
     for stem, lines in pack.rung_files(d).items():
-        rows += store.checked_rows(list(csv.DictReader(ln.decode() for ln in lines)), f"{d}: the rows of {stem}",
+        rows += files.checked_rows(list(csv.DictReader(ln.decode() for ln in lines)), f"{d}: the rows of {stem}",
                                    f"delete {d} and re-test the rung")
-    store.check_unique_episodes(rows, d)
+    files.check_unique_episodes(rows, d)
     return rows
 
 
@@ -114,7 +115,7 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
     found = [RunDir(p.parent) for g in grids for p in sorted((Path(g) / "runs").glob("*/actor.pt"))
              if runs is None or p.parent.name in runs]
     if not found:
-        raise store.UsageError(f"no runs/*/actor.pt in {' '.join(map(str, grids))}: nothing to re-test "
+        raise files.UsageError(f"no runs/*/actor.pt in {' '.join(map(str, grids))}: nothing to re-test "
                                "(train the grid first, or give --grid a results folder with actors)")
     tuned = tuned_pd(Path(grids[0]))
     for rung in rungs:
@@ -123,15 +124,15 @@ def retest(grids: list, rungs: list, out: Path, n_test: int, runs: list | None =
         t0, done = time.perf_counter(), 0
         if not (d / "baselines.csv").exists():
             rows, gains = baseline_rows(rung, n_test, tuned)
-            store.write_json(d / "tuned.json", gains)
-            store.write_csv(d / "baselines.csv", rows, RESULT_FIELDS)
+            files.write_json(d / "tuned.json", gains)
+            files.write_csv(d / "baselines.csv", rows, RESULT_FIELDS)
         earlier = pack.rung_files(d)
         todo = [(run, d / "runs" / f"{run.path.parent.parent.name}__{run.name}.csv") for run in found]
         todo = [(run, path) for run, path in todo if path.stem not in earlier]
         for i in range(0, len(todo), BATCH_RUNS):
             chunk = todo[i:i + BATCH_RUNS]
             for (run, path), rows in zip(chunk, retest_runs([run for run, _ in chunk], rung, n_test)):
-                store.write_csv(path, rows, RESULT_FIELDS)
+                files.write_csv(path, rows, RESULT_FIELDS)
             done += len(chunk)
             print(f"[{rung}] {done}/{len(todo)} runs re-tested, {time.perf_counter() - t0:.0f} s", flush=True)
         rung_rows(d)                              # a run merged twice stops here, not in the summary
@@ -277,7 +278,7 @@ def summary(out: Path, rungs: list, command: str) -> str:
     lines += ["", f"Figure: `error_vs_level.png` (mean E over the three scenarios, per agent family and "
               "baseline, against each perturbation's level)."]
     md = "\n".join(lines) + "\n"
-    store.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    files.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
     figure(cells, out / "error_vs_level.png", command)
     return md
 
@@ -366,7 +367,7 @@ def main(argv=None) -> int:
                 try:
                     ladder.world(r)
                 except ImportError as e:
-                    raise store.UsageError(str(e)) from None
+                    raise files.UsageError(str(e)) from None
         if a.n_test < 1:
             raise ValueError(f"--n-test must be positive, got {a.n_test}")
         import torch
@@ -375,7 +376,7 @@ def main(argv=None) -> int:
             retest(a.grid, a.rungs, out, a.n_test, a.runs)
         if not a.no_summary:
             print(summary(out, a.rungs, command))
-    return store.run_command(body, (ValueError,))
+    return files.run_command(body, (ValueError,))
 
 
 if __name__ == "__main__":

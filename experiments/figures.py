@@ -11,11 +11,11 @@ import matplotlib.pyplot as plt
 import matplotlib.ticker
 import numpy as np
 
-from experiments import store
+from experiments import files
 from experiments.verdicts import Cells
 from paper_tests import BASELINES
 from scenarios import SCENARIOS
-from training import parse_run_name
+from checkpoints import parse_run_name
 
 BOX_FIGURES = {("fixed", "F"): "3-4", ("fixed", "FM"): "5-6", ("square", "F"): "8-9",
                ("square", "FM"): "10-11", ("blinking", "F"): "13-14", ("blinking", "FM"): "15-16"}
@@ -24,7 +24,7 @@ SERIES_FIGURE = {"fixed": 7, "square": 12, "blinking": 17}
 
 def save(fig, path: Path, command: str) -> Path:
     fig.text(0.01, 0.005, command, fontsize=7, color="gray")
-    store.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
+    files.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
     return path
 

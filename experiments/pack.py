@@ -3,7 +3,7 @@
 A results folder is written one file per run (experiments.store), so that a stopped command resumes
 where it was.  Once the folder is finished, its per-run files hold nothing its merged files do not:
 results.csv is every runs/<run>/episodes.csv one after the other and curves.csv every curve.csv
-(run_experiments.write_outputs).  Packing a grid keeps those two, writes runs.json (per run: its
+(experiments.merge.write_outputs).  Packing a grid keeps those two, writes runs.json (per run: its
 meta.json, where its lines lie in results.csv and curves.csv, and the actor it borrows from another
 grid by path and sha256, instead of a copy) and removes the per-run files, except the actors the
 grid owns (runs/<run>/actor.pt stays, so any clone re-tests them).  A rung of the fidelity study packs
@@ -28,8 +28,7 @@ import tempfile
 from pathlib import Path
 
 import checkpoints
-import training as trn
-from experiments import provenance, store
+from experiments import files, provenance
 
 PACK_FORMAT = "uavtrack packed runs 1"
 INDEX, RUNG_ROWS = "runs.json", "runs.csv"
@@ -50,12 +49,12 @@ def is_packed(folder) -> bool:
 def refuse_packed(folder, what: str) -> None:
     """One UsageError when a command would write into (or adopt from) a packed folder."""
     if is_packed(folder):
-        raise store.UsageError(f"{what}{folder} is packed ({INDEX}): `python -m experiments.pack --unpack {folder}` "
+        raise files.UsageError(f"{what}{folder} is packed ({INDEX}): `python -m experiments.pack --unpack {folder}` "
                                "restores its runs/ to resume or extend it")
 
 
 def json_text(obj) -> bytes:
-    return json.dumps(obj, indent=1).encode()                  # what store.write_json writes
+    return json.dumps(obj, indent=1).encode()                  # what files.write_json writes
 
 
 # --------------------------------------------------------------------------- a grid
@@ -67,14 +66,14 @@ def block(merged: list, own: list, prefix: bytes, start: int, where: Path) -> li
     for a in [start, *range(len(merged))]:
         if merged[a:a + len(want)] == want:
             return [a, a + len(want)]
-    raise store.UsageError(f"{where}'s rows are not a block of the merged file: merge the grid again before packing")
+    raise files.UsageError(f"{where}'s rows are not a block of the merged file: merge the grid again before packing")
 
 
 def grid_index(folder: Path, actors_from: Path | None) -> tuple:
     """(runs.json's content, the files it replaces) of a finished grid folder."""
     for f in ROW_FILES.values():
         if not (folder / f).is_file():
-            raise store.UsageError(f"{folder} has no {f}: merge its runs first (run_experiments.py reruns only merge)")
+            raise files.UsageError(f"{folder} has no {f}: merge its runs first (run_experiments.py reruns only merge)")
     merged = {f: lines_of(folder / f) for f in ROW_FILES.values()}
     runs, replaced, nxt = {}, [], {f: 0 for f in ROW_FILES.values()}
     for d in sorted(p for p in (folder / "runs").iterdir() if p.is_dir()):
@@ -83,14 +82,14 @@ def grid_index(folder: Path, actors_from: Path | None) -> tuple:
             if p.name in JSON_FILES:
                 obj = json.loads(p.read_bytes())
                 if json_text(obj) != p.read_bytes():
-                    raise store.UsageError(f"{p} is not as store.write_json writes it: it cannot be packed")
+                    raise files.UsageError(f"{p} is not as files.write_json writes it: it cannot be packed")
                 entry[p.name] = obj
             elif p.name in ROW_FILES:
                 head, *own = lines_of(p)
                 into = ROW_FILES[p.name]
                 prefix = b"" if p.name == "episodes.csv" else f"{d.name},".encode()
                 if merged[into][0] != (b"run," if prefix else b"") + head:
-                    raise store.UsageError(f"{p} has other columns than {folder / into}")
+                    raise files.UsageError(f"{p} has other columns than {folder / into}")
                 a, b = block(merged[into][1:], own, prefix, nxt[into], p)
                 entry[p.name], nxt[into] = [a, b], b
             elif p.name == checkpoints.ACTOR_FILE:
@@ -102,7 +101,7 @@ def grid_index(folder: Path, actors_from: Path | None) -> tuple:
             elif p.name in KEPT:
                 continue
             else:
-                raise store.UsageError(f"{p}: a file packing does not know (only {', '.join(JSON_FILES)}, "
+                raise files.UsageError(f"{p}: a file packing does not know (only {', '.join(JSON_FILES)}, "
                                        f"{', '.join(ROW_FILES)}, {', '.join(KEPT)} and actor.pt)")
             replaced.append(p)
         runs[d.name] = entry
@@ -126,7 +125,7 @@ def unpack_runs(folder: Path, index: dict, dest: Path, actors: bool = True) -> N
             elif actors:
                 src = folder / value["from"]
                 if provenance.sha256_of(src) != value["sha256"]:
-                    raise store.UsageError(f"{src} is not the actor {name} borrowed (sha256 differs)")
+                    raise files.UsageError(f"{src} is not the actor {name} borrowed (sha256 differs)")
                 shutil.copyfile(src, d / f)
 
 
@@ -135,18 +134,18 @@ def check_same(replaced: list, root: Path, tmp: Path) -> None:
     for p in replaced:
         twin = tmp / p.relative_to(root)
         if p.name != checkpoints.ACTOR_FILE and (not twin.exists() or twin.read_bytes() != p.read_bytes()):
-            raise store.UsageError(f"{p} would not unpack byte for byte: nothing packed")
+            raise files.UsageError(f"{p} would not unpack byte for byte: nothing packed")
 
 
 def pack_grid(folder, actors_from=None) -> int:
     """Pack a finished grid; the number of files it removes."""
-    folder = store.results_folder(folder, "")
+    folder = files.results_folder(folder, "")
     refuse_packed(folder, "")
     index, replaced = grid_index(folder, Path(actors_from) if actors_from else None)
     with tempfile.TemporaryDirectory() as tmp:
         unpack_runs(folder, index, Path(tmp), actors=False)
         check_same(replaced, folder, Path(tmp))
-    store.write_json(folder / INDEX, index)
+    files.write_json(folder / INDEX, index)
     for p in replaced:
         p.unlink()
     for d in (folder / "runs").iterdir():
@@ -158,7 +157,7 @@ def pack_grid(folder, actors_from=None) -> int:
 def unpack_grid(folder) -> None:
     folder = Path(folder)
     if not is_packed(folder):
-        raise store.UsageError(f"{folder} is not packed (it has no {INDEX})")
+        raise files.UsageError(f"{folder} is not packed (it has no {INDEX})")
     unpack_runs(folder, json.loads((folder / INDEX).read_text()), folder)
     (folder / INDEX).unlink()
 
@@ -181,7 +180,7 @@ def rung_files(d: Path) -> dict:
     out = split_rung(lines_of(d / RUNG_ROWS)) if (d / RUNG_ROWS).exists() else {}
     for p in sorted((d / "runs").glob("*.csv")) if (d / "runs").is_dir() else ():
         if p.stem in out:
-            raise store.UsageError(f"{p} is also in {d / RUNG_ROWS}: delete one")
+            raise files.UsageError(f"{p} is also in {d / RUNG_ROWS}: delete one")
         out[p.stem] = lines_of(p)
     return dict(sorted(out.items()))
 
@@ -197,11 +196,11 @@ def pack_rung(d) -> int:
     files = rung_files(d)
     header = b"run," + next(iter(files.values()))[0]
     if any(b"run," + lines[0] != header for lines in files.values()):
-        raise store.UsageError(f"{d}: its run files have other columns")
+        raise files.UsageError(f"{d}: its run files have other columns")
     body = [header] + [f"{stem},".encode() + ln for stem, lines in files.items() for ln in lines[1:]]
     if split_rung(b"".join(body).splitlines(keepends=True)) != files:
-        raise store.UsageError(f"{d}: its run files would not unpack byte for byte: nothing packed")
-    store.atomic_write(d / RUNG_ROWS, lambda tmp: Path(tmp).write_bytes(b"".join(body)))
+        raise files.UsageError(f"{d}: its run files would not unpack byte for byte: nothing packed")
+    files.atomic_write(d / RUNG_ROWS, lambda tmp: Path(tmp).write_bytes(b"".join(body)))
     for p in loose:
         p.unlink()
     (d / "runs").rmdir()
@@ -211,10 +210,10 @@ def pack_rung(d) -> int:
 def unpack_rung(d) -> None:
     d = Path(d)
     if not (d / RUNG_ROWS).exists():
-        raise store.UsageError(f"{d} is not packed (it has no {RUNG_ROWS})")
-    files = rung_files(d)
+        raise files.UsageError(f"{d} is not packed (it has no {RUNG_ROWS})")
+    stems = rung_files(d)
     (d / "runs").mkdir(exist_ok=True)
-    for stem, lines in files.items():
+    for stem, lines in stems.items():
         if not (d / "runs" / f"{stem}.csv").exists():
             (d / "runs" / f"{stem}.csv").write_bytes(b"".join(lines))
     (d / RUNG_ROWS).unlink()
@@ -225,10 +224,10 @@ def unpack_rung(d) -> None:
 def run_rows(folder) -> dict:
     """{run name: its episodes.csv rows as dicts} of a results folder's finished runs (baselines
     included), packed or not."""
-    folder = store.results_folder(folder, "")
+    folder = files.results_folder(folder, "")
     if not is_packed(folder):
-        return {p.parent.name: store.read_rows(p) for p in sorted(folder.glob("runs/*/episodes.csv"))}
-    rows = store.read_rows(folder / "results.csv")
+        return {p.parent.name: files.read_rows(p) for p in sorted(folder.glob("runs/*/episodes.csv"))}
+    rows = files.read_rows(folder / "results.csv")
     runs = json.loads((folder / INDEX).read_text())["runs"]
     return {name: rows[slice(*e["episodes.csv"])] for name, e in sorted(runs.items()) if "episodes.csv" in e}
 
@@ -264,7 +263,7 @@ def problems(folder) -> list:
     for name, e in index["runs"].items():
         a, b = e.get("episodes.csv", (0, 0))
         labels = set(rows[a:b])
-        if name != "baselines" and labels != {tuple(map(str, trn.parse_run_name(name)[:3]))}:
+        if name != "baselines" and labels != {tuple(map(str, checkpoints.parse_run_name(name)[:3]))}:
             out.append(f"{name}: its rows in results.csv are {sorted(labels)}")
         a, b = e.get("curve.csv", (0, 0))
         if set(curves[a:b]) - {name}:
@@ -292,7 +291,7 @@ def main(argv=None) -> int:
             else:
                 n = pack_rung(f) if rung else pack_grid(f, a.actors_from)
                 print(f"{f}: {n} files packed")
-    return store.run_command(body)
+    return files.run_command(body)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ import paper_tests
 import protocols as pr
 import scenarios as sc
 import uavtrack as ut
-from experiments import claims, store
+from experiments import claims, files
 
 FAMILY = 1.25                       # "within 25 % on every cell": |log ratio| <= log 1.25
 TOP_K = 3                           # per scenario and shared reading, the options fit.csv combines
@@ -39,11 +39,11 @@ ORDER = ("blinking", "fixed", "square")   # the paper's PD, least error first, o
 SHARED = {"metric": tuple(pr.METRICS), "error": pr.ERRORS, "pd_kp": (0.5, 1.0, 2.0), "pd_kd": (0.5, 1.0, 2.0)}
 # Each scenario's own (the fields a flight needs; fixed_ends_on_success is read off the flight):
 OPTIONS = {
-    "fixed": {"fixed_starts": sc.STARTS, "fixed_steps": (200, 300), "fixed_ends_on_success": (False, True)},
-    "square": {"square_side_m": (0.5, 1.0, 1.5), "square_speed_mps": (0.1, 0.2, 0.4), "square_starts": sc.STARTS,
+    "fixed": {"fixed_starts": pr.STARTS, "fixed_steps": (200, 300), "fixed_ends_on_success": (False, True)},
+    "square": {"square_side_m": (0.5, 1.0, 1.5), "square_speed_mps": (0.1, 0.2, 0.4), "square_starts": pr.STARTS,
                "square_steps": (200, 400)},
     "blinking": {"blink_jump_scale": (0.0, 0.25, 0.5, 1.0), "blink_period_s": (1.5, 3.0),
-                 "blink_camera_off_s": (0.0, 1.0), "blinking_starts": sc.STARTS, "blinking_steps": (200, 300)},
+                 "blink_camera_off_s": (0.0, 1.0), "blinking_starts": pr.STARTS, "blinking_steps": (200, 300)},
 }
 POST_HOC = {"metric", "error", "fixed_ends_on_success"}       # scored from a flight, not flown apart
 
@@ -122,8 +122,8 @@ def search(out: Path, n: int = N_TEST, log=print) -> tuple:
     cands = candidates(rows)
     out.mkdir(parents=True, exist_ok=True)
     fields = ["scenario", "metric", "error", "pd_kp", "pd_kd", "option", "E_y", "E_z", "ratio_y", "ratio_z"]
-    store.write_csv(out / "scenarios.csv", [{k: fmt(r[k]) for k in fields} for r in rows], fields)
-    store.write_csv(out / "fit.csv", [{k: fmt(c[k]) for k in FIT_FIELDS} for c in cands], FIT_FIELDS)
+    files.write_csv(out / "scenarios.csv", [{k: fmt(r[k]) for k in fields} for r in rows], fields)
+    files.write_csv(out / "fit.csv", [{k: fmt(c[k]) for k in FIT_FIELDS} for c in cands], FIT_FIELDS)
     log(f"[search] {len(rows)} scenario cells, {len(cands)} candidates written in {time.perf_counter() - t0:.0f} s")
     return rows, cands
 
@@ -249,7 +249,7 @@ def best_under(rows: list, keep) -> dict | None:
 def read_scenarios(path: Path) -> list:
     """scenarios.csv's rows, numbers as numbers and each option as Protocol field values."""
     out = []
-    for r in store.read_csv(path):
+    for r in files.read_csv(path):
         row = {k: float(v) if k in ("pd_kp", "pd_kd", "E_y", "E_z", "ratio_y", "ratio_z") else v for k, v in r.items()}
         row["_option"] = parse_fields(r["option"])
         out.append(row)

@@ -7,8 +7,12 @@ from __future__ import annotations
 import collections
 import hashlib
 import os
+import platform
 import re
+import subprocess
 from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent   # the checkout whose commit a result records
 
 PREFIX = "Inputs (sha256 of the files, relative to this file's folder): "
 
@@ -56,7 +60,7 @@ def unmerged_rows(folder: Path) -> list | None:
     """How a results folder's results.csv departs from the merge of its runs' test rows
     (runs/*/episodes.csv, the baselines' included, each row once, in any order), as 'path: why';
     [] when it is that merge, None when the folder has no runs' rows.  Rows are compared as the
-    lines the merge copies (run_experiments.write_outputs), so nothing is parsed or recomputed."""
+    lines the merge copies (experiments.merge.write_outputs), so nothing is parsed or recomputed."""
     folder = Path(folder)
     runs = sorted((folder / "runs").glob("*/episodes.csv"))
     if not runs:
@@ -78,3 +82,34 @@ def unmerged_rows(folder: Path) -> list | None:
     if left:
         out.append(f"results.csv: {left} rows from no run")
     return out
+
+
+def git_commit() -> str:
+    """The code's git commit (with '+' if the tree has changes), or 'unknown' outside a checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
+def machine() -> dict:
+    """The instruction-set path the run's arithmetic took. Float results are bit-identical only on the
+    same path: numpy's SIMD kernels (sin, exp, reductions) and torch's CPU kernels differ in the last
+    bits between e.g. AVX2 and AVX-512 machines, and closed-loop flight amplifies those bits (a re-test
+    differs per episode, a retrain becomes another draw: docs/results.md, "Which code made which results")."""
+    import numpy as np
+    import torch
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as on, __cpu_baseline__, __cpu_dispatch__
+        simd = [f for f in [*__cpu_baseline__, *__cpu_dispatch__] if on.get(f)]
+    except ImportError:                        # a numpy without the runtime table
+        simd = []
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        cpu = platform.processor() or platform.machine()
+    return {"cpu": cpu, "numpy": np.__version__, "numpy_simd": simd,
+            "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}

@@ -34,8 +34,8 @@ import paper_tests
 import scenarios as sc
 import training as trn
 import uavtrack as ut
-from experiments import claims, provenance, store, verdicts
-from experiments.store import RESULT_FIELDS
+from experiments import claims, files, provenance, verdicts
+from experiments.files import RESULT_FIELDS
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "results" / "ranges"
@@ -98,7 +98,7 @@ def tune(out: Path = OUT) -> dict:
         got[f"PID-ceiling@{world}"] = {"gains": asdict(gains), "objective_cm": round(best, 4), "tuned_in": where}
         print(f"PID-ceiling@{world} (tuned in {where}): {gains} ({best:.2f} cm)", flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    store.write_json(out / "tuned.json", got)
+    files.write_json(out / "tuned.json", got)
     return got
 
 
@@ -106,11 +106,11 @@ def baseline_policies(world: str, out: Path = OUT) -> list:
     """(policy, label, env_cfg) of the three tuned baselines flown in `world`."""
     path = out / "tuned.json"
     if not path.exists():
-        raise store.UsageError(f"{path} does not exist: run `python -m experiments.range_study tune` first")
+        raise files.UsageError(f"{path} does not exist: run `python -m experiments.range_study tune` first")
     tuned = json.loads(path.read_text())
-    pd = store.gains(ut.PDGains, tuned["PD-range"]["gains"])
-    pid = store.gains(baselines.PIDGains, tuned["PID-range"]["gains"])
-    ceiling = store.gains(baselines.PIDGains, tuned[f"PID-ceiling@{world}"]["gains"])
+    pd = files.gains(ut.PDGains, tuned["PD-range"]["gains"])
+    pid = files.gains(baselines.PIDGains, tuned["PID-range"]["gains"])
+    ceiling = files.gains(baselines.PIDGains, tuned[f"PID-ceiling@{world}"]["gains"])
     return [(ut.pd_policy(pd), ("PD-range", "-", 0), ut.EnvConfig()),
             (baselines.PIDPolicy(pid), ("PID-range", "-", 0), ut.EnvConfig()),
             (baselines.PIDPolicy(ceiling), ("PID-ceiling", "-", 0), ut.EnvConfig())]
@@ -119,7 +119,7 @@ def baseline_policies(world: str, out: Path = OUT) -> list:
 def arm_runs(arm: str, out: Path = OUT) -> list:
     """The run folders of an arm with a selected actor, seed order."""
     return sorted((p.parent for p in (out / "arms" / arm / "runs").glob("*/actor.pt")),
-                  key=lambda p: trn.parse_run_name(p.name)[2])
+                  key=lambda p: checkpoints.parse_run_name(p.name)[2])
 
 
 def agent_policies(world: str, out: Path = OUT) -> list:
@@ -131,7 +131,7 @@ def agent_policies(world: str, out: Path = OUT) -> list:
         for run in arm_runs(arm, out):
             a = checkpoints.load_agent(run)
             got.append((a.policy, (arm, a.training, a.seed), a.env_cfg))
-    frozen = sorted((FROZEN_GRID / "runs").glob(f"{FROZEN}-s*"), key=lambda p: trn.parse_run_name(p.name)[2])
+    frozen = sorted((FROZEN_GRID / "runs").glob(f"{FROZEN}-s*"), key=lambda p: checkpoints.parse_run_name(p.name)[2])
     for run in frozen if world not in EXPENSIVE else [FROZEN_GRID / "runs" / f"{FROZEN}-s14"]:
         a = checkpoints.load_agent(run)
         got.append((a.policy, (f"{FROZEN}-frozen", a.training, a.seed), a.env_cfg))
@@ -141,7 +141,7 @@ def agent_policies(world: str, out: Path = OUT) -> list:
 def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT) -> Path:
     """Every policy of `world` on its test episodes -> worlds/<world>.csv (one batch per state layout)."""
     if world not in HELD_OUT:
-        raise store.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
+        raise files.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
     policies = baseline_policies(world, out) + agent_policies(world, out)
     rows, t0 = [], time.perf_counter()
     for cfg in dict.fromkeys(p[2] for p in policies):            # a batch per state layout, in first-seen order
@@ -151,8 +151,8 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
             rows += batch
     path = out / "worlds" / f"{world}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
-    store.write_csv(path, rows, RESULT_FIELDS)
-    store.write_json(path.with_suffix(".timing.json"), {"n_test": n_test, "policies": len(policies),
+    files.write_csv(path, rows, RESULT_FIELDS)
+    files.write_json(path.with_suffix(".timing.json"), {"n_test": n_test, "policies": len(policies),
                                                        "seconds": round(time.perf_counter() - t0, 1)})
     print(f"{world}: {len(policies)} policies, {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
     return path
@@ -366,13 +366,13 @@ def main(argv=None) -> int:
         elif a.cmd == "retest":
             bad = [w for w in a.worlds if w not in HELD_OUT]
             if bad or a.n_test < 1:
-                raise store.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}" if bad
+                raise files.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}" if bad
                                        else f"--n-test must be positive, got {a.n_test}")
             for w in a.worlds:
                 retest(w, a.n_test)
         else:
             print(summary())
-    return store.run_command(body)
+    return files.run_command(body)
 
 
 if __name__ == "__main__":

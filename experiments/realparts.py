@@ -31,8 +31,7 @@ import paper_tests
 import scenarios as sc
 import uavtrack as ut
 from tag_camera import CameraConfig
-from experiments import claims, detector_grid, engine_study, figures, provenance, store, verdicts
-from experiments import fidelity as study
+from experiments import claims, detector_grid, engine_study, fidelity as study, figures, files, provenance, verdicts
 from experiments.engine_study import cell_text, means
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -125,7 +124,7 @@ def head_on_table(fit: dict) -> list:
 
 def summary() -> str:
     fit = json.loads((OUT / "detector_fit.json").read_text())
-    grid = store.read_csv(OUT / "detector_grid.csv")
+    grid = files.read_csv(OUT / "detector_grid.csv")
     fid = fd.Fidelity()
     eng = engine_cells()
     spot = tuple(map(means, spot_rows())) if (SPOT / detector.RUNG_NAME / "baselines.csv").exists() else None
@@ -162,7 +161,7 @@ def summary() -> str:
     if figure(OUT / "agreement.png", eng, spot):
         L += ["![agreement](agreement.png)", ""]
     md = "\n".join(L) + "\n"
-    store.atomic_write(OUT / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    files.atomic_write(OUT / "summary.md", lambda tmp: Path(tmp).write_text(md))
     return md
 
 
@@ -360,10 +359,10 @@ def main(argv=None) -> int:
 
     def body():
         if a.time:
-            store.write_json(OUT / "timing.json", {k: round(v, 4) if isinstance(v, float) else v
+            files.write_json(OUT / "timing.json", {k: round(v, 4) if isinstance(v, float) else v
                                                    for k, v in measure_time().items()})
         print(summary())
-    return store.run_command(body, (ImportError,))
+    return files.run_command(body, (ImportError,))
 
 
 if __name__ == "__main__":

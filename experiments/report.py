@@ -8,7 +8,8 @@ import numpy as np
 import rewards as rw
 from paper_tests import BASELINES, N_TEST_EPISODES
 from scenarios import SCENARIOS
-from training import TRAININGS, parse_run_name, run_name
+from checkpoints import parse_run_name
+from training import TRAININGS, run_name
 from experiments.claims import TABLE as TABLE_NUMBER, paper_claims
 from experiments.stability import (N_SEED_RESAMPLES, bootstrap_seed_check, fresh_seeds, independent_check, noise_views,
                                    seed_bootstrap)

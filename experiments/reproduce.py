@@ -1,7 +1,7 @@
 """Does this machine reproduce the committed runs? Compare the test rows of the runs two results folders
 have in common: how many rows are byte-identical, and how far each run's per-scenario median moves.
 
-Results are bit-identical only on the same instruction-set path (store.machine, in every meta.json):
+Results are bit-identical only on the same instruction-set path (provenance.machine, in every meta.json):
 numpy's and torch's CPU kernels round differently on AVX2 and AVX-512 machines, and closed-loop flight
 amplifies the last bits. Re-test committed actors here, then compare:
 
@@ -18,7 +18,7 @@ import statistics
 import sys
 from pathlib import Path
 
-from experiments import pack, store
+from experiments import files, pack
 
 
 def compare(committed: Path, here: Path) -> dict:
@@ -27,11 +27,11 @@ def compare(committed: Path, here: Path) -> dict:
     a, b = pack.run_rows(committed), pack.run_rows(here)
     common = sorted(set(a) & set(b))
     if not common:
-        raise store.UsageError(f"{committed} and {here} have no finished run in common")
+        raise files.UsageError(f"{committed} and {here} have no finished run in common")
     out = {}
     for name in common:
         if len(a[name]) != len(b[name]):
-            raise store.UsageError(f"{name}: {len(a[name])} test rows in {committed}, {len(b[name])} in {here} "
+            raise files.UsageError(f"{name}: {len(a[name])} test rows in {committed}, {len(b[name])} in {here} "
                                    "(test both on the same number of episodes)")
         for scenario in dict.fromkeys(r["scenario"] for r in a[name]):
             ra = [r for r in a[name] if r["scenario"] == scenario]
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     p.add_argument("committed", type=Path, help="the results folder the runs were committed in")
     p.add_argument("here", type=Path, help="the same runs re-tested (or retrained) on this machine")
     a = p.parse_args(argv)
-    return store.run_command(lambda: print(render(compare(a.committed, a.here), a.committed, a.here)))
+    return files.run_command(lambda: print(render(compare(a.committed, a.here), a.committed, a.here)))
 
 
 if __name__ == "__main__":

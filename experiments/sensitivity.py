@@ -26,14 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import store
+from experiments import files, provenance
 from experiments.design import design_effects, design_rows, render_design
 import rewards as rw
 import paper_tests
 import training as trn
 import uavtrack as ut
 from scenarios import SCENARIOS
-from experiments import provenance
 from experiments.claims import Claim, paper_claims
 from experiments.verdicts import Cells, judge
 
@@ -143,14 +142,14 @@ def pd_figure(sweep_errors: dict, tuned: tuple, rl_best: dict, path: Path, comma
 def arm_columns(root: Path, main_grid: Path, base: list, claims: list) -> tuple:
     """({column title: {claim text: Verdict}}, {arm title: texts of the claims it touches}): the main
     grid, the baseline, and each arm of ARMS present (the baseline with the arm's cells replaced)."""
-    columns = {"grid": verdicts(store.read_csv(main_grid / "results.csv"), claims)
+    columns = {"grid": verdicts(files.read_csv(main_grid / "results.csv"), claims)
                if (main_grid / "results.csv").exists() else {}, "baseline": verdicts(base, claims)}
     affected = {}
     for arm, (title, _) in ARMS.items():
         path = root / arm / "results.csv"
         if not path.exists():
             continue
-        arm_rows = store.read_csv(path)
+        arm_rows = files.read_csv(path)
         trained = {(r["agent"], r["training"]) for r in arm_rows if r["training"] != "-"}
         affected[title] = {c.text for c in claims if claim_cells(c) & trained}
         columns[title] = verdicts(with_cells_of(base, arm_rows), claims)
@@ -164,8 +163,8 @@ def pd_study(root: Path, base: list, claims: list, n_test: int, command: str) ->
     sweep = pd_sweep(n_test)
     pd_dir = root / "pd_gains"
     pd_dir.mkdir(parents=True, exist_ok=True)
-    store.write_csv(pd_dir / "results.csv", [{**r, "agent": f"PD(omega={w},zeta={z})"} for (w, z), rows in sweep.items()
-                                          for r in rows], store.RESULT_FIELDS)
+    files.write_csv(pd_dir / "results.csv", [{**r, "agent": f"PD(omega={w},zeta={z})"} for (w, z), rows in sweep.items()
+                                          for r in rows], files.RESULT_FIELDS)
     pd_claims = [c for c in claims if ("PD", "F") in claim_cells(c)]
     point = lambda rows, s: float(np.median([0.5 * (float(r["E_y"]) + float(r["E_z"])) for r in rows
                                              if r["scenario"] == s]))
@@ -191,8 +190,8 @@ def instability(root: Path, agents: list) -> dict:
     arm_dirs = ["baseline"] + [a for a in ARMS if (root / a / "curves.csv").exists()]
     out = {}
     for a in arm_dirs:
-        cells = Cells(store.read_csv(root / a / "results.csv"))
-        out[a] = {"swing": swing(store.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps),
+        cells = Cells(files.read_csv(root / a / "results.csv"))
+        out[a] = {"swing": swing(files.read_csv(root / a / "curves.csv"), trn.TrainConfig().pd_explr_stps),
                   "fixed": {ag: cells.point((ag, "F", "fixed", "mean")) for ag in agents
                             if (ag, "F", "fixed", "mean") in cells}}
     return out
@@ -208,8 +207,8 @@ def summary_inputs(root: Path, main_grid: Path) -> list:
 def summary(root: Path, main_grid: Path, n_test: int, command: str) -> str:
     """results/sensitivity/summary.md: computes (arm verdicts, the PD study, the 2 x 2 design, the
     validation instability), then renders."""
-    base = store.read_csv(root / "baseline" / "results.csv")
-    store.check_unique_episodes(base, root / "baseline" / "results.csv")
+    base = files.read_csv(root / "baseline" / "results.csv")
+    files.check_unique_episodes(base, root / "baseline" / "results.csv")
     claims = paper_claims()
     columns, affected = arm_columns(root, main_grid, base, claims)
     pd = pd_study(root, base, claims, n_test, command)
@@ -306,7 +305,7 @@ def main(argv=None) -> int:
         return 2
     command = "python -m experiments.sensitivity" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
     md = summary(root, Path(a.main), a.test_episodes, command)
-    store.atomic_write(root / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    files.atomic_write(root / "summary.md", lambda tmp: Path(tmp).write_text(md))
     print(md)
     return 0
 

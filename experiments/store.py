@@ -14,96 +14,20 @@ one UsageError naming what differs.
 """
 from __future__ import annotations
 
-import csv
 import json
-import os
-import platform
-import subprocess
-import sys
 from pathlib import Path
 
 import checkpoints
-import paper_tests
 import uavtrack as ut
-from checkpoints import CHECKPOINT_FORMAT, configs, normalise_settings     # noqa: F401 (store's names too)
+from checkpoints import CHECKPOINT_FORMAT, normalise_settings
+from experiments.files import UsageError, atomic_write, gains, n_test_episodes, read_rows
 
-RESULT_FIELDS = paper_tests.FIELDS           # the columns of episodes.csv and results.csv
 # Bumped whenever training or testing changes what a run produces, so runs of different versions are
 # never mixed (docs/history.md says what each changed).
 RESULTS_VERSION = 3
-REPO = Path(__file__).resolve().parent.parent
-
-
-class UsageError(Exception):
-    """Bad input or an unusable stored run: reported as one line and exit code 2."""
 
 
 # --------------------------------------------------------------------------- atomic files
-
-def results_folder(folder, what: str) -> Path:
-    """`folder` as a Path, refused with one clear error unless it is a results folder (holds runs/)."""
-    if not (Path(folder) / "runs").is_dir():
-        raise UsageError(f"{what}{folder} has no runs/ folder: give a results folder")
-    return Path(folder)
-
-
-def atomic_write(path: Path, write) -> None:
-    """Write via `write(tmp_path)` to a temporary sibling, then rename into place."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:                      # interrupted or failed: no temporary file is left behind
-        tmp.unlink(missing_ok=True)
-
-
-def write_csv(path: Path, rows: list, fields: list) -> None:
-    def w(tmp):
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(rows)
-    atomic_write(path, w)
-
-
-def write_json(path: Path, obj) -> None:
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1)))
-
-
-def read_csv(path: Path) -> list:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def read_rows(path: Path) -> list:
-    """Test rows (episodes.csv or results.csv), refused if their columns are not RESULT_FIELDS."""
-    return checked_rows(read_csv(path), path, f"delete {path.parent} or use another --out")
-
-
-def checked_rows(rows: list, where, fix: str) -> list:
-    """Test rows read from `where`, refused (naming `fix`) if their columns are not RESULT_FIELDS."""
-    if not rows or list(rows[0]) != RESULT_FIELDS:
-        raise UsageError(f"{where} was written by an incompatible version of uavtrack (columns "
-                         f"{list(rows[0]) if rows else 'none'}): {fix}")
-    return rows
-
-
-def check_unique_episodes(rows: list, where) -> None:
-    """Refuse rows in which a test episode appears twice: it would weigh double in every statistic."""
-    seen = set()
-    for r in rows:
-        key = tuple(str(r[k]) for k in ("agent", "training", "seed", "scenario", "episode"))
-        if key in seen:
-            raise UsageError(f"{where}: test episode {'/'.join(key)} (agent/training/seed/scenario/episode) "
-                             "appears twice: each run must be merged once")
-        seen.add(key)
-
-
-def n_test_episodes(rows: list) -> int:
-    """Test episodes per scenario in the rows of one run (or of one baseline)."""
-    first = rows[0]["agent"]
-    return sum(r["scenario"] == "fixed" and r["agent"] == first for r in rows)
-
 
 # --------------------------------------------------------------------------- settings
 
@@ -132,37 +56,6 @@ def refuse_reuse(where: Path, version, made: dict, wanted: dict, fix: str, extra
         diff.insert(0, f"results version: {version} -> {RESULTS_VERSION}")
     if diff:
         raise UsageError(f"{where} was made differently ({'; '.join(diff[:4])}): {fix}")
-
-
-def git_commit() -> str:
-    """The code's git commit (with '+' if the tree has changes), or 'unknown' outside a checkout."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
-
-
-def machine() -> dict:
-    """The instruction-set path the run's arithmetic took. Float results are bit-identical only on the
-    same path: numpy's SIMD kernels (sin, exp, reductions) and torch's CPU kernels differ in the last
-    bits between e.g. AVX2 and AVX-512 machines, and closed-loop flight amplifies those bits (a re-test
-    differs per episode, a retrain becomes another draw: docs/results.md, "Which code made which results")."""
-    import numpy as np
-    import torch
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__ as on, __cpu_baseline__, __cpu_dispatch__
-        simd = [f for f in [*__cpu_baseline__, *__cpu_dispatch__] if on.get(f)]
-    except ImportError:                        # a numpy without the runtime table
-        simd = []
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        cpu = platform.processor() or platform.machine()
-    return {"cpu": cpu, "numpy": np.__version__, "numpy_simd": simd,
-            "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 # --------------------------------------------------------------------------- one run's folder
@@ -249,22 +142,6 @@ def adopt_checkpoint(source: RunDir, run: RunDir, settings: dict) -> None:
     for src, dst in ((source.curve, run.curve), (source.meta, run.meta), (source.actor, run.actor)):
         if src.exists():             # the checkpoint last: it marks the copy whole
             atomic_write(dst, lambda tmp, src=src: Path(tmp).write_bytes(src.read_bytes()))
-
-
-def run_command(body, errors: tuple = ()) -> int:
-    """A command's exit status: run `body()`; a UsageError (or one of `errors`) becomes one line
-    'error: ...' on stderr and status 2, else 0."""
-    try:
-        body()
-    except (UsageError, *errors) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
-
-
-def gains(cls, values: dict):
-    """A gains dataclass (uavtrack.PDGains, baselines.PIDGains) from its JSON dict: lists back to tuples."""
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def read_tuned_pd(folder) -> ut.PDGains | None:

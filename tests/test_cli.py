@@ -24,6 +24,7 @@ import protocols as pr
 import run_experiments as rx
 import uavtrack as ut
 from experiments import (pack, store)
+from experiments import files
 
 from test_uavtrack import HERE, run_cli  # the shared helpers
 
@@ -91,7 +92,7 @@ def test_run_experiments_quick_writes_the_output_contract(quick_run):
             "timeseries_blinking.png", "boxplot_fixed_F.png", "boxplot_square_FM.png"} <= figs
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
         ckpt = torch.load(out / "runs" / run / "actor.pt", weights_only=True)
-        assert ckpt["agent"] == "MLAE" and ckpt["format"] == store.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
+        assert ckpt["agent"] == "MLAE" and ckpt["format"] == checkpoints.CHECKPOINT_FORMAT and ckpt["actor"]["sizes"] == [4, 256, 256, 2]
         # the machine the arithmetic ran on: results are bit-identical only on the same instruction-set path
         made_on = json.loads((out / "runs" / run / "meta.json").read_text())["machine"]
         assert made_on["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
@@ -268,7 +269,7 @@ def test_run_experiments_checkpoints_from_tests_another_folders_runs_on_more_epi
     assert "tested the checkpoint" in p.stdout and "steps/s" not in p.stdout      # no training happened
     run, old = out / "runs" / "MLAE-F-s0", src / "runs" / "MLAE-F-s0"
     assert (run / "curve.csv").read_bytes() == (old / "curve.csv").read_bytes()
-    rows = store.read_rows(run / "episodes.csv")
+    rows = files.read_rows(run / "episodes.csv")
     assert [sum(r["scenario"] == s for r in rows) for s in paper_tests.SCENARIOS] == [6, 6, 6]
     # a checkpoint trained with other settings is refused, not tested under the new ones
     code, err = cli_in_process(["--quick", "--training", "F", "--checkpoints-from", str(src), "--penalty-scale",
@@ -292,19 +293,19 @@ def test_run_experiments_test_protocol_scores_under_it_and_is_checked_on_reuse(q
                        "n_test": 4, "protocol": "pd_fit"})
     as_text = lambda rows: [{k: str(v) for k, v in r.items()} for r in rows]
     actor = checkpoints.load_agent(run.path).policy
-    assert store.read_rows(run.episodes) == as_text(paper_tests.score(actor, 4, "MLAE", "F", 0, protocol="pd_fit"))
+    assert files.read_rows(run.episodes) == as_text(paper_tests.score(actor, 4, "MLAE", "F", 0, protocol="pd_fit"))
     assert run.read_meta()["test_protocol"] == "pd_fit"
     run.check_finished(settings, 4, "pd_fit")
-    with pytest.raises(store.UsageError, match="test protocol: pd_fit -> nominal"):
+    with pytest.raises(files.UsageError, match="test protocol: pd_fit -> nominal"):
         run.check_finished(settings, 4, "nominal")
     # the baselines: the paper's PD with the protocol's gains for it (the tuned PD's search stubbed out)
     monkeypatch.setattr(rx.baselines, "tune_pd", lambda: ut.PDGains())
     base = store.RunDir(tmp_path / "runs" / "baselines")
     rx.fly_baselines(base, 4, "pd_fit")
-    pd_rows = [r for r in store.read_rows(base.episodes) if r["agent"] == "PD"]
+    pd_rows = [r for r in files.read_rows(base.episodes) if r["agent"] == "PD"]
     assert pd_rows == as_text(paper_tests.score(ut.pd_policy(pr.PROTOCOLS["pd_fit"].pd_gains()), 4, "PD", "-",
                                                 protocol="pd_fit"))
-    with pytest.raises(store.UsageError, match="test protocol: pd_fit -> nominal"):
+    with pytest.raises(files.UsageError, match="test protocol: pd_fit -> nominal"):
         rx.fly_baselines(base, 4, "nominal")
 
 
@@ -316,7 +317,7 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
     # the nominal re-test of each actor is its run's own test, row for row
     rows = xf.rung_rows(out / "nominal")
     for run in ("MLAE-F-s0", "MLAE-FM-s0"):
-        ref = store.read_rows(src / "runs" / run / "episodes.csv")
+        ref = files.read_rows(src / "runs" / run / "episodes.csv")
         mine = [r for r in rows if f"{r['agent']}-{r['training']}-s{r['seed']}" == run]
         assert [(r["E_y"], r["E_z"], r["exited"]) for r in mine] == [(r["E_y"], r["E_z"], r["exited"]) for r in ref]
     assert {r["agent"] for r in rows} == {"MLAE", *xf.BASELINE_LABELS}
@@ -334,7 +335,7 @@ def test_fidelity_study_retests_the_stored_actors_resumably_and_summarises_the_r
     stem, lines = next(iter(pack.rung_files(out / "nominal").items()))
     (out / "nominal" / "runs").mkdir()
     (out / "nominal" / "runs" / ("copy__" + stem.split("__")[1] + ".csv")).write_bytes(b"".join(lines))
-    with pytest.raises(store.UsageError, match="appears twice"):   # the same run under two names: refused
+    with pytest.raises(files.UsageError, match="appears twice"):   # the same run under two names: refused
         xf.rung_rows(out / "nominal")
     assert xf.main(["--rungs", "latency_99ms", "--out", str(out)]) == 2
     assert "latency_99ms" in capsys.readouterr().err

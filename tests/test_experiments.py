@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 
+import checkpoints
 import paper_tests
 import protocols as pr
 import rewards as rw
@@ -26,8 +27,9 @@ import run_experiments as rx
 import scenarios as sc
 import training as trn
 import uavtrack as ut
-from experiments import (benchmark, budget, calibration, claims, design, provenance, report, pack,
+from experiments import (benchmark, budget, calibration, claims, design, merge, provenance, report, pack,
                          protocol_search, reproduce, sensitivity, stability, store, verdict_checks, verdicts)
+from experiments import files
 
 from test_uavtrack import HERE, make_env, run_cli  # the shared helpers
 
@@ -60,9 +62,9 @@ def less_claim(a, b):
 
 def test_store_merge_refuses_a_test_episode_twice():
     row = {"agent": "C", "training": "F", "seed": "0", "scenario": "fixed", "episode": "3"}
-    store.check_unique_episodes([row, {**row, "episode": "4"}], "x")
-    with pytest.raises(store.UsageError, match="C/F/0/fixed/3 .* appears twice"):
-        store.check_unique_episodes([row, {**row, "E_y": "1"}, row], "results.csv")
+    files.check_unique_episodes([row, {**row, "episode": "4"}], "x")
+    with pytest.raises(files.UsageError, match="C/F/0/fixed/3 .* appears twice"):
+        files.check_unique_episodes([row, {**row, "E_y": "1"}, row], "results.csv")
 
 
 # =============================================================================
@@ -517,7 +519,7 @@ def test_sensitivity_exit_price_factor_scales_only_the_exit_and_its_default_keep
     held = rx.run_settings(rx.parse_args(["--agent", "CA", "--penalty-scale", "100", "--exit-price-factor", "0.01"]),
                            trn.TrainConfig())
     assert held["reward_cfg"]["exit_price_factor"] == 0.01
-    with pytest.raises(store.UsageError, match=r"reward_cfg.exit_price_factor: 1.0 -> 0.01"):
+    with pytest.raises(files.UsageError, match=r"reward_cfg.exit_price_factor: 1.0 -> 0.01"):
         store.refuse_reuse(Path("run"), store.RESULTS_VERSION, old, held, "fix")
 
 
@@ -652,30 +654,30 @@ def test_provenance_line_names_each_input_and_notices_a_change(tmp_path):
 
 def _grid(folder: Path, runs: dict, source: Path | None = None) -> None:
     """A finished grid by hand: runs/<run>/ with episodes.csv, meta.json, curve.csv, actor.pt (a borrowed
-    one also under `source`), and results.csv / curves.csv as run_experiments.write_outputs merges them."""
+    one also under `source`), and results.csv / curves.csv as experiments.merge.write_outputs merges them."""
     base = folder / "runs" / "baselines"
     base.mkdir(parents=True)
-    store.write_csv(base / "episodes.csv", [dict(zip(store.RESULT_FIELDS, ["PD", "-", 0, "fixed", 0, 9.5, 9, 9, 9, 0]))],
-                    store.RESULT_FIELDS)
-    store.write_json(base / "meta.json", {"results_version": 3})
+    files.write_csv(base / "episodes.csv", [dict(zip(files.RESULT_FIELDS, ["PD", "-", 0, "fixed", 0, 9.5, 9, 9, 9, 0]))],
+                    files.RESULT_FIELDS)
+    files.write_json(base / "meta.json", {"results_version": 3})
     (base / "tuned_pd.json").write_text('{"kp": [1.0, 2.0, 2.0]}')      # not as write_json writes: it stays
     for name, (e_y, borrowed) in runs.items():
         run = folder / "runs" / name
         run.mkdir()
-        agent, training, seed = trn.parse_run_name(name)
-        store.write_csv(run / "episodes.csv", [dict(zip(store.RESULT_FIELDS, [agent, training, seed, "fixed", i, e, 1.5,
+        agent, training, seed = checkpoints.parse_run_name(name)
+        files.write_csv(run / "episodes.csv", [dict(zip(files.RESULT_FIELDS, [agent, training, seed, "fixed", i, e, 1.5,
                                                                               e, 1.5, 0])) for i, e in enumerate(e_y)],
-                        store.RESULT_FIELDS)
-        store.write_csv(run / "curve.csv", [{"step": 2500 * (i + 1), "phase": "F", "stage": 1, "E": e} for i, e in
+                        files.RESULT_FIELDS)
+        files.write_csv(run / "curve.csv", [{"step": 2500 * (i + 1), "phase": "F", "stage": 1, "E": e} for i, e in
                                             enumerate(e_y)], ["step", "phase", "stage", "E"])
-        store.write_json(run / "meta.json", {"run": name, "settings": {"lr": 0.001}, "best_step": 2500})
+        files.write_json(run / "meta.json", {"run": name, "settings": {"lr": 0.001}, "best_step": 2500})
         (run / "actor.pt").write_bytes(f"weights of {name}".encode())
         if borrowed:
             (source / "runs" / name).mkdir(parents=True)
             (source / "runs" / name / "actor.pt").write_bytes(f"weights of {name}".encode())
     names = list(runs)
-    store.write_csv(folder / "results.csv", rx.merged_rows(folder, names), store.RESULT_FIELDS)
-    store.write_csv(folder / "curves.csv", rx.merged_curves(folder, names), ["run", "step", "phase", "stage", "E"])
+    files.write_csv(folder / "results.csv", merge.merged_rows(folder, names), files.RESULT_FIELDS)
+    files.write_csv(folder / "curves.csv", merge.merged_curves(folder, names), ["run", "step", "phase", "stage", "E"])
 
 
 def _files(folder: Path) -> dict:
@@ -697,7 +699,7 @@ def test_pack_grid_keeps_one_file_per_grid_and_unpacks_byte_for_byte(tmp_path):
     rows = pack.run_rows(grid)
     assert [r["E_y"] for r in rows["MLAE-F-s1"]] == ["3.25", "4.0"] and list(rows) == ["C-F-s0", "MLAE-F-s1", "baselines"]
     assert pack.run_metas(grid)["C-F-s0"]["best_step"] == 2500
-    with pytest.raises(store.UsageError, match="is packed"):
+    with pytest.raises(files.UsageError, match="is packed"):
         pack.refuse_packed(grid, "--out ")
     pack.unpack_grid(grid)
     assert _files(grid) == before                          # every file back, the borrowed actor copied from src
@@ -722,8 +724,8 @@ def test_pack_committed_packed_grids_are_whole_and_their_runs_merge_to_their_res
         dest = tmp_path / grid.relative_to(root)
         pack.unpack_runs(grid, index, dest, actors=False)
         runs = sorted((n for n in index["runs"] if n != "baselines"), key=lambda n: index["runs"][n]["episodes.csv"])
-        store.write_csv(dest / "results.csv", rx.merged_rows(dest, runs), store.RESULT_FIELDS)
-        store.write_csv(dest / "curves.csv", rx.merged_curves(dest, runs), ["run", *rx.CURVE_FIELDS])
+        files.write_csv(dest / "results.csv", merge.merged_rows(dest, runs), files.RESULT_FIELDS)
+        files.write_csv(dest / "curves.csv", merge.merged_curves(dest, runs), ["run", *merge.CURVE_FIELDS])
         for f in ("results.csv", "curves.csv"):
             assert (dest / f).read_bytes() == (grid / f).read_bytes(), f"{grid / f} is not the merge of its runs"
 
@@ -731,11 +733,11 @@ def test_pack_committed_packed_grids_are_whole_and_their_runs_merge_to_their_res
 def test_pack_grid_refuses_a_grid_whose_runs_are_not_merged_and_removes_nothing(tmp_path):
     grid = tmp_path / "grid"
     _grid(grid, {"C-F-s0": ([1.0, 2.0], False)})
-    store.write_csv(grid / "runs" / "C-F-s0" / "episodes.csv", [dict(zip(store.RESULT_FIELDS, ["C", "F", 0, "fixed", 0,
+    files.write_csv(grid / "runs" / "C-F-s0" / "episodes.csv", [dict(zip(files.RESULT_FIELDS, ["C", "F", 0, "fixed", 0,
                                                                                          7, 1.5, 7, 1.5, 0]))],
-                    store.RESULT_FIELDS)                    # edited after the merge
+                    files.RESULT_FIELDS)                    # edited after the merge
     before = _files(grid)
-    with pytest.raises(store.UsageError, match="not a block of the merged file"):
+    with pytest.raises(files.UsageError, match="not a block of the merged file"):
         pack.pack_grid(grid)
     assert _files(grid) == before
 
@@ -753,18 +755,18 @@ def test_pack_rung_merges_its_run_files_and_the_study_reads_both_layouts(tmp_pat
     from experiments import fidelity as xf
     d = tmp_path / "nominal"
     (d / "runs").mkdir(parents=True)
-    row = lambda agent, seed, e: dict(zip(store.RESULT_FIELDS, [agent, "F", seed, "fixed", 0, e, e, e, e, 0]))
-    store.write_csv(d / "baselines.csv", [row("PD", 0, 9.0)], store.RESULT_FIELDS)
-    store.write_csv(d / "runs" / "paper20__C-F-s1.csv", [row("C", 1, 1.5)], store.RESULT_FIELDS)
-    store.write_csv(d / "runs" / "arm__C-F-s0.csv", [row("C@arm", 0, 2.5)], store.RESULT_FIELDS)
+    row = lambda agent, seed, e: dict(zip(files.RESULT_FIELDS, [agent, "F", seed, "fixed", 0, e, e, e, e, 0]))
+    files.write_csv(d / "baselines.csv", [row("PD", 0, 9.0)], files.RESULT_FIELDS)
+    files.write_csv(d / "runs" / "paper20__C-F-s1.csv", [row("C", 1, 1.5)], files.RESULT_FIELDS)
+    files.write_csv(d / "runs" / "arm__C-F-s0.csv", [row("C@arm", 0, 2.5)], files.RESULT_FIELDS)
     before, rows = _files(d), xf.rung_rows(d)
     assert pack.pack_rung(d) == 2
     assert sorted(_files(d)) == ["baselines.csv", "runs.csv"]
     assert (d / "runs.csv").read_text().splitlines()[1:] == ["arm__C-F-s0,C@arm,F,0,fixed,0,2.5,2.5,2.5,2.5,0",
                                                              "paper20__C-F-s1,C,F,1,fixed,0,1.5,1.5,1.5,1.5,0"]
     assert xf.rung_rows(d) == rows
-    store.write_csv((d / "runs").mkdir() or d / "runs" / "paper20__C-F-s1.csv", [row("C", 1, 1.5)], store.RESULT_FIELDS)
-    with pytest.raises(store.UsageError, match="also in"):  # a run re-tested again beside its packed rows
+    files.write_csv((d / "runs").mkdir() or d / "runs" / "paper20__C-F-s1.csv", [row("C", 1, 1.5)], files.RESULT_FIELDS)
+    with pytest.raises(files.UsageError, match="also in"):  # a run re-tested again beside its packed rows
         xf.rung_rows(d)
     (d / "runs" / "paper20__C-F-s1.csv").unlink()
     pack.unpack_rung(d)
@@ -774,9 +776,9 @@ def test_pack_rung_merges_its_run_files_and_the_study_reads_both_layouts(tmp_pat
 def _fake_run(folder: Path, name: str, e_y: list, machine=None) -> None:
     run = folder / "runs" / name
     run.mkdir(parents=True)
-    rows = [dict(zip(store.RESULT_FIELDS, ["C", "F", 0, scenario, i, e, 2 * e, e, 2 * e, 0]))
+    rows = [dict(zip(files.RESULT_FIELDS, ["C", "F", 0, scenario, i, e, 2 * e, e, 2 * e, 0]))
             for scenario in ("fixed", "square") for i, e in enumerate(e_y)]
-    store.write_csv(run / "episodes.csv", rows, store.RESULT_FIELDS)
+    files.write_csv(run / "episodes.csv", rows, files.RESULT_FIELDS)
     (run / "meta.json").write_text(json.dumps({"machine": machine} if machine else {}))
 
 
@@ -794,13 +796,13 @@ def test_reproduce_counts_identical_rows_and_each_runs_median_shift(tmp_path):
     text = reproduce.render(got, a, b)
     assert "| fixed | 1 | 3 | 2 (67%) | 10.00% | 2 of 2 |" in text
     assert "not recorded (1)" in text and "X, numpy 2 X86_V2+X86_V3, torch AVX2 (1)" in text
-    with pytest.raises(store.UsageError, match="nowhere has no runs/ folder"):
+    with pytest.raises(files.UsageError, match="nowhere has no runs/ folder"):
         reproduce.compare(a, tmp_path / "nowhere")
     _fake_run(tmp_path / "other", "C-F-s9", [1.0])
-    with pytest.raises(store.UsageError, match="no finished run in common"):
+    with pytest.raises(files.UsageError, match="no finished run in common"):
         reproduce.compare(a, tmp_path / "other")
     _fake_run(tmp_path / "short", "C-F-s0", [1.0, 2.0])
-    with pytest.raises(store.UsageError, match="6 test rows in .* 4 in"):
+    with pytest.raises(files.UsageError, match="6 test rows in .* 4 in"):
         reproduce.compare(a, tmp_path / "short")
 
 
@@ -944,13 +946,13 @@ def test_range_study_summary_judges_the_arm_against_each_rival_per_world(tmp_pat
                     rows.append({"agent": label, "training": training, "seed": s, "scenario": scenario, "episode": i,
                                  "E_y": v, "E_z": v, "E_y_meas": v, "E_z_meas": v, "exited": 0})
     (tmp_path / "worlds").mkdir()
-    store.write_csv(tmp_path / "worlds" / "nominal.csv", rows, store.RESULT_FIELDS)
-    store.write_json(tmp_path / "tuned.json", {k: {"gains": {"kp": [1.0, 1.0], "kd": [1.0, 1.0]}, "objective_cm": 1.0}
+    files.write_csv(tmp_path / "worlds" / "nominal.csv", rows, files.RESULT_FIELDS)
+    files.write_json(tmp_path / "tuned.json", {k: {"gains": {"kp": [1.0, 1.0], "kd": [1.0, 1.0]}, "objective_cm": 1.0}
                                                for k in ("PD-range", "PID-range")})
     for s in range(2):
         run = tmp_path / "arms" / arm / "runs" / f"MLAE-F-s{s}"
         run.mkdir(parents=True)
-        store.write_csv(run / "curve.csv", [{"step": k * 1000, "phase": "F", "stage": 3, "val_E_cm": 10.0 / k}
+        files.write_csv(run / "curve.csv", [{"step": k * 1000, "phase": "F", "stage": 3, "val_E_cm": 10.0 / k}
                                             for k in range(1, 11)], ["step", "phase", "stage", "val_E_cm"])
     text = range_study.summary(tmp_path)
     line = next(l for l in text.splitlines() if l.startswith("| nominal (inside)"))

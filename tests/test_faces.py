@@ -29,7 +29,7 @@ import tag_camera as camera
 import training as trn
 import uavtrack as ut
 import uavtrack_gym as ug
-from experiments import store
+from experiments import files
 from td3 import ReplayBuffer, TD3
 
 from test_uavtrack import HERE  # the shared helpers
@@ -287,7 +287,7 @@ def test_paper_tests_score_refuses_a_policy_that_returns_nan_or_the_wrong_shape(
 def test_paper_tests_give_the_rows_of_results_csv():
     pd = ut.pd_policy(ut.PDGains())
     rows = paper_tests.score(pd, 4, "PD", "-", 0)
-    assert list(rows[0]) == store.RESULT_FIELDS == paper_tests.FIELDS
+    assert list(rows[0]) == files.RESULT_FIELDS == paper_tests.FIELDS
     # the call sequence run_experiments used before the tests were public, seeds written out
     for scenario, seed in (("fixed", 1), ("square", 2), ("blinking", 3)):
         eps = sc.scenario_episodes(scenario, 4, seed, ut.EnvConfig())

@@ -26,7 +26,8 @@ import tag_camera as camera
 import uavtrack as ut
 from ladder import worlds
 from ladder import engine
-from experiments import (engine_study, pack, store)
+from experiments import (engine_study, pack)
+from experiments import files
 
 from test_uavtrack import G, HERE  # the shared helpers
 
@@ -578,7 +579,7 @@ def test_detector_rung_without_the_extras_stops_the_study_naming_the_install_com
         ladder.world(real.RUNG_NAME)                                     # the name gives the one error
     with pytest.raises(ImportError, match=re.escape(real.INSTALL)):
         paper_tests.score(lambda s, O: np.zeros((len(s), 2)), 1, fidelity=real.RUNG_NAME)
-    with pytest.raises(store.UsageError, match=re.escape(real.INSTALL)):
+    with pytest.raises(files.UsageError, match=re.escape(real.INSTALL)):
         study.spec(real.RUNG_NAME)
     (tmp_path / "grid" / "runs").mkdir(parents=True)                     # a grid with no actors: nothing to fly
     out = tmp_path / "out"
