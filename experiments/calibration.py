@@ -216,22 +216,39 @@ def machine_check(nominal_csv: Path, fidelity_nominal: Path) -> str:
 
 
 def summary(out: Path, command: str) -> str:
-    from experiments.fidelity import verdict_of, verdict_table
+    """results/calibration/summary.md: the search and its best fits, the protocols re-tested, and (with
+    the nominal re-test) the out-of-sample check on the paper's RL cells and the claims under each protocol."""
     rows = read_scenarios(out / "scenarios.csv")
     fit = files.read_csv(out / "fit.csv")
     names = ["nominal", *RULES]
     cells = retest_cells(out, names)
     inputs = [out / "scenarios.csv", out / "fit.csv", *sorted((out / "retest").glob("*.csv"))]
-    fam, ordered, total = family_count(rows)
-    n_opts = {s: len(scenario_options(s)) * (2 if s == "fixed" else 1) for s in sc.SCENARIOS}
-    n_shared = math.prod(len(v) for v in SHARED.values())
-    best = best_under(rows, RULES["pd_fit"])
     L = [f"# The test protocol, calibrated on the paper's PD\n",
          f"Made by `{command}` (experiments/calibration.py; the readings: protocols.py).",
          provenance.inputs_line(inputs, out), "",
          "The paper's PD row (Tables 5-7: fixed 194.8 / 208.1, square 299.6 / 318.6, blinking 63.4 / 74.1; the PD needs "
          "no training) is the calibration target; the paper's 48 RL cells are not used by the fit and check it out "
-         "of sample. A ratio is ours / the paper's, our cell the median over the 32 test episodes.", "",
+         "of sample. A ratio is ours / the paper's, our cell the median over the 32 test episodes.", ""]
+    L += _search_sections(rows, fit)
+    L += _retested_table(cells, names)
+    if "nominal" in cells:                      # every section below sets a protocol against the nominal test
+        have = [n for n in names if n in cells]
+        L += _out_of_sample_sections(cells, have) + _claims_sections(out, cells, have)
+    elif cells:
+        L += ["", "The sections beside the nominal test need its re-test: "
+              "`python -m experiments.calibration --protocols nominal`."]
+    md = "\n".join(L) + "\n"
+    files.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
+    return md
+
+
+def _search_sections(rows: list, fit: list) -> list:
+    """The search, its best fits, the family within 25 % and what the fit rules out."""
+    fam, ordered, total = family_count(rows)
+    n_opts = {s: len(scenario_options(s)) * (2 if s == "fixed" else 1) for s in sc.SCENARIOS}
+    n_shared = math.prod(len(v) for v in SHARED.values())
+    best = best_under(rows, RULES["pd_fit"])
+    L = [
          "## The search", "",
          f"Shared readings: metric {', '.join(SHARED['metric'])}; error {', '.join(SHARED['error'])}; the PD's y-z gains "
          f"Kp in {SHARED['pd_kp']}, Kd in {SHARED['pd_kd']} ({n_shared} combinations). Each scenario's own: "
@@ -276,6 +293,12 @@ def summary(out: Path, command: str) -> str:
           "## What the fit rules out", "",
           "Each reading's value, with the best fit any candidate holding it reaches (the rest of the readings free):", ""]
     L += ruled_out(rows)
+    return L
+
+
+def _retested_table(cells: dict, names: list) -> list:
+    """The best candidate under each rule, with the PD's ratios under it."""
+    L = []
     L += ["", "## The protocols re-tested", "",
           "The best candidate of the whole product under each rule (experiments.protocol_search.RULES), named in "
           "protocols.PROTOCOLS; every committed actor (results/paper20's 320 and the 45 of the retrained arms, in the "
@@ -287,18 +310,16 @@ def summary(out: Path, command: str) -> str:
                  "pd_fit_offset": "the best with the nominal fixed starts"}
     for n in names:
         p = pr.PROTOCOLS[n]
-        c = best_under(rows, RULES[n]) if n in RULES else None
         pd = [cells[n].point(("PD", "F", s, ax)) / PAPER_PD[s][i] for s in sc.SCENARIOS
               for i, ax in enumerate(("y", "z"))] if n in cells else [float("nan")] * 6
         L.append(f"| {n} | {rule_text[n]} | {max(abs(math.log(v)) for v in pd):.3f} | "
                  + " | ".join(f"{v:.2f}" for v in pd) + f" | `{protocol_text(p)}` |")
-    if "nominal" not in cells:                  # every section below sets a protocol against the nominal test
-        L += ["", "The sections beside the nominal test need its re-test: "
-              "`python -m experiments.calibration --protocols nominal`."] if cells else []
-        md = "\n".join(L) + "\n"
-        files.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
-        return md
-    have = [n for n in names if n in cells]
+    return L
+
+
+def _out_of_sample_sections(cells: dict, have: list) -> list:
+    """The paper's 48 RL cells, which the fit never saw: ratios, reduction rates, Kendall's tau, every cell."""
+    L = []
     L += ["", "## Out of sample: the paper's RL cells", "",
           "Our cell (median over seeds of per-seed medians, 32 episodes) over the paper's, for the 48 RL cells x 2 "
           "axes of Tables 5-7. A protocol fits them if, like the PD row, the median ratio of each scenario is within "
@@ -336,6 +357,13 @@ def summary(out: Path, command: str) -> str:
         keys = [(agent, training, scenario, ax) for ax in ("y", "z")]
         L.append(f"| {agent}{'' if agent == 'PD' else '-' + training} {scenario} | {pv[0]:.1f} / {pv[1]:.1f} | "
                  + " | ".join(" / ".join(f"{cells[n].point(k):.1f}" for k in keys) for n in have) + " |")
+    return L
+
+
+def _claims_sections(out: Path, cells: dict, have: list) -> list:
+    """This machine against the committed rows, and every claim's verdict under each protocol."""
+    from experiments.fidelity import verdict_of, verdict_table
+    L = []
     L += ["", machine_check(out / "retest" / "nominal.csv", Path("results/fidelity/nominal"))]
     paper = claims.paper_claims()
     L += ["", "## The claims under each protocol", "",
@@ -354,9 +382,7 @@ def summary(out: Path, command: str) -> str:
         rev = [t for t in changed if {at[n][t], at["nominal"][t]} == {"holds", "does not hold"}]
         L.append(f"- {n}: {len(changed)} verdicts differ from nominal ({len(rev)} reversed between holds and does "
                  "not hold)" + (": " + "; ".join(rev) if rev else "."))
-    md = "\n".join(L) + "\n"
-    files.atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(md))
-    return md
+    return L
 
 
 def main(argv=None) -> int:

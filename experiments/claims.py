@@ -45,12 +45,20 @@ class Claim:
     stat: float = 50            # the percentile of each seed's test episodes a cell is (50: the median)
 
 
+def _cell(a, t, sc, ax="mean"):
+    return (a, t, sc, ax)
+
+
 def paper_claims() -> list:
     """Every comparative claim of Sec. IV and V, each once, as the paper states it; then our
     extensions.  Claims about "the best/worst of the agents" need all eight agents, else skipped."""
-    agents = list(rw.AGENTS)
+    return _fixed_claims() + _moving_and_blinking_claims() + _reward_lessons() + _our_claims()
+
+
+def _fixed_claims() -> list:
+    """Sec. IV.A (and the best-agent claims of Tables 5 and 6)."""
+    agents, cell = list(rw.AGENTS), _cell
     achievement, plain = rw.FAMILIES["achievement"], rw.FAMILIES["classical"]
-    cell = lambda a, t, sc, ax="mean": (a, t, sc, ax)
     claims = []
     for sc, table, nums in (("fixed", 5, ("39.5", "51.4")), ("square", 6, ("43.3", "54.4"))):
         for ax, num in zip(("y", "z"), nums):
@@ -77,6 +85,13 @@ def paper_claims() -> list:
                             "Sec. IV.A.1: \"the width of the boxplot is reduced for the achievement-based agents\" "
                             f"(Fig. {3 if ax == 'y' else 4})", "narrower",
                             ([cell(a, "F", "fixed", ax) for a in achievement], [cell(a, "F", "fixed", ax) for a in plain])))
+    return claims
+
+
+def _moving_and_blinking_claims() -> list:
+    """Sec. IV.A-C: FM against F, the square target and the blinking target."""
+    agents, cell = list(rw.AGENTS), _cell
+    claims = []
     claims += [
         Claim("MLA has the least error of the FM agents on the fixed target",
               "Sec. IV.A.1: \"the best agent in the FM training was MLA\"; Table 5: 64.9 / 114.0",
@@ -133,6 +148,12 @@ def paper_claims() -> list:
                             "Sec. IV.C.1: \"the FM trained agents has resulted in a longer box\" "
                             f"(Figs. {13 if ax == 'y' else 14} vs {15 if ax == 'y' else 16})", "narrower",
                             ([cell(a, "F", "blinking", ax) for a in agents], [cell(a, "FM", "blinking", ax) for a in agents])))
+    return claims
+
+
+def _reward_lessons() -> list:
+    """Sec. IV.A and IV.E: which reward designs beat which (achievement, exponential, multistage)."""
+    cell, claims = _cell, []
     for a in ("CA", "CAE", "MLA"):   # "MLA, CAE and CA have much better performances than both PD and C"
         for b in ("C", "PD"):
             claims.append(Claim(f"{a}-F beats {b} on the fixed target",
@@ -176,7 +197,12 @@ def paper_claims() -> list:
         claims.append(Claim(f"achievement CA-FM beats classical C-FM on the {sc} target",
                             ca_vs_c + f"; Table {TABLE[sc]}, FM columns",
                             "less", (cell("CA", "FM", sc), cell("C", "FM", sc))))
-    # Our extensions: the other multistage pairs (the paper names MLA only), and the tuned classical baseline.
+    return claims
+
+
+def _our_claims() -> list:
+    """Our extensions: the other multistage pairs (the paper names MLA only), and the tuned classical baseline."""
+    cell, claims = _cell, []
     for ml, c in (("ML", "C"), ("MLE", "CE"), ("MLAE", "CAE")):
         for sc in ("fixed", "square"):
             claims.append(Claim(f"multistage {ml}-F beats combined {c}-F on the {sc} target",

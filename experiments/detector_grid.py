@@ -273,7 +273,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
         cs = [c for c in rows if c["sweep"] == "settings" and c["quad_decimate"] == dec and c["quad_sigma"] == sig]
         a.plot([c["range_m"] for c in cs], [c["p_detect"] for c in cs], "x-", lw=0.8, label=f"decimate {dec:g}, sigma {sig:g}")
     a.plot(rr, 1 - fd.ramp(rr, *f["range_ok_fail_m"]), "k-", label="fit ramp %.2f / %.2f m" % tuple(f["range_ok_fail_m"]))
-    a.plot(rr, 1 - fd.ramp(rr, fid.range_ok_m, fid.range_fail_m), "C3--", label="fidelity R6: 1.5 / 6 m")
+    a.plot(rr, 1 - fd.ramp(rr, fid.dropout.range_ok_m, fid.dropout.range_fail_m), "C3--", label="fidelity R6: 1.5 / 6 m")
     a.plot(rr, (rr <= tc.range_max_m).astype(float), "C0:", label="tag_camera: geometric, to 6 m")
     a.plot(rr, 1 - fd.ramp(apparent_cell(rr, 0.0), *f["apparent_cell_ok_fail_px"]), color="0.5", lw=2, alpha=0.6,
            label="fit in the apparent cell: %.2f / %.2f px" % tuple(f["apparent_cell_ok_fail_px"]))
@@ -289,7 +289,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
                color=col, lw=0.8)
     a.plot([], [], "k--", lw=0.8, label="fit angle x range ramps (%.0f / %.0f deg)" % tuple(f["view_angle_ok_fail_deg"]))
     a.plot([], [], "-", color="0.5", lw=2, alpha=0.6, label="fit in the apparent cell size")
-    a.plot(aa, 1 - fd.ramp(np.deg2rad(aa), fid.view_angle_ok_rad, fid.view_angle_fail_rad), "C3--", label="fidelity R6: 40 / 75 deg")
+    a.plot(aa, 1 - fd.ramp(np.deg2rad(aa), fid.dropout.view_angle_ok_rad, fid.dropout.view_angle_fail_rad), "C3--", label="fidelity R6: 40 / 75 deg")
     a.set(xlabel="view angle off the tag normal (deg)", ylabel="detection probability", title="view angle")
     a.legend(fontsize=7)
     a = ax[1, 1]
@@ -302,7 +302,7 @@ def figure(rows: list[dict], f: dict, path: Path) -> None:
     bb = np.linspace(0, 6, 200)
     a.plot(bb, 1 - fd.ramp(bb, *f["blur_ok_fail_cells"]), "k-", label="fit %.2f / %.2f cells" % tuple(f["blur_ok_fail_cells"]))
     c15 = f["cell_px_at_1.5m"]
-    a.plot(bb, 1 - fd.ramp(bb * c15, fid.blur_ok_px, fid.blur_fail_px), "C3--", label="fidelity R6 (1 / 5 px) at 1.5 m")
+    a.plot(bb, 1 - fd.ramp(bb * c15, fid.dropout.blur_ok_px, fid.dropout.blur_fail_px), "C3--", label="fidelity R6 (1 / 5 px) at 1.5 m")
     a.set(xlabel="blur during the exposure (tag cells; o body rate, ^ speed)", ylabel="detection probability",
           title="motion blur", xlim=(0, 6))
     a.legend(fontsize=7)
@@ -339,7 +339,7 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
     """results/realparts/detector_summary.md: the inputs' hashes, the grid, the fit beside today's guesses
     (results/realparts/summary.md, experiments.realparts, sets it beside the engine and the re-tests)."""
     here = Path(__file__).resolve()
-    files = [here.parent.parent / "ladder" / "detector.py", here, here.parent.parent / "tag_camera.py",
+    inputs = [here.parent.parent / "ladder" / "detector.py", here, here.parent.parent / "tag_camera.py",
              here.parent.parent / "ladder" / "fidelity.py",
              out / "detector_grid.csv"]
     tc, fid = CameraConfig(), fd.Fidelity()
@@ -355,7 +355,7 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
          " projection into a %dx%d image (focal %.1f px), exposure blur (%g ms, sub-frames), defocus,"
          " pixel noise, 8 bits; pupil_apriltags, cv2.solvePnP IPPE_SQUARE." % (
              SEED, tc.tag_side_m, tc.image_w_px, tc.image_h_px, tc.focal_px, 1000 * SENSOR.exposure_s),
-         "", provenance.inputs_line(files, out), "",
+         "", provenance.inputs_line(inputs, out), "",
          "## The sensor and the detector", ""]
     L += [f"- {k} = {v}" for k, v in asdict(SENSOR).items()]
     L += ["", "## The grid", "",
@@ -366,7 +366,7 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
           "## Head-on at 1.5 m against today's model", "",
           "| quantity | real detector | today |", "|---|---|---|",
           f"| detection rate | {h['p_detect']:.3f} ({int(h['frames'])} frames) | tag_camera: geometric 1, then the"
-          f" Gilbert-Elliott misses ({tc.dropout_rate:g}); R6 range ramp: 1 (below {fid.range_ok_m:g} m) |",
+          f" Gilbert-Elliott misses ({tc.dropout_rate:g}); R6 range ramp: 1 (below {fid.dropout.range_ok_m:g} m) |",
           f"| lateral std (mm) | {1000 * h['lat_std_m']:.2f} (vert {1000 * h['vert_std_m']:.2f}) |"
           f" tag_camera {1000 * today['tag_camera_std_m']:.1f}; R5 0.3 / 1 px: {1000 * today['R5_0.3px_lat_depth_std_m'][0]:.2f}"
           f" / {1000 * today['R5_1.0px_lat_depth_std_m'][0]:.2f} |",
@@ -388,11 +388,11 @@ def write_summary(rows: list[dict], f: dict, out: Path) -> None:
                                                  tc.noise_base_m, tc.noise_per_m,
                                                  *(1000 * (tc.noise_base_m + tc.noise_per_m * r) for r in (1.5, 3, 5))),
           "| blur ok / fail (with the range ramp) | %.2f / %.2f tag cells (%.1f / %.1f px at 1.5 m, %.2f px a cell) | %g / %g px at any range |" % (
-              *f["blur_ok_fail_cells"], *f["blur_ok_fail_px_at_1.5m"], f["cell_px_at_1.5m"], fid.blur_ok_px, fid.blur_fail_px),
+              *f["blur_ok_fail_cells"], *f["blur_ok_fail_px_at_1.5m"], f["cell_px_at_1.5m"], fid.dropout.blur_ok_px, fid.dropout.blur_fail_px),
           "| view angle ok / fail (jointly with range, fidelity's product law) | %.0f / %.0f deg | %.0f / %.0f deg |" % (
-              *f["view_angle_ok_fail_deg"], np.rad2deg(fid.view_angle_ok_rad), np.rad2deg(fid.view_angle_fail_rad)),
+              *f["view_angle_ok_fail_deg"], np.rad2deg(fid.dropout.view_angle_ok_rad), np.rad2deg(fid.dropout.view_angle_fail_rad)),
           "| range ok / fail (jointly with the view angle) | %.2f / %.2f m | %g / %g m (tag_camera: up to %g m) |" % (
-              *f["range_ok_fail_m"], fid.range_ok_m, fid.range_fail_m, tc.range_max_m),
+              *f["range_ok_fail_m"], fid.dropout.range_ok_m, fid.dropout.range_fail_m, tc.range_max_m),
           "| range and view angle in one law: the apparent cell (f L / 8 / r x cos angle) ok / fail | %.2f / %.2f px"
           " (residual rms of p over the pose cells %.3f, against %.3f for the angle x range ramps) | - |" % (
               *f["apparent_cell_ok_fail_px"], f["apparent_cell_residual_rms"], f["pose_cells_residual_rms"]),

@@ -193,12 +193,12 @@ def pack_rung(d) -> int:
         if (d / "runs").is_dir() and not any((d / "runs").iterdir()):
             (d / "runs").rmdir()                       # left by a study that found nothing left to re-test
         return 0
-    files = rung_files(d)
-    header = b"run," + next(iter(files.values()))[0]
-    if any(b"run," + lines[0] != header for lines in files.values()):
+    stems = rung_files(d)
+    header = b"run," + next(iter(stems.values()))[0]
+    if any(b"run," + lines[0] != header for lines in stems.values()):
         raise files.UsageError(f"{d}: its run files have other columns")
-    body = [header] + [f"{stem},".encode() + ln for stem, lines in files.items() for ln in lines[1:]]
-    if split_rung(b"".join(body).splitlines(keepends=True)) != files:
+    body = [header] + [f"{stem},".encode() + ln for stem, lines in stems.items() for ln in lines[1:]]
+    if split_rung(b"".join(body).splitlines(keepends=True)) != stems:
         raise files.UsageError(f"{d}: its run files would not unpack byte for byte: nothing packed")
     files.atomic_write(d / RUNG_ROWS, lambda tmp: Path(tmp).write_bytes(b"".join(body)))
     for p in loose:

@@ -111,15 +111,15 @@ def head_on_table(fit: dict) -> list:
     return ["| at 1.5 m, head-on | real detector (AprilTag 3 + IPPE) | today's model (tag_camera; + R5 at 0.5 px) | "
             "calibrated model |", "|---|---|---|---|",
             f"| detection rate | {h['p_detect']:.3f} ({int(h['frames'])} frames) | 1 geometric, then the channel's "
-            f"{1 - cam.dropout_rate:.2f} | 1 (apparent cell {fit['cell_px_at_1.5m']:.2f} px > {fid.cell_ok_px} px), "
+            f"{1 - cam.dropout_rate:.2f} | 1 (apparent cell {fit['cell_px_at_1.5m']:.2f} px > {fid.dropout.cell_ok_px} px), "
             f"then the channel's {1 - cam.dropout_rate:.2f} |",
             f"| lateral pose std (mm) | {lat:.2f} | {1000 * today['tag_camera_std_m']:.1f}; + R5: "
             f"{1000 * np.hypot(today['tag_camera_std_m'], today['R5_0.5px_lat_depth_std_m'][0]):.1f} | "
-            f"{1000 * fd.pose_std(1.5, fid.pose_std_lateral_abc):.2f} |",
+            f"{1000 * fd.pose_std(1.5, fid.tag_pose.std_lateral_abc):.2f} |",
             f"| depth pose std (mm) | {1000 * h['depth_std_m']:.2f} (bias {1000 * h['depth_bias_m']:.1f}) | "
             f"{1000 * today['tag_camera_std_m']:.1f}; + R5: "
             f"{1000 * np.hypot(today['tag_camera_std_m'], today['R5_0.5px_lat_depth_std_m'][1]):.1f} | "
-            f"{1000 * fd.pose_std(1.5, fid.pose_std_depth_abc):.2f} |"]
+            f"{1000 * fd.pose_std(1.5, fid.tag_pose.std_depth_abc):.2f} |"]
 
 
 def summary() -> str:
@@ -144,15 +144,15 @@ def summary() -> str:
           "| R5 pose noise | lateral %s, depth %s (m): at 1.5 / 3 / 5 m "
           "%.1f / %.1f / %.1f mm lateral, %.1f / %.1f / %.1f mm depth, in place of the model's noise | corner noise "
           "0.3 / 0.5 / 1 px on top of tag_camera's 2 mm + 2 mm/m |" % (
-              quadratic(fid.pose_std_lateral_abc), quadratic(fid.pose_std_depth_abc),
-              *(1000 * fd.pose_std(r, fid.pose_std_lateral_abc) for r in (1.5, 3, 5)),
-              *(1000 * fd.pose_std(r, fid.pose_std_depth_abc) for r in (1.5, 3, 5))),
+              quadratic(fid.tag_pose.std_lateral_abc), quadratic(fid.tag_pose.std_depth_abc),
+              *(1000 * fd.pose_std(r, fid.tag_pose.std_lateral_abc) for r in (1.5, 3, 5)),
+              *(1000 * fd.pose_std(r, fid.tag_pose.std_depth_abc) for r in (1.5, 3, 5))),
           f"| R6 range and view angle | one ramp in the apparent cell f L / 8 / r · cos angle: detected above "
-          f"{fid.cell_ok_px} px, missed below {fid.cell_fail_px} px (residual {fit['apparent_cell_residual_rms']:.3f}) | "
-          f"range {fid.range_ok_m:g}–{fid.range_fail_m:g} m × angle {np.rad2deg(fid.view_angle_ok_rad):.0f}–"
-          f"{np.rad2deg(fid.view_angle_fail_rad):.0f}° ramps (residual on the grid {fit['pose_cells_residual_rms']:.3f}) |",
-          f"| R6 blur | {fid.blur_ok_cells:.2f}–{fid.blur_fail_cells:.2f} tag cells ({fid.blur_ok_cells * fit['cell_px_at_1.5m']:.1f}–"
-          f"{fid.blur_fail_cells * fit['cell_px_at_1.5m']:.1f} px at 1.5 m) | {fid.blur_ok_px:g}–{fid.blur_fail_px:g} px "
+          f"{fid.dropout.cell_ok_px} px, missed below {fid.dropout.cell_fail_px} px (residual {fit['apparent_cell_residual_rms']:.3f}) | "
+          f"range {fid.dropout.range_ok_m:g}–{fid.dropout.range_fail_m:g} m × angle {np.rad2deg(fid.dropout.view_angle_ok_rad):.0f}–"
+          f"{np.rad2deg(fid.dropout.view_angle_fail_rad):.0f}° ramps (residual on the grid {fit['pose_cells_residual_rms']:.3f}) |",
+          f"| R6 blur | {fid.dropout.blur_ok_cells:.2f}–{fid.dropout.blur_fail_cells:.2f} tag cells ({fid.dropout.blur_ok_cells * fit['cell_px_at_1.5m']:.1f}–"
+          f"{fid.dropout.blur_fail_cells * fit['cell_px_at_1.5m']:.1f} px at 1.5 m) | {fid.dropout.blur_ok_px:g}–{fid.dropout.blur_fail_px:g} px "
           "at any range |", ""]
     L += changes_section()
     L += engine_section(eng)

@@ -47,7 +47,7 @@ def extras():
 @dataclass(frozen=True)
 class Sensor:
     """The image a real camera makes of the tag, and the detector's settings."""
-    exposure_s: float = fd.Fidelity().exposure_s   # the dropout law's exposure (indoor, 10 ms)
+    exposure_s: float = fd.Dropout().exposure_s   # the dropout law's exposure (indoor, 10 ms)
     subframe_px: float = 0.5               # exposure blur: sub-frames until no corner moves more than this between two
     supersample: int = 3                   # samples per pixel side: the pixel's area integrated (box filter)
     black_dn: float = 30.0                 # decision: printed black under indoor light, 8-bit grey level (~5 % reflectance ...

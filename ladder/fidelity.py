@@ -2,12 +2,12 @@
 
 Today's simulator has no delay between the camera frame and the command, exact UAV velocity as
 odometry, no wind, an autopilot that is exactly the model, a tag pose with small Gaussian noise and
-dropout independent of the flight.  `Fidelity` names each departure in SI units; `RUNGS` are the
-named levels of the ladder (one family a perturbation: latency, rate, odometry, wind, autopilot,
-tag pose, dropout; and `realistic`, the middle level of each at once; the tag pose and the dropout
-also with the laws calibrated on a real detector, decision 31).  `Fidelity()` is `nominal`, today's simulator bit for bit: the env then consumes the
-same random numbers and does the same arithmetic (tested), because every perturbation is skipped,
-not applied at zero.
+dropout independent of the flight.  `Fidelity` holds one config a family of departures (Perception:
+latency and rate; Odometry; Wind; Autopilot; TagPose; Dropout), each in SI units with its sources;
+`RUNGS` are the named levels of the ladder (one family at rising levels; `realistic`, the middle of
+each at once; the tag pose and the dropout also by the laws calibrated on a real detector, decision
+31).  `Fidelity()` is `nominal`, today's simulator bit for bit: the env then consumes the same random
+numbers and does the same arithmetic (tested), because every perturbation is skipped, not applied at zero.
 
 Pure functions hold the formulas (latency split, OU gust step, pose solve, dropout laws, pose
 errors), and `generators` the perturbations' own random streams (one per process, kept apart from
@@ -29,32 +29,72 @@ FIDELITY_STREAM = 17                       # seed word that keeps these generato
 
 
 @dataclass(frozen=True)
-class Fidelity:
-    """The world's perturbations; every default is today's simulator (no perturbation)."""
-    # latency and rate: perception.  PX4's EKF2_EV_DELAY (vision-to-IMU delay) defaults to 175 ms (ekf2_params);
-    # AprilTag detection runs at 2-15 Hz on small onboard computers, 10 Hz here.
+class Perception:
+    """Latency and rate of perception.  PX4's EKF2_EV_DELAY (vision-to-IMU delay) defaults to 175 ms
+    (ekf2_params); AprilTag detection runs at 2-15 Hz on small onboard computers, 10 Hz here."""
     latency_s: float = 0.0                 # camera frame -> applied command; a multiple of the 0.01 s physics substep
     detection_rate_hz: float = 10.0        # camera frames per second; must divide the 10 Hz control rate
     blink_period_s: float = 0.0            # a camera that goes blind on a schedule (a blinking test, protocols.py):
     blink_off_s: float = 0.0               # no frame in the first blink_off_s of every blink_period_s; 0: never
-    # odometry: the UAV's own velocity the tracker predicts with (TrackingEnv._estimate).
-    odometry_noise_mps: float = 0.0        # white noise std per axis (VIO/EKF velocity: 0.01-0.1 m/s; PX4 EKF2_EVV_NOISE 0.1)
-    odometry_bias_walk_mps_sqrt_s: float = 0.0   # random-walk bias: its std grows as this * sqrt(t)
-    # wind, acting through the drag: a wind w adds (k_d/m) w to the acceleration.
-    wind_mean_mps: float = 0.0             # horizontal mean wind (light air to light breeze: 0-1.5 m/s)
-    wind_direction_rad: float | None = None   # None: uniform per episode; 0 = +x, pi/2 = +y (lateral)
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """The UAV's own velocity the tracker predicts with (TrackingEnv._estimate)."""
+    noise_mps: float = 0.0                 # white noise std per axis (VIO/EKF velocity: 0.01-0.1 m/s; PX4 EKF2_EVV_NOISE 0.1)
+    bias_walk_mps_sqrt_s: float = 0.0      # random-walk bias: its std grows as this * sqrt(t)
+
+
+@dataclass(frozen=True)
+class Wind:
+    """Wind, acting through the drag: a wind w adds (k_d/m) w to the acceleration."""
+    mean_mps: float = 0.0                  # horizontal mean wind (light air to light breeze: 0-1.5 m/s)
+    direction_rad: float | None = None     # None: uniform per episode; 0 = +x, pi/2 = +y (lateral)
     gust_sigma_mps: float = 0.0            # Ornstein-Uhlenbeck gusts: stationary std per horizontal axis
     gust_tau_s: float = 1.0                # their correlation time (a 0.3-1 s range)
     gust_vertical_ratio: float = 0.5       # MIL-F-8785C low altitude: sigma_w/sigma_u = (0.177 + 0.000823 h_ft)^0.4 = 0.5 at 1 m
-    # autopilot mismatch: the true airframe differs from the model the controllers were made on.
+
+
+@dataclass(frozen=True)
+class Autopilot:
+    """Autopilot mismatch: the true airframe differs from the model the controllers were made on."""
     tau_attitude_s: float | None = None    # roll/pitch lag (model 0.15 s; ArduCopter input TC 0.15 s, Crazyflie 0.12-0.2 s)
     tau_thrust_s: float | None = None      # collective-thrust lag (model 0.05 s)
     hover_thrust_error: float = 0.0        # true thrust / commanded - 1, sign drawn per episode (battery sag, mass: +-5-10 %)
-    # tag pose: the pose solved from noisy corner pixels, so the depth error grows as range^2.
+
+    def plant(self, quad_cfg: QuadConfig) -> QuadConfig:
+        """The true airframe's configuration (the autopilot's lags), from the model's."""
+        changes = {k: v for k, v in (("tau_attitude_s", self.tau_attitude_s), ("tau_thrust_s", self.tau_thrust_s))
+                   if v is not None}
+        return dataclasses.replace(quad_cfg, **changes) if changes else quad_cfg
+
+
+@dataclass(frozen=True)
+class TagPose:
+    """The tag pose solved from noisy corner pixels, so the depth error grows as range^2; or, calibrated,
+    the law fitted to a real AprilTag 3 detector on rendered frames (experiments/detector_grid.py,
+    results/realparts/detector_fit.json; decision 31): the solved pose's error std in the camera frame,
+    a + b r + c r^2 (m, r the range), lateral (and vertical) and along the optical axis apart, in place
+    of the camera model's 2 mm + 2 mm/m."""
     corner_noise_px: float = 0.0           # std of each corner coordinate (AprilTag corners: 0.3-1 px)
-    camera_misalignment_rad: float = 0.0   # fixed camera-IMU misalignment, random axis per episode (~1 deg)
-    # dropout from the flight: a miss probability on top of the Gilbert-Elliott bursts (tag_camera).
-    flight_dropout: bool = False           # miss = 1 - (1 - p_blur)(1 - p_angle)(1 - p_range), each a linear ramp
+    misalignment_rad: float = 0.0          # fixed camera-IMU misalignment, random axis per episode (~1 deg)
+    calibrated: bool = False               # the pose by the detector's law (corner_noise_px is then unused)
+    std_lateral_abc: tuple = (3.42e-4, -1.33e-4, 7.87e-5)    # 0.3 / 0.7 / 1.6 mm at 1.5 / 3 / 5 m
+    std_depth_abc: tuple = (2.06e-4, -7.09e-4, 1.76e-3)      # 3.1 / 14.0 / 40.8 mm at 1.5 / 3 / 5 m
+
+    def __post_init__(self):
+        if self.calibrated and self.corner_noise_px:       # a model the calibrated law would ignore
+            raise ValueError(f"the calibrated pose noise replaces the tag pose model's corner noise: set "
+                             f"corner_noise_px={self.corner_noise_px!r} to its default")
+
+
+@dataclass(frozen=True)
+class Dropout:
+    """Dropout from the flight: a miss probability on top of the Gilbert-Elliott bursts (tag_camera),
+    1 - (1 - p_blur)(1 - p_angle)(1 - p_range), each a linear ramp; or, calibrated (decision 31), the
+    detector's law in the apparent size of a tag cell (f L / 8 / r x cos view angle, px) and the blur
+    in tag cells."""
+    flight: bool = False                   # misses from the flight at all
     exposure_s: float = 0.01               # decision: indoor exposure; blur = focal * body rate * exposure (px)
     blur_ok_px: float = 1.0                # decision: tag36h11 is 8 cells across, 5 px a cell at 1.5 m: blur
     blur_fail_px: float = 5.0              # of one cell (5 px) kills the decoding, below 1 px none
@@ -62,36 +102,30 @@ class Fidelity:
     view_angle_fail_rad: float = float(np.deg2rad(75.0))  # ... and hardly beyond ~75 deg (Olson 2011, Fig. 8)
     range_ok_m: float = 1.5                # decision: the tag is 41 px at 1.5 m (the x distance kept) ...
     range_fail_m: float = 6.0              # ... and 10 px (CameraConfig.min_tag_px) at 6 m
-    # tag pose and dropout calibrated: the laws fitted to a real AprilTag 3 detector on rendered frames
-    # (experiments/detector_grid.py, results/realparts/detector_fit.json; decision 31).  Tag pose: the solved
-    # pose's error std in the camera frame, a + b r + c r^2 (m, r the range), lateral (and vertical) and
-    # along the optical axis apart, replacing the camera model's 2 mm + 2 mm/m; dropout: the miss law in the
-    # apparent size of a tag cell (f L / 8 / r x cos view angle, px) and the blur in tag cells.
-    pose_noise_calibrated: bool = False    # tag pose by the detector's law (corner_noise_px is then unused)
-    dropout_calibrated: bool = False       # dropout (with flight_dropout) by the detector's law, not the three ramps
-    pose_std_lateral_abc: tuple = (3.42e-4, -1.33e-4, 7.87e-5)    # 0.3 / 0.7 / 1.6 mm at 1.5 / 3 / 5 m
-    pose_std_depth_abc: tuple = (2.06e-4, -7.09e-4, 1.76e-3)      # 3.1 / 14.0 / 40.8 mm at 1.5 / 3 / 5 m
+    calibrated: bool = False               # the miss law by the detector's, not the three ramps
     cell_ok_px: float = 1.78               # apparent cell above this: detected; below cell_fail_px: missed
     cell_fail_px: float = 0.97
     blur_ok_cells: float = 1.50            # blur (focal x body rate x exposure) over the apparent cell
     blur_fail_cells: float = 2.31
+
     def __post_init__(self):
-        """Refuse a pose model that the calibrated law would ignore, or a calibrated miss law without misses."""
-        if self.pose_noise_calibrated and self.corner_noise_px:
-            raise ValueError(f"the calibrated pose noise replaces the tag pose model's corner noise: set "
-                             f"corner_noise_px={self.corner_noise_px!r} to its default")
-        if self.dropout_calibrated and not self.flight_dropout:
-            raise ValueError("dropout_calibrated sets the flight dropout's law: it needs flight_dropout=True")
+        if self.calibrated and not self.flight:
+            raise ValueError("a calibrated dropout law sets the flight dropout's law: it needs flight=True")
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    """The world's perturbations, one config a family; every default is today's simulator (no perturbation)."""
+    perception: Perception = Perception()
+    odometry: Odometry = Odometry()
+    wind: Wind = Wind()
+    autopilot: Autopilot = Autopilot()
+    tag_pose: TagPose = TagPose()
+    dropout: Dropout = Dropout()
 
     @property
     def nominal(self) -> bool:
         return self == NOMINAL
-
-    def plant(self, quad_cfg: QuadConfig) -> QuadConfig:
-        """The true airframe's configuration (the autopilot's lags), from the model's."""
-        changes = {k: v for k, v in (("tau_attitude_s", self.tau_attitude_s), ("tau_thrust_s", self.tau_thrust_s))
-                   if v is not None}
-        return dataclasses.replace(quad_cfg, **changes) if changes else quad_cfg
 
 
 NOMINAL = Fidelity()
@@ -113,52 +147,54 @@ class Randomised:
         return tuple(RUNGS[r] for r in self.rungs)
 
 
-MIDDLE = dict(latency_s=0.1, odometry_noise_mps=0.05, odometry_bias_walk_mps_sqrt_s=0.01, wind_mean_mps=0.75,
-              gust_sigma_mps=1.0, gust_tau_s=0.5, tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05,
-              corner_noise_px=0.5, camera_misalignment_rad=float(np.deg2rad(1.0)), flight_dropout=True)
+DEG = float(np.deg2rad(1.0))
+REALISTIC = Fidelity(Perception(latency_s=0.1), Odometry(noise_mps=0.05, bias_walk_mps_sqrt_s=0.01),
+                     Wind(mean_mps=0.75, gust_sigma_mps=1.0, gust_tau_s=0.5),
+                     Autopilot(tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05),
+                     TagPose(corner_noise_px=0.5, misalignment_rad=DEG), Dropout(flight=True))   # the middle of each
 
 RUNGS = {
     "nominal": NOMINAL,
     # latency and rate of perception
-    "latency_50ms": Fidelity(latency_s=0.05),
-    "latency_100ms": Fidelity(latency_s=0.1),
-    "latency_150ms": Fidelity(latency_s=0.15),
-    "rate_5hz": Fidelity(detection_rate_hz=5.0),
-    "rate_2hz": Fidelity(detection_rate_hz=2.0),
+    "latency_50ms": Fidelity(perception=Perception(latency_s=0.05)),
+    "latency_100ms": Fidelity(perception=Perception(latency_s=0.1)),
+    "latency_150ms": Fidelity(perception=Perception(latency_s=0.15)),
+    "rate_5hz": Fidelity(perception=Perception(detection_rate_hz=5.0)),
+    "rate_2hz": Fidelity(perception=Perception(detection_rate_hz=2.0)),
     # odometry
-    "odometry_0.01": Fidelity(odometry_noise_mps=0.01, odometry_bias_walk_mps_sqrt_s=0.002),
-    "odometry_0.05": Fidelity(odometry_noise_mps=0.05, odometry_bias_walk_mps_sqrt_s=0.01),
-    "odometry_0.1": Fidelity(odometry_noise_mps=0.1, odometry_bias_walk_mps_sqrt_s=0.02),
+    "odometry_0.01": Fidelity(odometry=Odometry(noise_mps=0.01, bias_walk_mps_sqrt_s=0.002)),
+    "odometry_0.05": Fidelity(odometry=Odometry(noise_mps=0.05, bias_walk_mps_sqrt_s=0.01)),
+    "odometry_0.1": Fidelity(odometry=Odometry(noise_mps=0.1, bias_walk_mps_sqrt_s=0.02)),
     # wind: mean plus gusts
-    "wind_0.5": Fidelity(wind_mean_mps=0.0, gust_sigma_mps=0.5, gust_tau_s=1.0),
-    "wind_1.0": Fidelity(wind_mean_mps=0.75, gust_sigma_mps=1.0, gust_tau_s=0.5),
-    "wind_1.5": Fidelity(wind_mean_mps=1.5, gust_sigma_mps=1.5, gust_tau_s=0.3),
+    "wind_0.5": Fidelity(wind=Wind(mean_mps=0.0, gust_sigma_mps=0.5, gust_tau_s=1.0)),
+    "wind_1.0": Fidelity(wind=Wind(mean_mps=0.75, gust_sigma_mps=1.0, gust_tau_s=0.5)),
+    "wind_1.5": Fidelity(wind=Wind(mean_mps=1.5, gust_sigma_mps=1.5, gust_tau_s=0.3)),
     # autopilot mismatch
-    "autopilot_0.1": Fidelity(tau_attitude_s=0.1, tau_thrust_s=0.03, hover_thrust_error=0.05),
-    "autopilot_0.2": Fidelity(tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05),
-    "autopilot_0.3": Fidelity(tau_attitude_s=0.3, tau_thrust_s=0.1, hover_thrust_error=0.1),
+    "autopilot_0.1": Fidelity(autopilot=Autopilot(tau_attitude_s=0.1, tau_thrust_s=0.03, hover_thrust_error=0.05)),
+    "autopilot_0.2": Fidelity(autopilot=Autopilot(tau_attitude_s=0.2, tau_thrust_s=0.08, hover_thrust_error=0.05)),
+    "autopilot_0.3": Fidelity(autopilot=Autopilot(tau_attitude_s=0.3, tau_thrust_s=0.1, hover_thrust_error=0.1)),
     # tag pose
-    "tag_pose_0.3": Fidelity(corner_noise_px=0.3, camera_misalignment_rad=float(np.deg2rad(0.5))),
-    "tag_pose_0.5": Fidelity(corner_noise_px=0.5, camera_misalignment_rad=float(np.deg2rad(1.0))),
-    "tag_pose_1.0": Fidelity(corner_noise_px=1.0, camera_misalignment_rad=float(np.deg2rad(2.0))),
+    "tag_pose_0.3": Fidelity(tag_pose=TagPose(corner_noise_px=0.3, misalignment_rad=0.5 * DEG)),
+    "tag_pose_0.5": Fidelity(tag_pose=TagPose(corner_noise_px=0.5, misalignment_rad=DEG)),
+    "tag_pose_1.0": Fidelity(tag_pose=TagPose(corner_noise_px=1.0, misalignment_rad=2 * DEG)),
     # dropout from the flight
-    "dropout_flight": Fidelity(flight_dropout=True),
-    "dropout_flight_slow": Fidelity(flight_dropout=True, exposure_s=0.02),
+    "dropout_flight": Fidelity(dropout=Dropout(flight=True)),
+    "dropout_flight_slow": Fidelity(dropout=Dropout(flight=True, exposure_s=0.02)),
     # all at once: the middle level of each
-    "realistic": Fidelity(**MIDDLE),
+    "realistic": REALISTIC,
     # the autopilot at PyFlyt QuadX's stock attitude lag alone (its angle loop's gain, 2 1/s: 0.499 s,
     # results/realparts/engine_lags.json; its motors are faster than the model's thrust lag, its hover exact)
-    "autopilot_0.5": Fidelity(tau_attitude_s=0.5),
+    "autopilot_0.5": Fidelity(autopilot=Autopilot(tau_attitude_s=0.5)),
     # tag pose, dropout and all at once with the laws calibrated on the real detector (decision 31)
-    "tag_pose_calibrated": Fidelity(pose_noise_calibrated=True, camera_misalignment_rad=float(np.deg2rad(1.0))),
-    "dropout_calibrated": Fidelity(flight_dropout=True, dropout_calibrated=True),
-    "dropout_calibrated_slow": Fidelity(flight_dropout=True, dropout_calibrated=True, exposure_s=0.02),
-    "realistic_calibrated": Fidelity(**{**MIDDLE, "corner_noise_px": 0.0}, pose_noise_calibrated=True,
-                                     dropout_calibrated=True),
+    "tag_pose_calibrated": Fidelity(tag_pose=TagPose(calibrated=True, misalignment_rad=DEG)),
+    "dropout_calibrated": Fidelity(dropout=Dropout(flight=True, calibrated=True)),
+    "dropout_calibrated_slow": Fidelity(dropout=Dropout(flight=True, calibrated=True, exposure_s=0.02)),
+    "realistic_calibrated": dataclasses.replace(REALISTIC, tag_pose=TagPose(misalignment_rad=DEG, calibrated=True),
+                                                dropout=Dropout(flight=True, calibrated=True)),
     # just outside the training range of ranges.RANGES["ranges"] (attitude lag 0.15-0.5 s, latency 0-150 ms):
     # where each controller fails beyond the range it was made for
-    "autopilot_0.6": Fidelity(tau_attitude_s=0.6),
-    "latency_200ms": Fidelity(latency_s=0.2),
+    "autopilot_0.6": Fidelity(autopilot=Autopilot(tau_attitude_s=0.6)),
+    "latency_200ms": Fidelity(perception=Perception(latency_s=0.2)),
 }
 LADDER = {                                 # the rungs of each perturbation, in order of level (for figures)
     "latency": ("nominal", "latency_50ms", "latency_100ms", "latency_150ms"),
@@ -252,24 +288,24 @@ def apparent_cell_px(range_m, view_angle_rad, focal_px: float, tag_side_m: float
     return focal_px * tag_side_m / 8.0 / np.asarray(range_m) * np.cos(view_angle_rad)
 
 
-def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, fid: Fidelity, focal_px: float,
+def flight_miss_probability(body_rate_radps, view_angle_rad, range_m, d: Dropout, focal_px: float,
                             tag_side_m: float = CameraConfig.tag_side_m):
     """Dropout: the probability that a frame is missed because of the flight: motion blur (focal x body rate
     x exposure, px), the view angle off the tag's normal and the range, each a linear ramp.  Calibrated
-    (fid.dropout_calibrated): two ramps fitted to the real detector, one in the apparent cell
+    (d.calibrated): two ramps fitted to the real detector, one in the apparent cell
     (apparent_cell_px: range and view angle in one variable), one in the blur over the cell head-on.
     Both laws take the blur of the body rates only; the UAV's translation during the exposure, which
     the fit's motion sweep includes, adds f v T / r (0.5 px at the test's 0.2 m/s and 1.5 m)."""
-    blur_px = focal_px * np.asarray(body_rate_radps) * fid.exposure_s
-    if fid.dropout_calibrated:
+    blur_px = focal_px * np.asarray(body_rate_radps) * d.exposure_s
+    if d.calibrated:
         cell_head_on = apparent_cell_px(range_m, 0.0, focal_px, tag_side_m)
-        keep = ((1 - ramp(blur_px / cell_head_on, fid.blur_ok_cells, fid.blur_fail_cells))
+        keep = ((1 - ramp(blur_px / cell_head_on, d.blur_ok_cells, d.blur_fail_cells))
                 * (1 - ramp(apparent_cell_px(range_m, view_angle_rad, focal_px, tag_side_m),
-                            fid.cell_ok_px, fid.cell_fail_px)))
+                            d.cell_ok_px, d.cell_fail_px)))
         return 1.0 - keep
-    keep = ((1 - ramp(blur_px, fid.blur_ok_px, fid.blur_fail_px))
-            * (1 - ramp(view_angle_rad, fid.view_angle_ok_rad, fid.view_angle_fail_rad))
-            * (1 - ramp(range_m, fid.range_ok_m, fid.range_fail_m)))
+    keep = ((1 - ramp(blur_px, d.blur_ok_px, d.blur_fail_px))
+            * (1 - ramp(view_angle_rad, d.view_angle_ok_rad, d.view_angle_fail_rad))
+            * (1 - ramp(range_m, d.range_ok_m, d.range_fail_m)))
     return 1.0 - keep
 
 
@@ -298,13 +334,13 @@ def pose_std(range_m, abc: tuple):
     return a + b * r + c * r * r
 
 
-def calibrated_pose_error(normal, range_m, fid: Fidelity, R_believed, R_camera, rel_world):
+def calibrated_pose_error(normal, range_m, pose: TagPose, R_believed, R_camera, rel_world):
     """Tag pose calibrated: the solved tag position's error, world frame (N, 3).  In the misaligned camera's
     frame (body axes: x along the optical axis) the solved centre is the true one plus pose_std's
     depth std along x and lateral std along y and z times `normal` (N, 3) ~ N(0, 1); it is rotated
     to the world with the attitude the estimator believes (as tag_pose_error)."""
     c_cam = np.einsum("nji,nj->ni", R_camera, rel_world)
-    std = np.stack([pose_std(range_m, fid.pose_std_depth_abc)] + [pose_std(range_m, fid.pose_std_lateral_abc)] * 2, -1)
+    std = np.stack([pose_std(range_m, pose.std_depth_abc)] + [pose_std(range_m, pose.std_lateral_abc)] * 2, -1)
     return np.einsum("nij,nj->ni", R_believed, c_cam + std * normal) - rel_world
 
 

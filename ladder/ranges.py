@@ -58,24 +58,26 @@ class Ranges:
         at = lambda lo_hi, x: lo_hi[0] + (lo_hi[1] - lo_hi[0]) * x
         rate = self.detection_rates_hz[min(int(u[4] * len(self.detection_rates_hz)), len(self.detection_rates_hz) - 1)]
         return fd.Fidelity(
-            tau_attitude_s=float(at(self.tau_attitude_s, u[0])), tau_thrust_s=float(at(self.tau_thrust_s, u[1])),
-            hover_thrust_error=float(at(self.hover_thrust_error, u[2])),
-            latency_s=round(float(at(self.latency_s, u[3])) / 0.01) * 0.01, detection_rate_hz=float(rate),
-            wind_mean_mps=float(at(self.wind_mean_mps, u[5])), gust_sigma_mps=float(at(self.gust_sigma_mps, u[6])),
-            gust_tau_s=float(at(self.gust_tau_s, u[7])), odometry_noise_mps=float(at(self.odometry_noise_mps, u[8])),
-            odometry_bias_walk_mps_sqrt_s=float(at(self.odometry_bias_walk_mps_sqrt_s, u[9])),
-            camera_misalignment_rad=float(at(self.camera_misalignment_rad, u[10])),
-            pose_noise_calibrated=True, flight_dropout=True, dropout_calibrated=True)
+            perception=fd.Perception(latency_s=round(float(at(self.latency_s, u[3])) / 0.01) * 0.01,
+                                     detection_rate_hz=float(rate)),
+            odometry=fd.Odometry(noise_mps=float(at(self.odometry_noise_mps, u[8])),
+                                 bias_walk_mps_sqrt_s=float(at(self.odometry_bias_walk_mps_sqrt_s, u[9]))),
+            wind=fd.Wind(mean_mps=float(at(self.wind_mean_mps, u[5])),
+                         gust_sigma_mps=float(at(self.gust_sigma_mps, u[6])), gust_tau_s=float(at(self.gust_tau_s, u[7]))),
+            autopilot=fd.Autopilot(tau_attitude_s=float(at(self.tau_attitude_s, u[0])),
+                                   tau_thrust_s=float(at(self.tau_thrust_s, u[1])),
+                                   hover_thrust_error=float(at(self.hover_thrust_error, u[2]))),
+            tag_pose=fd.TagPose(misalignment_rad=float(at(self.camera_misalignment_rad, u[10])), calibrated=True),
+            dropout=fd.Dropout(flight=True, calibrated=True))
 
     def candidates(self) -> tuple:
         """The corners a draw can reach that a check of the whole range needs: the lowest and highest
         of every range (World checks what an airframe or a detector could not fly)."""
-        lo = fd.Fidelity(tau_attitude_s=self.tau_attitude_s[0], hover_thrust_error=self.hover_thrust_error[0],
-                         wind_mean_mps=self.wind_mean_mps[0], gust_sigma_mps=self.gust_sigma_mps[0],
-                         camera_misalignment_rad=self.camera_misalignment_rad[0], flight_dropout=True)
-        hi = fd.Fidelity(tau_attitude_s=self.tau_attitude_s[1], hover_thrust_error=self.hover_thrust_error[1],
-                         wind_mean_mps=self.wind_mean_mps[1], gust_sigma_mps=self.gust_sigma_mps[1],
-                         camera_misalignment_rad=self.camera_misalignment_rad[1], flight_dropout=True)
+        lo, hi = (fd.Fidelity(wind=fd.Wind(mean_mps=self.wind_mean_mps[i], gust_sigma_mps=self.gust_sigma_mps[i]),
+                              autopilot=fd.Autopilot(tau_attitude_s=self.tau_attitude_s[i],
+                                                     hover_thrust_error=self.hover_thrust_error[i]),
+                              tag_pose=fd.TagPose(misalignment_rad=self.camera_misalignment_rad[i]),
+                              dropout=fd.Dropout(flight=True)) for i in (0, 1))
         return lo, hi
 
 

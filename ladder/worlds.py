@@ -46,25 +46,25 @@ class Perturbations:
         self.m = int(self.keys.max()) + 1
         k = self.keys
         # wind: the mean in a random (or given) horizontal direction, gusts started stationary
-        theta = self.rng["wind"].uniform(0, 2 * np.pi, self.m)[k] if fid.wind_direction_rad is None \
-            else np.full(n, fid.wind_direction_rad)
-        self.wind_mean = fid.wind_mean_mps * np.stack([np.cos(theta), np.sin(theta), np.zeros(n)], -1)   # (N, 3)
-        self.gust_sigma = fid.gust_sigma_mps * np.array([1.0, 1.0, fid.gust_vertical_ratio])
+        theta = self.rng["wind"].uniform(0, 2 * np.pi, self.m)[k] if fid.wind.direction_rad is None \
+            else np.full(n, fid.wind.direction_rad)
+        self.wind_mean = fid.wind.mean_mps * np.stack([np.cos(theta), np.sin(theta), np.zeros(n)], -1)   # (N, 3)
+        self.gust_sigma = fid.wind.gust_sigma_mps * np.array([1.0, 1.0, fid.wind.gust_vertical_ratio])
         self.gust = self.gust_sigma * self.rng["wind"].standard_normal((self.m, 3))[k]                   # (N, 3)
         # odometry: the bias starts at zero and walks
         self.odometry_bias = np.zeros((n, 3))
         # autopilot: the true thrust per commanded, 1 +- the hover-thrust error, 1 +- error, the sign per episode
         sign = np.where(self.rng["autopilot"].random(self.m) < 0.5, -1.0, 1.0)[k]
-        self.thrust_gain = 1.0 + fid.hover_thrust_error * sign if fid.hover_thrust_error else None
+        self.thrust_gain = 1.0 + fid.autopilot.hover_thrust_error * sign if fid.autopilot.hover_thrust_error else None
         # tag pose: the camera's attitude offset, a fixed small rotation about a random axis (as Euler offsets)
         axis = self.rng["tag_pose"].standard_normal((self.m, 3))[k]
-        self.misalignment = fid.camera_misalignment_rad * axis / np.linalg.norm(axis, axis=1, keepdims=True)
+        self.misalignment = fid.tag_pose.misalignment_rad * axis / np.linalg.norm(axis, axis=1, keepdims=True)
         # a real detector's pixel noise: one word for the batch, seeding each episode's frames
         self.camera_word = int(self.rng["camera"].integers(2 ** 62)) if detector else 0
 
     @property
     def has_wind(self) -> bool:
-        return bool(self.fid.wind_mean_mps or self.fid.gust_sigma_mps)
+        return bool(self.fid.wind.mean_mps or self.fid.wind.gust_sigma_mps)
 
     def wind_accel(self, quad_cfg: QuadConfig) -> np.ndarray | None:
         """The wind's acceleration through the drag, (k_d/m) w, world frame (N, 3); None without wind."""
@@ -75,28 +75,29 @@ class Perturbations:
     def advance(self) -> None:
         """One control step of the gust and the odometry bias (their draws are made with or without them)."""
         f, dt = self.fid, self.dt_s
-        if f.gust_sigma_mps:
-            self.gust = fd.ou_step(self.gust, self.gust_sigma, f.gust_tau_s, dt, self._normal("wind", 3))
-        if f.odometry_bias_walk_mps_sqrt_s:
-            self.odometry_bias = self.odometry_bias + f.odometry_bias_walk_mps_sqrt_s * np.sqrt(dt) * \
+        if f.wind.gust_sigma_mps:
+            self.gust = fd.ou_step(self.gust, self.gust_sigma, f.wind.gust_tau_s, dt, self._normal("wind", 3))
+        if f.odometry.bias_walk_mps_sqrt_s:
+            self.odometry_bias = self.odometry_bias + f.odometry.bias_walk_mps_sqrt_s * np.sqrt(dt) * \
                 self._normal("odometry", 3)
 
     def odometry(self, v_true: np.ndarray) -> np.ndarray:
         """The UAV's velocity as its odometry reports it, (N, 3): truth + bias + white noise."""
-        if not (self.fid.odometry_noise_mps or self.fid.odometry_bias_walk_mps_sqrt_s):
+        if not (self.fid.odometry.noise_mps or self.fid.odometry.bias_walk_mps_sqrt_s):
             return v_true
-        return v_true + self.odometry_bias + self.fid.odometry_noise_mps * self._normal("odometry", 3)
+        return v_true + self.odometry_bias + self.fid.odometry.noise_mps * self._normal("odometry", 3)
 
     def frame_due(self, step: int) -> bool:
         """A camera frame at this control step (the detection rate), unless the camera is blind then."""
-        return step % fd.frame_period_steps(self.fid.detection_rate_hz, self.dt_s) == 0 and not fd.blind(
-            step, self.fid.blink_period_s, self.fid.blink_off_s, self.dt_s)
+        return step % fd.frame_period_steps(self.fid.perception.detection_rate_hz, self.dt_s) == 0 and not fd.blind(
+            step, self.fid.perception.blink_period_s, self.fid.perception.blink_off_s, self.dt_s)
 
     def flight_miss(self, body_rate_radps, view_angle_rad, range_m, focal_px: float,
                     tag_side_m: float = CameraConfig.tag_side_m) -> np.ndarray:
         """Dropout: which frames the flight makes miss, (N,) bool."""
         u = self.rng["dropout"].random(self.m)[self.keys]
-        return u < fd.flight_miss_probability(body_rate_radps, view_angle_rad, range_m, self.fid, focal_px, tag_side_m)
+        return u < fd.flight_miss_probability(body_rate_radps, view_angle_rad, range_m, self.fid.dropout, focal_px,
+                                            tag_side_m)
 
     def pose_normal(self) -> np.ndarray:
         """Tag pose calibrated: the N(0, 1) draws of the pose error, (N, 3)."""
@@ -108,7 +109,7 @@ class Perturbations:
         return np.stack([np.full(self.n, self.camera_word), self.keys, np.full(self.n, step)], -1)
 
     def corner_noise(self) -> np.ndarray:
-        return self.fid.corner_noise_px * self._normal("tag_pose", 4, 2)
+        return self.fid.tag_pose.corner_noise_px * self._normal("tag_pose", 4, 2)
 
     def _normal(self, stream: str, *shape) -> np.ndarray:
         return self.rng[stream].standard_normal((self.m, *shape))[self.keys]
@@ -128,12 +129,15 @@ class World:
         fids = fidelity.candidates() if hasattr(fidelity, "candidates") else (fidelity,)
         if detector is not None:
             for fid in fids:
-                clash = {k: getattr(fid, k) for k in ("corner_noise_px", "camera_misalignment_rad",
-                                                       "pose_noise_calibrated", "flight_dropout") if getattr(fid, k)}
+                clash = {k: v for k, v in (("tag_pose.corner_noise_px", fid.tag_pose.corner_noise_px),
+                                           ("tag_pose.misalignment_rad", fid.tag_pose.misalignment_rad),
+                                           ("tag_pose.calibrated", fid.tag_pose.calibrated),
+                                           ("dropout.flight", fid.dropout.flight)) if v}
                 if clash:
                     raise ValueError(f"a real detector replaces the tag pose model and the flight's misses: set "
                                      f"{', '.join(f'{k}={v!r}' for k, v in clash.items())} to its default")
-        if airframe is not None and any(f.wind_mean_mps or f.gust_sigma_mps or f.hover_thrust_error for f in fids):
+        if airframe is not None and any(f.wind.mean_mps or f.wind.gust_sigma_mps or f.autopilot.hover_thrust_error
+                                        for f in fids):
             raise ValueError(f"world {name!r}: another airframe flies without the model's wind and thrust error")
 
     @property
@@ -168,7 +172,8 @@ class World:
         """This world with a camera that sees nothing for off_s of every period_s (a test protocol's reading)."""
         if not isinstance(self.fidelity, fd.Fidelity):
             raise ValueError(f"a blinking camera needs one world, not the world drawn per batch {self.name!r}")
-        out = World(dataclasses.replace(self.fidelity, blink_period_s=period_s, blink_off_s=off_s), self.name,
+        blind = dataclasses.replace(self.fidelity.perception, blink_period_s=period_s, blink_off_s=off_s)
+        out = World(dataclasses.replace(self.fidelity, perception=blind), self.name,
                     None, self.detector)
         out._airframe, out._step = self._airframe, self._step
         return out
@@ -203,9 +208,9 @@ class PerturbedWorld:
         self.fid, self.n, self.dt_s, self.detector = fid, n, dt_s, detector
         self.airframe = qd.step if airframe is None else airframe
         self.perturb = Perturbations(fid, n, rngs, dt_s, keys, detector is not None)
-        self.plant_cfg = fid.plant(quad_cfg)                          # the autopilot's true lags
-        fd.frame_period_steps(fid.detection_rate_hz, dt_s)            # raises on a rate that does not divide
-        lag_steps, self.latency_substeps = fd.latency_split(fid.latency_s, dt_s, quad_cfg.physics_dt_s)
+        self.plant_cfg = fid.autopilot.plant(quad_cfg)                          # the autopilot's true lags
+        fd.frame_period_steps(fid.perception.detection_rate_hz, dt_s)            # raises on a rate that does not divide
+        lag_steps, self.latency_substeps = fd.latency_split(fid.perception.latency_s, dt_s, quad_cfg.physics_dt_s)
         # latency: commands in flight, oldest first; before the first frame the UAV hovers (zero command)
         self.commands = deque([np.zeros((n, 3))] * (lag_steps + 1), maxlen=lag_steps + 2)
 
@@ -249,7 +254,7 @@ class PerturbedWorld:
         rel = tag - q.pos
         if not p.frame_due(step):
             detected = np.zeros(self.n, bool)
-        if fid.flight_dropout:
+        if fid.dropout.flight:
             roll0, pitch0 = self.attitude_before                  # the attitude before this step's flight
             dist = np.sqrt(np.sum(rel * rel, axis=1))
             rate = np.sqrt(((q.roll - roll0) ** 2 + (q.pitch - pitch0) ** 2) / self.dt_s ** 2 + q.yaw_rate ** 2)
@@ -265,12 +270,12 @@ class PerturbedWorld:
                 tag_n = np.broadcast_to(tag, (self.n, 3))
                 noisy[due], seen[due] = self.detector(q.pos[due], q.roll[due], q.pitch[due], q.yaw[due], tag_n[due],
                                                       rates[due], q.vel[due], p.noise_seeds(step)[due], cam)
-        elif fid.pose_noise_calibrated:         # the tag pose by the detector's law, in place of the model's noise
+        elif fid.tag_pose.calibrated:         # the tag pose by the detector's law, in place of the model's noise
             (r, pt, y), R_camera = fd.camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)
-            err = fd.calibrated_pose_error(p.pose_normal(), np.sqrt(np.sum(rel * rel, axis=1)), fid,
+            err = fd.calibrated_pose_error(p.pose_normal(), np.sqrt(np.sum(rel * rel, axis=1)), fid.tag_pose,
                                            rotation_matrix(q.roll, q.pitch, q.yaw), R_camera, rel)
             noisy, seen = qd.to_heading(rel + err, q.yaw), tag_visible(q.pos, q.roll, q.pitch, q.yaw, tag, cam)
-        elif fid.corner_noise_px or fid.camera_misalignment_rad:
+        elif fid.tag_pose.corner_noise_px or fid.tag_pose.misalignment_rad:
             (r, pt, y), R_camera = fd.camera_attitude(q.roll, q.pitch, q.yaw, p.misalignment)
             pixels, _ = tag_corner_pixels(q.pos, r, pt, y, tag, cam)
             err = fd.tag_pose_error(pixels, p.corner_noise(), rotation_matrix(q.roll, q.pitch, q.yaw), R_camera,

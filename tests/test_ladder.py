@@ -172,7 +172,7 @@ def test_fidelity_delay_shifts_the_response_to_a_command_step_by_exactly_d(laten
     # is the nominal quad flown substep by substep with the command switched d later
     gains = ut.PDGains(kp=(0.0, 1.0, 1.0), kd=(0.0, 1.0, 1.0), kp_yaw=0.0)
     eps = sc.paper_test_episodes("fixed", 3, ut.EnvConfig())
-    env = ut.TrackingEnv(3, eps, pd_gains=gains, max_steps=10 ** 6, world=ladder.world(fd.Fidelity(latency_s=latency_s)))
+    env = ut.TrackingEnv(3, eps, pd_gains=gains, max_steps=10 ** 6, world=ladder.world(fd.Fidelity(fd.Perception(latency_s=latency_s))))
     y = _open_loop_y(env, step_at=5, steps=15, action_y=0.5)
     cfg, quad = qd.QuadConfig(), qd.QuadState.hover(eps.drone_start)
     switch = int(round((0.5 + latency_s) / 0.01))                       # substep at which the command arrives
@@ -188,12 +188,12 @@ def test_fidelity_delay_shifts_the_response_to_a_command_step_by_exactly_d(laten
     assert np.abs(y - undelayed).max() > 1e-3                            # the delay is really there
     if latency_s > 0.1:                                                  # the queue: a whole step of it
         whole = _open_loop_y(ut.TrackingEnv(3, eps, pd_gains=gains, max_steps=10 ** 6,
-                                            world=ladder.world(fd.Fidelity(latency_s=0.1))), 5, 15, 0.5)
+                                            world=ladder.world(fd.Fidelity(fd.Perception(latency_s=0.1)))), 5, 15, 0.5)
         np.testing.assert_allclose(whole[1:], undelayed[:-1], atol=1e-12)
 
 
 def test_fidelity_gust_has_its_stationary_sigma_and_correlation_time():
-    fid = fd.Fidelity(gust_sigma_mps=1.0, gust_tau_s=0.5)
+    fid = fd.Fidelity(wind=fd.Wind(gust_sigma_mps=1.0, gust_tau_s=0.5))
     p = worlds.Perturbations(fid, 4000, fd.generators((0,)), dt_s=0.1)
     w = []
     for _ in range(60):
@@ -210,7 +210,7 @@ def test_fidelity_gust_has_its_stationary_sigma_and_correlation_time():
 
 def test_fidelity_constant_wind_gives_the_pd_its_offset_a_over_kp_and_the_pid_removes_it():
     # wind 1.5 m/s along +y: a = (k_d/m) w = 0.2 x 1.5 = 0.3 m/s^2; at rest kp y + a = 0, so y = -a / kp
-    fid = fd.Fidelity(wind_mean_mps=1.5, wind_direction_rad=np.pi / 2)
+    fid = fd.Fidelity(wind=fd.Wind(mean_mps=1.5, direction_rad=np.pi / 2))
     eps = sc.paper_test_episodes("fixed", 16, ut.EnvConfig())
     offset = lambda policy: ut.evaluate(policy, eps, 300, seed=1, world=ladder.world(fid),
                                         record=True)["series"]["true_rel"][-50:, :, 0].mean()
@@ -222,31 +222,32 @@ def test_fidelity_constant_wind_gives_the_pd_its_offset_a_over_kp_and_the_pid_re
 
 def test_fidelity_odometry_bias_is_a_random_walk_with_variance_proportional_to_t():
     walk = 0.02                                                          # m/s per sqrt(s)
-    p = worlds.Perturbations(fd.Fidelity(odometry_bias_walk_mps_sqrt_s=walk), 8000, fd.generators((0,)), dt_s=0.1)
+    p = worlds.Perturbations(fd.Fidelity(odometry=fd.Odometry(bias_walk_mps_sqrt_s=walk)), 8000, fd.generators((0,)), dt_s=0.1)
     var = {}
     for k in range(1, 101):
         p.advance()
         var[k] = p.odometry_bias.var(axis=0).mean()
     for k in (10, 100):                                                  # t = 1 s, 10 s
         assert abs(var[k] / (walk ** 2 * 0.1 * k) - 1) < 0.05
-    noisy = worlds.Perturbations(fd.Fidelity(odometry_noise_mps=0.1), 8000, fd.generators((1,)), dt_s=0.1)
+    noisy = worlds.Perturbations(fd.Fidelity(odometry=fd.Odometry(noise_mps=0.1)), 8000, fd.generators((1,)), dt_s=0.1)
     assert abs((noisy.odometry(np.zeros((8000, 3))).std()) - 0.1) < 0.003
 
 
 def test_fidelity_dropout_rises_with_body_rate_as_stated():
-    fid, f_px = fd.Fidelity(flight_dropout=True), camera.CameraConfig().focal_px      # blur = f rate exposure
+    fid, f_px = fd.Fidelity(dropout=fd.Dropout(flight=True)), camera.CameraConfig().focal_px   # blur = f rate exposure
+    law = fid.dropout
     rate = np.array([0.5, 1.0, 3.0, 5.0, 10.0]) / (f_px * 0.01)        # blur 0.5 .. 10 px at 10 ms
-    p = fd.flight_miss_probability(rate, 0.0, 1.5, fid, f_px)
+    p = fd.flight_miss_probability(rate, 0.0, 1.5, law, f_px)
     np.testing.assert_allclose(p, [0.0, 0.0, 0.5, 1.0, 1.0], atol=1e-12)   # ramp from 1 px to 5 px
-    assert fd.flight_miss_probability(0.0, np.deg2rad(57.5), 1.5, fid, f_px) == pytest.approx(0.5)
-    assert fd.flight_miss_probability(0.0, 0.0, 3.75, fid, f_px) == pytest.approx(0.5)
+    assert fd.flight_miss_probability(0.0, np.deg2rad(57.5), 1.5, law, f_px) == pytest.approx(0.5)
+    assert fd.flight_miss_probability(0.0, 0.0, 3.75, law, f_px) == pytest.approx(0.5)
     pert = worlds.Perturbations(fid, 20000, fd.generators((0,)), dt_s=0.1)
     miss = pert.flight_miss(np.full(20000, rate[2]), np.zeros(20000), np.full(20000, 1.5), f_px)
     assert abs(miss.mean() - 0.5) < 0.015
 
 
 def test_fidelity_calibrated_dropout_is_the_detector_law_in_the_apparent_cell_and_the_blur_in_cells():
-    fid, cfg = fd.RUNGS["dropout_calibrated"], camera.CameraConfig()
+    fid, cfg = fd.RUNGS["dropout_calibrated"].dropout, camera.CameraConfig()
     f_px, L = cfg.focal_px, cfg.tag_side_m
     cell = lambda r, a=0.0: f_px * L / 8 / r * np.cos(a)                   # one of the 8 x 8 cells, px
     assert fd.apparent_cell_px(2.0, np.deg2rad(60), f_px, L) == pytest.approx(cell(2.0, np.deg2rad(60)))
@@ -266,25 +267,26 @@ def test_fidelity_calibrated_dropout_is_the_detector_law_in_the_apparent_cell_an
     # at 3 m the cell is half as wide: the same body rate is twice the cells, missed for sure
     assert fd.flight_miss_probability(rate, 0.0, 3.0, fid, f_px, L) == 1.0
     # today's ramps are unchanged by the flag's default: 3 px blur is half way from 1 to 5 px
-    assert fd.flight_miss_probability(3.0 / (f_px * 0.01), 0.0, 1.5, fd.RUNGS["dropout_flight"], f_px) == 0.5
+    assert fd.flight_miss_probability(3.0 / (f_px * 0.01), 0.0, 1.5, fd.RUNGS["dropout_flight"].dropout, f_px) == 0.5
 
 
 def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
-    fid = fd.RUNGS["tag_pose_calibrated"]
-    a, b, c = fid.pose_std_depth_abc
-    assert fd.pose_std(1.5, fid.pose_std_depth_abc) == pytest.approx(a + 1.5 * b + 2.25 * c)
+    rung = fd.RUNGS["tag_pose_calibrated"]
+    fid = rung.tag_pose
+    a, b, c = fid.std_depth_abc
+    assert fd.pose_std(1.5, fid.std_depth_abc) == pytest.approx(a + 1.5 * b + 2.25 * c)
     # the fit's values the docs quote: depth 3.1 / 13.9 mm at 1.5 / 3 m, lateral 1.6 mm at 5 m
-    assert fd.pose_std([1.5, 3.0], fid.pose_std_depth_abc) == pytest.approx([3.10e-3, 1.392e-2], rel=1e-3)
-    assert fd.pose_std(5.0, fid.pose_std_lateral_abc) == pytest.approx(1.644e-3, rel=1e-3)
+    assert fd.pose_std([1.5, 3.0], fid.std_depth_abc) == pytest.approx([3.10e-3, 1.392e-2], rel=1e-3)
+    assert fd.pose_std(5.0, fid.std_lateral_abc) == pytest.approx(1.644e-3, rel=1e-3)
     n = 3
     R = qd.rotation_matrix(np.zeros(n), np.zeros(n), np.array([0.0, np.pi / 2, 0.3]))
     rel = np.einsum("nij,j->ni", R, [1.5, 0.0, 0.0])                       # the tag 1.5 m along each optical axis
     err = fd.calibrated_pose_error(np.tile([1.0, 0.0, 0.0], (n, 1)), np.full(n, 1.5), fid, R, R, rel)
     # a unit draw along x is one depth std along the optical axis, in the world
-    np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [fd.pose_std(1.5, fid.pose_std_depth_abc), 0, 0]),
+    np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [fd.pose_std(1.5, fid.std_depth_abc), 0, 0]),
                                atol=1e-15)
     err = fd.calibrated_pose_error(np.tile([0.0, 0.0, 1.0], (n, 1)), np.full(n, 3.0), fid, R, R, rel)
-    np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [0, 0, fd.pose_std(3.0, fid.pose_std_lateral_abc)]),
+    np.testing.assert_allclose(err, np.einsum("nij,j->ni", R, [0, 0, fd.pose_std(3.0, fid.std_lateral_abc)]),
                                atol=1e-15)
     # a misaligned camera and no noise: the error is the misalignment's, as R5's solver-based error gives it
     pos, tag = np.zeros((n, 3)) + [0.0, 0.0, 1.0], rel + [0.0, 0.0, 1.0]
@@ -298,7 +300,7 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
     assert np.abs(mine).max() > 0.01                                       # 1 deg at 1.5 m: > 1 cm
     # in the world: the measured pose's error has the fitted stds (no model noise on top), depth along x head-on
     n, cam_cfg = 4000, camera.CameraConfig(dropout_rate=0.0)                 # no channel misses
-    world = ladder.world(dataclasses.replace(fid, camera_misalignment_rad=0.0)).build(n, fd.generators((3,)), 0.1, qd.QuadConfig())
+    world = ladder.world(dataclasses.replace(rung, tag_pose=dataclasses.replace(fid, misalignment_rad=0.0))).build(n, fd.generators((3,)), 0.1, qd.QuadConfig())
     tag, yaw = np.array([0.0, 0.0, 1.0]), 0.7                           # facing the tag along heading x, yawed
     start = qd.QuadState.hover(np.tile(tag - 1.5 * np.array([np.cos(yaw), np.sin(yaw), 0.0]), (n, 1)))
     start.yaw[:] = yaw
@@ -306,19 +308,19 @@ def test_fidelity_calibrated_pose_error_is_the_fitted_std_in_the_camera_frame():
     meas, detected = world.camera_frame(camera.TagDetector(n, cam_cfg, np.random.default_rng(0)), quad, tag, 1)
     assert detected.all()
     std = (meas - qd.to_heading(tag - quad.pos, quad.yaw)).std(axis=0)
-    np.testing.assert_allclose(std, [fd.pose_std(1.5, fid.pose_std_depth_abc)] + [fd.pose_std(1.5, fid.pose_std_lateral_abc)] * 2,
+    np.testing.assert_allclose(std, [fd.pose_std(1.5, fid.std_depth_abc)] + [fd.pose_std(1.5, fid.std_lateral_abc)] * 2,
                                rtol=0.05)
 
 
 def test_fidelity_refuses_a_pose_model_the_calibrated_law_or_a_real_detector_would_ignore():
     build = lambda f: ladder.world(f).build(2, fd.generators((1,)), 0.1, qd.QuadConfig())
     with pytest.raises(ValueError, match="corner_noise_px=0.5"):
-        fd.Fidelity(pose_noise_calibrated=True, corner_noise_px=0.5)
-    with pytest.raises(ValueError, match="flight_dropout=True"):
-        fd.Fidelity(dropout_calibrated=True)
+        fd.TagPose(calibrated=True, corner_noise_px=0.5)
+    with pytest.raises(ValueError, match="flight=True"):
+        fd.Dropout(calibrated=True)
     with pytest.raises(ValueError, match=r"a real detector replaces the tag pose model and the flight's misses: set "
-                                         r"camera_misalignment_rad=0.01"):
-        ladder.World(fd.Fidelity(camera_misalignment_rad=0.01), "mine", detector=lambda *a: None)
+                                         r"tag_pose.misalignment_rad=0.01"):
+        ladder.World(fd.Fidelity(tag_pose=fd.TagPose(misalignment_rad=0.01)), "mine", detector=lambda *a: None)
     with pytest.raises(ValueError, match="another airframe flies without the model's wind and thrust error"):
         ladder.World(fd.RUNGS["wind_1.0"], "mine", airframe=lambda: qd.step)
     assert isinstance(build(fd.RUNGS["tag_pose_calibrated"]), worlds.PerturbedWorld)   # misalignment is the law's own
@@ -326,9 +328,9 @@ def test_fidelity_refuses_a_pose_model_the_calibrated_law_or_a_real_detector_wou
 
 def test_fidelity_calibrated_constants_are_the_committed_fit_of_the_detector_grid():
     fit = json.loads((HERE / "results" / "realparts" / "detector_fit.json").read_text())
-    f = fd.Fidelity()
-    np.testing.assert_allclose(f.pose_std_lateral_abc, fit["lateral_std_m_abc"], rtol=5e-3)
-    np.testing.assert_allclose(f.pose_std_depth_abc, fit["depth_std_m_abc"], rtol=5e-3)
+    pose, f = fd.TagPose(), fd.Dropout()
+    np.testing.assert_allclose(pose.std_lateral_abc, fit["lateral_std_m_abc"], rtol=5e-3)
+    np.testing.assert_allclose(pose.std_depth_abc, fit["depth_std_m_abc"], rtol=5e-3)
     np.testing.assert_allclose((f.cell_ok_px, f.cell_fail_px), fit["apparent_cell_ok_fail_px"], rtol=5e-3)
     np.testing.assert_allclose((f.blur_ok_cells, f.blur_fail_cells), fit["blur_ok_fail_cells_with_apparent_cell"],
                                rtol=5e-3)
@@ -338,21 +340,22 @@ def test_fidelity_new_rungs_leave_the_randomised_arm_and_the_old_rungs_as_commit
     # the committed randomised arm drew from these 20 rungs; a rung added later must not join its draw
     old = [*fd.RANDOMISED.rungs, "realistic"]
     assert list(fd.RUNGS)[:21] == old
-    new_fields = [f.name for f in dataclasses.fields(fd.Fidelity) if f.name.endswith("_calibrated")
-                  or f.name in ("pose_std_lateral_abc", "pose_std_depth_abc", "cell_ok_px", "cell_fail_px",
-                                "blur_ok_cells", "blur_fail_cells")]
-    assert len(new_fields) == 8 and all(getattr(fd.RUNGS[r], f) == getattr(fd.NOMINAL, f) for r in old for f in new_fields)
+    new_fields = [("tag_pose", f) for f in ("calibrated", "std_lateral_abc", "std_depth_abc")] + \
+        [("dropout", f) for f in ("calibrated", "cell_ok_px", "cell_fail_px", "blur_ok_cells", "blur_fail_cells")]
+    value = lambda fid, family, f: getattr(getattr(fid, family), f)
+    assert all(value(fd.RUNGS[r], *nf) == value(fd.NOMINAL, *nf) for r in old for nf in new_fields)
     assert fd.RANDOMISED.rungs == ("nominal", "latency_50ms", "latency_100ms", "latency_150ms", "rate_5hz", "rate_2hz",
                                    "odometry_0.01", "odometry_0.05", "odometry_0.1", "wind_0.5", "wind_1.0", "wind_1.5",
                                    "autopilot_0.1", "autopilot_0.2", "autopilot_0.3", "tag_pose_0.3", "tag_pose_0.5",
                                    "tag_pose_1.0", "dropout_flight", "dropout_flight_slow")
-    assert fd.RUNGS["autopilot_0.5"] == fd.Fidelity(tau_attitude_s=0.5)   # the stock autopilot's lag alone
+    assert fd.RUNGS["autopilot_0.5"] == fd.Fidelity(autopilot=fd.Autopilot(tau_attitude_s=0.5))   # the stock autopilot's lag alone
     lags = json.loads((HERE / "results" / "realparts" / "engine_lags.json").read_text())
-    assert round(lags["roll_lag_s"]["stock"], 1) == fd.RUNGS["autopilot_0.5"].tau_attitude_s   # as measured
+    assert round(lags["roll_lag_s"]["stock"], 1) == fd.RUNGS["autopilot_0.5"].autopilot.tau_attitude_s   # as measured
     assert fd.LADDER["autopilot"][-1] == "autopilot_0.5"
     calibrated = fd.RUNGS["realistic_calibrated"]
-    assert dataclasses.replace(calibrated, pose_noise_calibrated=False, dropout_calibrated=False,
-                               corner_noise_px=fd.MIDDLE["corner_noise_px"]) == fd.RUNGS["realistic"]
+    assert dataclasses.replace(calibrated, tag_pose=fd.REALISTIC.tag_pose,
+                               dropout=dataclasses.replace(calibrated.dropout, calibrated=False)) == fd.RUNGS["realistic"]
+    assert calibrated.tag_pose == fd.TagPose(misalignment_rad=fd.REALISTIC.tag_pose.misalignment_rad, calibrated=True)
 
 
 def test_camera_another_detectors_frame_through_channel_and_hold_keeps_the_channel_misses():
@@ -417,7 +420,7 @@ def test_fidelity_bad_rung_names_the_value_and_the_rungs():
         paper_tests.score(lambda s, O: np.zeros((len(s), 2)), 2, fidelity="lat_100")
     with pytest.raises(ValueError, match="multiple of the 0.01 s"):
         ut.TrackingEnv(1, sc.paper_test_episodes("fixed", 1, ut.EnvConfig()),
-                       world=ladder.world(fd.Fidelity(latency_s=0.055))).reset(seed=0)
+                       world=ladder.world(fd.Fidelity(fd.Perception(latency_s=0.055)))).reset(seed=0)
 
 
 def test_fidelity_world_is_the_nominal_one_when_the_rung_is_and_draws_nothing_for_it():
@@ -446,19 +449,20 @@ def test_fidelity_action_history_appends_the_last_actions_newest_first():
 def test_ranges_draw_is_the_hand_computed_world_of_a_seeded_generator():
     u = np.random.default_rng(7).random(11)               # the 11 uniforms a draw takes, in the fields' order
     f = ranges.Ranges().draw(np.random.default_rng(7))
-    assert f.tau_attitude_s == pytest.approx(0.15 + 0.35 * u[0]) and f.tau_thrust_s == pytest.approx(0.05 + 0.05 * u[1])
-    assert f.hover_thrust_error == pytest.approx(0.1 * u[2])
-    assert f.latency_s == pytest.approx(round(15 * u[3]) * 0.01)          # whole 10 ms substeps, 0-150 ms
-    assert f.detection_rate_hz == (10.0 if u[4] < 0.5 else 5.0)
-    assert (f.wind_mean_mps, f.gust_sigma_mps) == pytest.approx((1.5 * u[5], 1.5 * u[6]))
-    assert f.gust_tau_s == pytest.approx(0.3 + 0.7 * u[7])
-    assert (f.odometry_noise_mps, f.odometry_bias_walk_mps_sqrt_s) == pytest.approx((0.1 * u[8], 0.02 * u[9]))
-    assert f.camera_misalignment_rad == pytest.approx(np.deg2rad(1.0) * u[10])
-    assert f.pose_noise_calibrated and f.flight_dropout and f.dropout_calibrated         # the calibrated laws on
+    ap, pe, wi, od = f.autopilot, f.perception, f.wind, f.odometry
+    assert ap.tau_attitude_s == pytest.approx(0.15 + 0.35 * u[0]) and ap.tau_thrust_s == pytest.approx(0.05 + 0.05 * u[1])
+    assert ap.hover_thrust_error == pytest.approx(0.1 * u[2])
+    assert pe.latency_s == pytest.approx(round(15 * u[3]) * 0.01)          # whole 10 ms substeps, 0-150 ms
+    assert pe.detection_rate_hz == (10.0 if u[4] < 0.5 else 5.0)
+    assert (wi.mean_mps, wi.gust_sigma_mps) == pytest.approx((1.5 * u[5], 1.5 * u[6]))
+    assert wi.gust_tau_s == pytest.approx(0.3 + 0.7 * u[7])
+    assert (od.noise_mps, od.bias_walk_mps_sqrt_s) == pytest.approx((0.1 * u[8], 0.02 * u[9]))
+    assert f.tag_pose.misalignment_rad == pytest.approx(np.deg2rad(1.0) * u[10])
+    assert f.tag_pose.calibrated and f.dropout.flight and f.dropout.calibrated         # the calibrated laws on
     # a degenerate range draws its one value; the latency is a whole number of substeps
     one = ranges.Ranges(tau_attitude_s=(0.3, 0.3), latency_s=(0.03, 0.03), detection_rates_hz=(5.0,))
     g = one.draw(np.random.default_rng(1))
-    assert (g.tau_attitude_s, g.latency_s, g.detection_rate_hz) == (0.3, pytest.approx(0.03), 5.0)
+    assert (g.autopilot.tau_attitude_s, g.perception.latency_s, g.perception.detection_rate_hz) == (0.3, pytest.approx(0.03), 5.0)
     with pytest.raises(ValueError, match=r"Ranges.latency_s must be a \(low, high\) pair with 0 <= low <= high, got \(0.2, 0.1\)"):
         ranges.Ranges(latency_s=(0.2, 0.1))
 
@@ -481,7 +485,7 @@ def test_ranges_world_draws_one_world_per_episode_key_whoever_flies_beside_it():
     assert not np.allclose(one, ut.evaluate(pd, eps, 40, seed=5, draw_keys=np.arange(3))["E"])   # not the paper's
     # the range reaches its worlds: the attitude lag a draw gives is the lag the episode's airframe flies
     mixed = w.build(2, fd.generators((3,)), 0.1, cfg)
-    assert [g.plant_cfg.tau_attitude_s for _, g in mixed.groups] == [f.tau_attitude_s for f in mixed.fidelities]
+    assert [g.plant_cfg.tau_attitude_s for _, g in mixed.groups] == [f.autopilot.tau_attitude_s for f in mixed.fidelities]
 
 
 # =============================================================================
