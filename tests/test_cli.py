@@ -242,7 +242,12 @@ def test_run_experiments_ctrl_c_is_one_line_exit_130_and_resumes(quick_run, tmp_
     assert p.returncode == 130, stderr
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and "rerun the same command to resume" in lines[0] and "Traceback" not in stderr, stderr
-    assert live_processes_in_group(p.pid) == []                # no worker of that command is left running
+    # no worker of that command is left running: a process still exiting goes within moments (on a loaded
+    # machine, after the command itself), a leaked worker would still be there
+    deadline = time.monotonic() + 10
+    while live_processes_in_group(p.pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert live_processes_in_group(p.pid) == []
     assert not list(out.rglob(".*.tmp*"))
     done = run_cli("--quick", "--out", str(out))
     assert done.returncode == 0, done.stderr
