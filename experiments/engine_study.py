@@ -273,7 +273,7 @@ def retest_cells(out: Path = OUT) -> dict:
 
 
 def summary(out: Path = OUT) -> str:
-    files = sorted(out.glob("engine_*__*.csv"))
+    csvs = sorted(out.glob("engine_*__*.csv"))
     cells = retest_cells(out)
     keys = sorted({(lab, n) for _, lab, n in cells}, key=lambda k: (k[1], k[0] != "PD", k[0]))
     lags = json.loads((out / "engine_lags.json").read_text()) if (out / "engine_lags.json").exists() else None
@@ -281,7 +281,7 @@ def summary(out: Path = OUT) -> str:
               for p in sorted(out.glob("engine_*__*.timing.json"))}
     code = [Path(__file__), Path(eng.__file__), Path(qd.__file__), Path(ut.__file__), Path(paper_tests.__file__)]
     lines = ["# The point mass against a rigid-body engine (PyFlyt QuadX on PyBullet)", "",
-             provenance.inputs_line(code + files, out), "",
+             provenance.inputs_line(code + csvs, out), "",
              "Worlds: `pointmass` (quad_dynamics), `matched` (the engine with the point mass's attitude lag, thrust "
              "lag and linear drag as far as it allows), `stock` (the engine's own airframe, drag and attitude loop), "
              f"`pointmass_lag` (the point mass with the stock autopilot's {STOCK_LAG_S} s attitude lag: the lag's effect "
@@ -335,16 +335,21 @@ def summary(out: Path = OUT) -> str:
         lines += ["", "The point mass's rows against the committed rows of `results/paper/results.csv` (the same actors "
                   "and 32 episodes): largest |E| difference " + ", ".join(
                       f"{lab} {'–' if d is None else f'{d:.4f} cm'}" for lab, d in diffs.items()) + "."]
-    lines += ["", "## Cost", "", "| re-test | scenarios | episodes per scenario | wall time (s) | engine per control "
-              "step per UAV (ms) |", "| --- | --- | --- | --- | --- |"]
+    lines += ["", "## Cost", "", "Each row as the code of the commit that committed its timing made it (`git log` of its "
+              ".timing.json; a rerun of the re-test writes it anew); rows of different commits are not one code's "
+              "cost.", "",
+              "| re-test | scenarios | episodes per scenario | wall time (s) | engine per control step per UAV (ms) "
+              "| committed in |", "| --- | --- | --- | --- | --- | --- |"]
     for key, t in sorted(timing.items()):
         per = "–" if t["s_per_control_step_per_uav"] is None else f"{1000 * t['s_per_control_step_per_uav']:.2f}"
+        made = provenance.committed_in(out / f"engine_{key}.timing.json")
         lines.append(f"| {' '.join(key.split('__')[:2])} | {', '.join(t['scenarios'])} | {t['n_test']} | "
-                     f"{t['seconds']} | {per} |")
+                     f"{t['seconds']} | {per} | {made} |")
     bc = out / "engine_batch_cost.json"
     if bc.exists():
         c = json.loads(bc.read_text())
-        lines += ["", "One Aviary per batch or per episode (`cost`): " + "; ".join(
+        lines += ["", f"One Aviary per batch or per episode (`cost`, committed in {provenance.committed_in(bc)}): "
+                  + "; ".join(
             f"{n} UAV(s): build {v['build_s']} s, {v['ms_per_control_step_per_uav']} ms per control step per UAV"
             for n, v in c.items()) + ". The re-tests fly each scenario's episodes in one Aviary, 10 m apart."]
     lines += ["", f"A control step is 1/{eng.CONTROL_HZ} s (two {eng.PHYSICS_HZ} Hz physics steps); the times are "

@@ -95,6 +95,17 @@ def git_commit() -> str:
     return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
 
 
+def committed_in(path: Path) -> str:
+    """The short commit that last committed `path` (the code that made a result is the code of that
+    commit or before it), or "uncommitted" when git does not know it."""
+    try:
+        log = subprocess.run(["git", "log", "-1", "--format=%h", "--", str(Path(path).resolve())], cwd=REPO,
+                             capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        log = ""
+    return log or "uncommitted"
+
+
 def machine() -> dict:
     """The instruction-set path the run's arithmetic took. Float results are bit-identical only on the
     same path: numpy's SIMD kernels (sin, exp, reductions) and torch's CPU kernels differ in the last
