@@ -11,8 +11,8 @@ Prints one table and writes it to DIR/bench.json:
   (d) end-to-end training env-steps/s, one run on one core and two runs on two
       cores, and the share of wall time spent inside TD3 updates;
   (e) the range study's training setting (64-unit networks, the world "ranges", the last 16 states and
-      actions; experiments/range_study.py) against the paper's (256 units, nominal, no history): one
-      run's env steps/s each, in the same run;
+      actions; experiments/range_study.py) against the paper's (256 units, nominal, no history), and its
+      cost arm of 8 UAVs in lockstep with an update every 8 transitions: one run's env steps/s each;
 and the same (b)-(d) for the opt-in bfloat16 hidden layers (TD3Config.bf16_hidden),
 with the ceiling also from the bf16 matmul rate; that section only where the CPU multiplies
 bfloat16 natively (`native_bf16`), elsewhere it is skipped, saying so (without it a bf16 update is
@@ -120,17 +120,23 @@ def end_to_end(steps: int, bf16_hidden: bool = False, repeats: int = 1) -> dict:
     return {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
 
 
-def _setting_job(steps: int, hidden: int, world: str, history: int) -> float:
+def _setting_job(steps: int, hidden: int, world: str, history: int, vehicles: int = 1, update_every: int = 1,
+                 batch: int = 256) -> float:
     import ladder
     torch.set_num_threads(1)
-    tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps, fidelity=world)
+    tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps, fidelity=world,
+                         vehicles=vehicles, update_every=update_every)
     cfg = ut.EnvConfig(action_history=history, state_history=history)
     t = time.perf_counter()
-    trn.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(hidden=hidden), env_cfg=cfg, world=ladder.world(world))
+    trn.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(hidden=hidden, batch_size=batch), env_cfg=cfg,
+              world=ladder.world(world))
     return steps / (time.perf_counter() - t)
 
 
-SETTINGS = {"paper": (256, "nominal", 0), "range_study": (64, "ranges", 16)}   # (hidden units, world, k)
+# (hidden units, world, k, UAVs in lockstep, transitions per update, batch): the paper's setting, the range
+# study's design (experiments/range_study.py, CHOSEN) and its cheapest cost arm (8 UAVs, an update every 8)
+SETTINGS = {"paper": (256, "nominal", 0), "range_study": (64, "ranges", 16),
+            "range_study_n8u8": (64, "ranges", 16, 8, 8, 256)}
 
 
 def settings_end_to_end(steps: int, repeats: int = 1) -> dict:
@@ -142,6 +148,8 @@ def settings_end_to_end(steps: int, repeats: int = 1) -> dict:
                 got[name].append(pool.apply(_setting_job, (steps, *args)))
     out = {f"{name}_setting_steps_per_s": float(np.median(v)) for name, v in got.items()}
     out["range_study_vs_paper_setting"] = out["range_study_setting_steps_per_s"] / out["paper_setting_steps_per_s"]
+    out["range_study_n8u8_vs_range_study"] = (out["range_study_n8u8_setting_steps_per_s"]
+                                              / out["range_study_setting_steps_per_s"])
     say("    " + ", ".join(f"{k} {v:.2f}" for k, v in out.items()))
     return out
 

@@ -269,40 +269,28 @@ def answer(out: Path, worlds: list, arm: str = CHOSEN) -> list:
     return L + [""]
 
 
-def summary(out: Path = OUT) -> str:
-    """summary.md from the committed files: the arms, the learning curves, the claims table per held-out world."""
-    worlds = [w for w in HELD_OUT if (out / "worlds" / f"{w}.csv").exists()]
-    inputs = [Path(__file__), ROOT / "ladder" / "ranges.py", out / "tuned.json"] + \
-        [out / "worlds" / f"{w}.csv" for w in worlds]
-    L = ["# A tracker for a UAV known only as a range", "",
-         provenance.inputs_line(inputs, out / "summary.md"), "",
-         "Made by `python -m experiments.range_study summary` (experiments/range_study.py; decision 33). "
-         "Training distribution: `ladder.ranges.RANGES[\"ranges\"]` (docs/fidelity.md, \"Known only as a range\"). "
-         "Rivals: the PD and the PID tuned over the same range on the same validation draws (PD-range, PID-range), "
-         "the PID tuned in each held-out world (PID-ceiling), the frozen agent MLAE-F of results/paper20 "
-         "(trained in the nominal world). Verdicts: experiments.verdicts.judge, the grid's rule; "
-         "H holds (less error), ✗ does not hold, ≈ equivalent (±10 %), ? inconclusive.", ""]
-    tuned = json.loads((out / "tuned.json").read_text()) if (out / "tuned.json").exists() else {}
-    if tuned:
-        fmt = lambda g: ", ".join(f"{k} {v[-1] if isinstance(v, list) else v}" for k, v in g.items()
-                                  if k in ("kp", "ki", "kd"))
-        L += ["## The rivals tuned over the range", "",
-              f"PD-range: {fmt(tuned['PD-range']['gains'])} (objective: median episode error "
-              f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
-              f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
-    arms = [a for a in ARMS if arm_runs(a, out)]
+def _arms_section(out: Path) -> list:
+    """The arms: their settings, seeds, cost (TD3 updates, training time) and command; then the learning curves."""
+    L, arms = [], [a for a in ARMS if arm_runs(a, out)]
     if arms:
         L += ["## The arms", "",
               "Each arm is 64-unit networks (`--hidden 64`) trained in its world; seeds 0 and 1 of every arm are the "
-              "pilot that chose the design. Training time: the median over seeds of `train_wall_s` (meta.json), one "
-              "core each, two runs at once on this machine's two cores.", "",
-              "| arm | training | world | steps | seeds | training time (min) | command |", "| --- | --- | --- | --- | --- | --- | --- |"]
+              "pilot that chose the design. UAVs x K: UAVs flown in lockstep, a TD3 update every K transitions "
+              "(`--vehicles`, `--update-every`; 1 x 1 is Algorithm 1), B the minibatch. Training time: the median over "
+              "seeds of `train_wall_s` (meta.json), one core each, two or three runs at once on this machine's two "
+              "cores (`python run_experiments.py --bench`, section (e), times settings alone).", "",
+              "| arm | training | world | steps | UAVs x K, B | TD3 updates | seeds | training time (min) | command |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for a in arms:
-            runs = arm_runs(a, out)
-            walls = [json.loads((r / "meta.json").read_text()).get("train_wall_s") for r in runs]
-            wall = np.median([w for w in walls if w is not None]) / 60 if any(walls) else float("nan")
+            metas = [json.loads((r / "meta.json").read_text()) for r in arm_runs(a, out)]
+            walls = [m["train_wall_s"] for m in metas if m.get("train_wall_s") is not None]
+            wall = np.median(walls) / 60 if walls else float("nan")
+            tc, s = metas[0]["settings"]["train_cfg"], metas[0]["settings"]
+            setting = f"{tc.get('vehicles', 1)} x {tc.get('update_every', 1)}, {s.get('batch_size', 256)}"
+            updates = int(np.median([sum(m["updates_per_stage"]) for m in metas]))
             training, world, steps, _ = ARMS[a]
-            L.append(f"| {a} | {training} | {world} | {steps} | {len(runs)} | {wall:.1f} | `{arm_command(a)}` |")
+            L.append(f"| {a} | {training} | {world} | {steps} | {setting} | {updates} | {len(metas)} | {wall:.1f} | "
+                     f"`{arm_command(a)}` |")
         L.append("")
     got = curves(out)
     if got:
@@ -314,8 +302,12 @@ def summary(out: Path = OUT) -> str:
             L.append(f"| {name} | {len(val)} | {steps[-1]} | {np.median(val[:, -1]):.2f} | "
                      f"{100 * flatness(steps, val):+.1f} % |")
         L.append("")
-    L += answer(out, worlds)
-    L += ["## Claims over the held-out worlds", ""]
+    return L
+
+
+def _claims_section(out: Path, worlds: list) -> list:
+    """Per arm, the claims table over the held-out worlds flown so far."""
+    L = ["## Claims over the held-out worlds", ""]
     missing = [w for w in HELD_OUT if w not in worlds]
     for arm in sorted(ARMS):
         table, any_rows = [], False
@@ -343,6 +335,33 @@ def summary(out: Path = OUT) -> str:
               "| --- | --- | --- | --- | --- | --- | --- | --- |"] + table + [""]
     if missing:
         L += [f"Not yet flown: {', '.join(missing)} (`python -m experiments.range_study retest {' '.join(missing)}`).", ""]
+    return L
+
+
+def summary(out: Path = OUT) -> str:
+    """summary.md from the committed files: the arms, the learning curves, the claims table per held-out world."""
+    worlds = [w for w in HELD_OUT if (out / "worlds" / f"{w}.csv").exists()]
+    inputs = [Path(__file__), ROOT / "ladder" / "ranges.py", out / "tuned.json"] + \
+        [out / "worlds" / f"{w}.csv" for w in worlds]
+    L = ["# A tracker for a UAV known only as a range", "",
+         provenance.inputs_line(inputs, out / "summary.md"), "",
+         "Made by `python -m experiments.range_study summary` (experiments/range_study.py; decision 33). "
+         "Training distribution: `ladder.ranges.RANGES[\"ranges\"]` (docs/fidelity.md, \"Known only as a range\"). "
+         "Rivals: the PD and the PID tuned over the same range on the same validation draws (PD-range, PID-range), "
+         "the PID tuned in each held-out world (PID-ceiling), the frozen agent MLAE-F of results/paper20 "
+         "(trained in the nominal world). Verdicts: experiments.verdicts.judge, the grid's rule; "
+         "H holds (less error), ✗ does not hold, ≈ equivalent (±10 %), ? inconclusive.", ""]
+    tuned = json.loads((out / "tuned.json").read_text()) if (out / "tuned.json").exists() else {}
+    if tuned:
+        fmt = lambda g: ", ".join(f"{k} {v[-1] if isinstance(v, list) else v}" for k, v in g.items()
+                                  if k in ("kp", "ki", "kd"))
+        L += ["## The rivals tuned over the range", "",
+              f"PD-range: {fmt(tuned['PD-range']['gains'])} (objective: median episode error "
+              f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
+              f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
+    L += _arms_section(out)
+    L += answer(out, worlds)
+    L += _claims_section(out, worlds)
     text = "\n".join(L)
     (out / "summary.md").write_text(text)
     return text

@@ -42,6 +42,8 @@ ROOT = Path(__file__).resolve().parent.parent
     ({"stage_fractions": (0.5, 0.6, -0.1)}, ValueError, "TrainConfig.stage_fractions must be 3 finite non-negative "
                                                         "shares adding up to 1, got (0.5, 0.6, -0.1)"),
     ({"fidelity": 3}, TypeError, "TrainConfig.fidelity must be a world's name, got 3"),
+    ({"vehicles": 0}, ValueError, "TrainConfig.vehicles must be a positive integer, got 0"),
+    ({"update_every": 2.0}, TypeError, "TrainConfig.update_every must be a positive integer, got 2.0"),
 ])
 def test_train_config_refuses_a_bad_field_naming_it_and_the_value(fields, error, words):
     with pytest.raises(error, match=re.escape(words)):
@@ -88,6 +90,15 @@ def test_cli_refuses_a_non_finite_scale_before_creating_out(tmp_path, flag, valu
                         f"{flag}={value}"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and not out.exists()
     assert p.stderr == f"error: {flag} must be a finite positive number, got {value}\n"
+
+
+@pytest.mark.parametrize("flag", ["--vehicles", "--update-every", "--batch-size"])
+def test_cli_refuses_a_schedule_count_below_one_before_creating_out(tmp_path, flag):
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, str(ROOT / "run_experiments.py"), "--quick", "--no-report", "--out", str(out),
+                        flag, "0"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and not out.exists()
+    assert p.stderr == f"error: {flag} must be positive, got 0\n"
 
 
 @pytest.mark.parametrize("agent, training, seed, error, words", [
