@@ -65,7 +65,9 @@ ARMS = {   # arm -> (training, world trained in, steps, its other run_experiment
     "C-F-h16s16": ("F", RANGE, 100_000, f"--agent C {H16}"),                     # reward: classical
     # cost: N UAVs in lockstep, a TD3 update every K transitions, a batch of B (training.TrainConfig)
     "MLAE-F-h16s16-n8u8": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 8 --update-every 8"),
-    "MLAE-F-h16s16-n8u4-b512": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 8 --update-every 4 --batch-size 512"),
+    "MLAE-F-h16s16-n8u4": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 8 --update-every 4"),
+    "MLAE-F-h16s16-n8u4-b512": ("F", RANGE, 100_000,                                                 # pilot only
+                                f"--agent MLAE {H16} --vehicles 8 --update-every 4 --batch-size 512"),
     "MLAE-F-h16s16-n4u2": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 4 --update-every 2"),
 }
 CHOSEN = "MLAE-F-h16s16"
