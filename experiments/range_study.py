@@ -271,6 +271,33 @@ def answer(out: Path, worlds: list, arm: str = CHOSEN) -> list:
     return L + [""]
 
 
+def levers(out: Path, worlds: list) -> list:
+    """Every arm against the rivals in the inside worlds every arm flies (the cheap ones): in how many the goal
+    is met (2 of 3 scenarios, both axes), and how many of their scenarios it wins: the levers side by side."""
+    cheap = [w for w in worlds if w in INSIDE and w not in EXPENSIVE]
+    if not cheap:
+        return []
+    rows = {w: read_rows(out / "worlds" / f"{w}.csv") for w in cheap}
+    rivals = ("PID-range", "PD-range", "PID-ceiling", f"{FROZEN}-frozen")
+    L = ["## The levers side by side", "",
+         f"Every arm in the {len(cheap)} inside worlds every arm is flown in ({', '.join(cheap)}): the worlds where it "
+         "meets the goal against each rival (at least 2 of the 3 scenarios, both axes holding), and the scenarios it "
+         f"wins of the {3 * len(cheap)}.", "",
+         "| arm | seeds | " + " | ".join(f"vs {r}: worlds, scenarios" for r in rivals) + " |",
+         "| --- | --- | " + " | ".join("---" for _ in rivals) + " |"]
+    for arm in ARMS:
+        if not all(any(r["agent"] == arm for r in rows[w]) for w in cheap):
+            continue
+        v = {w: world_verdicts(rows[w], arm) for w in cheap}
+        seeds = len({r["seed"] for r in rows[cheap[0]] if r["agent"] == arm})
+        cells = []
+        for rival in rivals:
+            won = [scenario_wins(v[w], rival) for w in cheap]
+            cells.append(f"{sum(len(s) >= 2 for s in won)}, {sum(map(len, won))}")
+        L.append(f"| {arm} | {seeds} | " + " | ".join(cells) + " |")
+    return L + [""]
+
+
 def _arms_section(out: Path) -> list:
     """The arms: their settings, seeds, cost (TD3 updates, training time) and command; then the learning curves."""
     L, arms = [], [a for a in ARMS if arm_runs(a, out)]
@@ -363,6 +390,7 @@ def summary(out: Path = OUT) -> str:
               f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
     L += _arms_section(out)
     L += answer(out, worlds)
+    L += levers(out, worlds)
     L += _claims_section(out, worlds)
     text = "\n".join(L)
     (out / "summary.md").write_text(text)
