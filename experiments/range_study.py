@@ -298,6 +298,37 @@ def levers(out: Path, worlds: list) -> list:
     return L + [""]
 
 
+REWARD_PAIRS = (("CA-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "CA-F-h16s16"))
+
+
+def reward_claims(out: Path, worlds: list) -> list:
+    """The paper's reward lessons under the range: "achievement beats classical" (CA against C), and MLAE against
+    both, judged by the grid's rule per world, scenario and axis in every world both arms fly."""
+    L = ["## The rewards under the range", "",
+         "Each verdict cell: fixed Y Z, square Y Z, blinking Y Z, of the claim \"the first arm has less error\".", "",
+         "| world | " + " | ".join(f"{a} vs {b}" for a, b in REWARD_PAIRS) + " |",
+         "| --- | " + " | ".join("---" for _ in REWARD_PAIRS) + " |"]
+    any_world = False
+    for world in worlds:
+        rows = read_rows(out / "worlds" / f"{world}.csv")
+        have = {r["agent"] for r in rows}
+        if not all(a in have and b in have for a, b in REWARD_PAIRS):
+            continue
+        any_world, cells = True, verdicts.Cells(rows)
+        row = []
+        for a, b in REWARD_PAIRS:
+            marks = []
+            for s in sc.SCENARIOS:
+                for ax in ("y", "z"):
+                    c = claims.Claim(f"{a} has less {ax.upper()} error than {b} on the {s} test", "(ours) decision 33",
+                                     "less", ((a, "F", s, ax), (b, "F", s, ax)), ours=True)
+                    v = verdicts.judge(cells, c)
+                    marks.append(SYMBOL[v.verdict] if v else "·")
+            row.append(" ".join(marks))
+        L.append(f"| {world} | " + " | ".join(row) + " |")
+    return L + [""] if any_world else []
+
+
 def _arms_section(out: Path) -> list:
     """The arms: their settings, seeds, cost (TD3 updates, training time) and command; then the learning curves."""
     L, arms = [], [a for a in ARMS if arm_runs(a, out)]
@@ -391,6 +422,7 @@ def summary(out: Path = OUT) -> str:
     L += _arms_section(out)
     L += answer(out, worlds)
     L += levers(out, worlds)
+    L += reward_claims(out, worlds)
     L += _claims_section(out, worlds)
     text = "\n".join(L)
     (out / "summary.md").write_text(text)
