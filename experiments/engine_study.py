@@ -272,6 +272,29 @@ def retest_cells(out: Path = OUT) -> dict:
     return found
 
 
+def _cost_section(out: Path, timing: dict) -> list:
+    """The re-tests' cost, each row with the commit that committed its timing, and the batch cost."""
+    lines = []
+    lines += ["", "## Cost", "", "Each row as the code of the commit that committed its timing made it (`git log` of its "
+              ".timing.json; a rerun of the re-test writes it anew); rows of different commits are not one code's "
+              "cost.", "",
+              "| re-test | scenarios | episodes per scenario | wall time (s) | engine per control step per UAV (ms) "
+              "| committed in |", "| --- | --- | --- | --- | --- | --- |"]
+    for key, t in sorted(timing.items()):
+        per = "–" if t["s_per_control_step_per_uav"] is None else f"{1000 * t['s_per_control_step_per_uav']:.2f}"
+        made = provenance.committed_in(out / f"engine_{key}.timing.json")
+        lines.append(f"| {' '.join(key.split('__')[:2])} | {', '.join(t['scenarios'])} | {t['n_test']} | "
+                     f"{t['seconds']} | {per} | {made} |")
+    bc = out / "engine_batch_cost.json"
+    if bc.exists():
+        c = json.loads(bc.read_text())
+        lines += ["", f"One Aviary per batch or per episode (`cost`, committed in {provenance.committed_in(bc)}): "
+                  + "; ".join(
+            f"{n} UAV(s): build {v['build_s']} s, {v['ms_per_control_step_per_uav']} ms per control step per UAV"
+            for n, v in c.items()) + ". The re-tests fly each scenario's episodes in one Aviary, 10 m apart."]
+    return lines
+
+
 def summary(out: Path = OUT) -> str:
     csvs = sorted(out.glob("engine_*__*.csv"))
     cells = retest_cells(out)
@@ -335,23 +358,7 @@ def summary(out: Path = OUT) -> str:
         lines += ["", "The point mass's rows against the committed rows of `results/paper/results.csv` (the same actors "
                   "and 32 episodes): largest |E| difference " + ", ".join(
                       f"{lab} {'–' if d is None else f'{d:.4f} cm'}" for lab, d in diffs.items()) + "."]
-    lines += ["", "## Cost", "", "Each row as the code of the commit that committed its timing made it (`git log` of its "
-              ".timing.json; a rerun of the re-test writes it anew); rows of different commits are not one code's "
-              "cost.", "",
-              "| re-test | scenarios | episodes per scenario | wall time (s) | engine per control step per UAV (ms) "
-              "| committed in |", "| --- | --- | --- | --- | --- | --- |"]
-    for key, t in sorted(timing.items()):
-        per = "–" if t["s_per_control_step_per_uav"] is None else f"{1000 * t['s_per_control_step_per_uav']:.2f}"
-        made = provenance.committed_in(out / f"engine_{key}.timing.json")
-        lines.append(f"| {' '.join(key.split('__')[:2])} | {', '.join(t['scenarios'])} | {t['n_test']} | "
-                     f"{t['seconds']} | {per} | {made} |")
-    bc = out / "engine_batch_cost.json"
-    if bc.exists():
-        c = json.loads(bc.read_text())
-        lines += ["", f"One Aviary per batch or per episode (`cost`, committed in {provenance.committed_in(bc)}): "
-                  + "; ".join(
-            f"{n} UAV(s): build {v['build_s']} s, {v['ms_per_control_step_per_uav']} ms per control step per UAV"
-            for n, v in c.items()) + ". The re-tests fly each scenario's episodes in one Aviary, 10 m apart."]
+    lines += _cost_section(out, timing)
     lines += ["", f"A control step is 1/{eng.CONTROL_HZ} s (two {eng.PHYSICS_HZ} Hz physics steps); the times are "
               "wall times on a shared 2-core machine."]
     text = "\n".join(lines) + "\n"
