@@ -4,6 +4,7 @@ each world (the ceiling) and the frozen agent of the nominal world, on held-out 
 
     python -m experiments.range_study tune                 # -> results/ranges/tuned.json (robust PD, PID; ceilings)
     python -m experiments.range_study retest WORLD ...     # -> results/ranges/worlds/<WORLD>.csv (resumable)
+    python -m experiments.range_study retest WORLD --arm ARM   # one arm flown anew, its rows replaced
     python -m experiments.range_study summary              # -> results/ranges/summary.md, curves.png
 
 The arms are run_experiments grids under results/ranges/arms/<arm>/, trained in the world "ranges"
@@ -47,7 +48,7 @@ INSIDE = ("nominal", "latency_100ms", "latency_150ms", "autopilot_0.3", "autopil
           "realistic_calibrated", "detector_apriltag", "engine_matched", "engine_stock")
 OUTSIDE = ("autopilot_0.6", "latency_200ms")
 HELD_OUT = INSIDE + OUTSIDE
-EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real parts: the chosen arm only
+EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real parts: the chosen arm (others by --arm)
 # The ceiling PID is tuned in the world; where a gain search cannot fly (the detector renders every frame,
 # the engine steps a rigid body), in the cheap world that stands for it (the detector: the camera model's
 # world; the matched engine: the point mass; the stock engine: the point mass at its 0.5 s lag).
@@ -71,6 +72,7 @@ ARMS = {   # arm -> (training, world trained in, steps, its other run_experiment
     "MLAE-F-h16s16-n4u2": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 4 --update-every 2"),
 }
 CHOSEN = "MLAE-F-h16s16"
+ANSWERED = (CHOSEN, "CA-F-h16s16")       # the arms flown in every held-out world (the others: the cheap ones)
 
 
 def arm_command(arm: str, seeds: str = "--seeds 10") -> str:
@@ -124,10 +126,10 @@ def arm_runs(arm: str, out: Path = OUT) -> list:
                   key=lambda p: checkpoints.parse_run_name(p.name)[2])
 
 
-def agent_policies(world: str, out: Path = OUT) -> list:
-    """(policy, (label, training, seed), env_cfg) of every arm's actors and the frozen agents flown in
-    `world`: in the expensive worlds the chosen arm's and the frozen agent's seed 14 only."""
-    arms = [CHOSEN] if world in EXPENSIVE else sorted(ARMS)
+def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> list:
+    """(policy, (label, training, seed), env_cfg) of every arm's actors (or those of `arms`) and the frozen
+    agents flown in `world`: in the expensive worlds the chosen arm's and the frozen agent's seed 14 only."""
+    arms = arms if arms is not None else [CHOSEN] if world in EXPENSIVE else sorted(ARMS)
     got = []
     for arm in arms:
         for run in arm_runs(arm, out):
@@ -140,22 +142,30 @@ def agent_policies(world: str, out: Path = OUT) -> list:
     return got
 
 
-def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT) -> Path:
-    """Every policy of `world` on its test episodes -> worlds/<world>.csv (one batch per state layout)."""
+def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT, arm: str | None = None) -> Path:
+    """Every policy of `world` on its test episodes -> worlds/<world>.csv (one batch per state layout).  With
+    `arm`, that arm's actors alone, their rows put in place of any it had in the file (the others are kept:
+    every policy meets the same draws whoever flies beside it, paper_tests.score_batch)."""
     if world not in HELD_OUT:
         raise files.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
-    policies = baseline_policies(world, out) + agent_policies(world, out)
+    path = out / "worlds" / f"{world}.csv"
+    if arm is None:
+        policies, kept = baseline_policies(world, out) + agent_policies(world, out), []
+    else:
+        if arm not in ARMS or not path.exists():
+            raise files.UsageError(f"--arm {arm!r}: give an arm of {', '.join(ARMS)}, for a world flown before")
+        policies = [p for p in agent_policies(world, out, arms=[arm]) if p[1][0] == arm]
+        kept = [r for r in read_rows(path) if r["agent"] != arm]
     rows, t0 = [], time.perf_counter()
     for cfg in dict.fromkeys(p[2] for p in policies):            # a batch per state layout, in first-seen order
         group = [p for p in policies if p[2] == cfg]
         for batch in paper_tests.score_batch([p[0] for p in group], [p[1] for p in group], n_test, fidelity=world,
                                              env_cfg=cfg):
             rows += batch
-    path = out / "worlds" / f"{world}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
-    files.write_csv(path, rows, RESULT_FIELDS)
-    files.write_json(path.with_suffix(".timing.json"), {"n_test": n_test, "policies": len(policies),
-                                                       "seconds": round(time.perf_counter() - t0, 1)})
+    files.write_csv(path, kept + rows, RESULT_FIELDS)
+    timing = path.with_suffix(".timing.json") if arm is None else path.with_name(f"{world}.{arm}.timing.json")
+    files.write_json(timing, {"n_test": n_test, "policies": len(policies), "seconds": round(time.perf_counter() - t0, 1)})
     print(f"{world}: {len(policies)} policies, {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
     return path
 
@@ -257,7 +267,7 @@ def answer(out: Path, worlds: list, arm: str = CHOSEN) -> list:
         return []
     rows = {w: read_rows(out / "worlds" / f"{w}.csv") for w in inside}
     v = {w: world_verdicts(r, arm) for w, r in rows.items() if any(x["agent"] == arm for x in r)}
-    L = ["## The answer", "",
+    L = [f"### {arm}", "",
          f"Does `{arm}` (one policy, trained across the range) beat the PID tuned over the same range, and the PID "
          f"tuned for each world, on worlds it never saw? The goal: on at least 2 of the 3 scenarios (both axes "
          f"holding) in every held-out world inside the range. Flown so far: {len(v)} of the {len(INSIDE)} inside "
@@ -420,7 +430,7 @@ def summary(out: Path = OUT) -> str:
               f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
               f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
     L += _arms_section(out)
-    L += answer(out, worlds)
+    L += ["## The answer", ""] + [line for arm in ANSWERED for line in answer(out, worlds, arm)]
     L += levers(out, worlds)
     L += reward_claims(out, worlds)
     L += _claims_section(out, worlds)
@@ -436,6 +446,8 @@ def main(argv=None) -> int:
     r = sub.add_parser("retest")
     r.add_argument("worlds", nargs="+")
     r.add_argument("--n-test", type=int, default=paper_tests.N_TEST_EPISODES)
+    r.add_argument("--arm", help="fly this arm's actors alone, in place of its rows (e.g. a reward arm in the "
+                                 "expensive worlds, where only the design is flown by default)")
     sub.add_parser("summary")
     a = p.parse_args(argv)
 
@@ -450,7 +462,7 @@ def main(argv=None) -> int:
                 raise files.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}" if bad
                                        else f"--n-test must be positive, got {a.n_test}")
             for w in a.worlds:
-                retest(w, a.n_test)
+                retest(w, a.n_test, arm=a.arm)
         else:
             print(summary())
     return files.run_command(body)
