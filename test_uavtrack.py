@@ -1389,7 +1389,7 @@ LAYERS = {
     "experiments.figures": 12, "experiments.merge": 15, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
     "experiments.budget": 14, "experiments.fidelity": 14, "experiments.protocol_search": 14, "experiments.calibration": 15,
     "experiments.detector_grid": 12, "experiments.engine_study": 15, "experiments.realparts": 16,
-    "experiments.range_study": 15,
+    "experiments.range_design": 10, "experiments.range_summary": 14, "experiments.range_study": 15,
     "run_experiments": 16,                                                                      # the command line
 }
 # The paper's method: what a reader of the method reads, importing only itself, numpy, torch and the standard library.

@@ -268,7 +268,8 @@ class _Run:
         flying = np.ones(env.n, bool)                  # the UAVs whose episode goes on
         while flying.any() and self.step < tc.total_steps:
             room = tc.total_steps - self.step          # the budget is exact: no transition past it
-            flying &= np.cumsum(flying) <= room
+            if room < env.n:
+                flying &= np.cumsum(flying) <= room
             if self.step < tc.pd_explr_stps:           # Algorithm 1: PD exploration boost
                 a = pd_action(info["O"], env.pd_gains, env.cfg)
                 a = np.clip(a + self.rng.normal(0, tc.pd_explr_noise, a.shape), -1, 1)

@@ -918,27 +918,27 @@ def test_calibration_named_protocols_are_the_committed_searchs_best_fits():
 
 
 # =============================================================================
-# experiments.range_study
+# experiments.range_design, range_summary
 # =============================================================================
 
 def test_range_study_flatness_is_the_last_tenths_relative_change():
-    from experiments import range_study
+    from experiments import range_summary
     steps = np.arange(1, 11) * 1000                          # 1 000 ... 10 000: the last fifth is 9 000 and 10 000
     val = np.array([[9, 8, 7, 6, 5, 4, 3, 2, 2.0, 1.5], [9, 8, 7, 6, 5, 4, 3, 2, 2.0, 2.5]])
-    assert range_study.flatness(steps, val) == pytest.approx((2.0 - 2.0) / 2.0)    # (mean 2.0) vs (mean 2.0)
+    assert range_summary.flatness(steps, val) == pytest.approx((2.0 - 2.0) / 2.0)    # (mean 2.0) vs (mean 2.0)
     val[:, -1] = 1.0
-    assert range_study.flatness(steps, val) == pytest.approx(-0.5)                 # still falling: -50 %
+    assert range_summary.flatness(steps, val) == pytest.approx(-0.5)                 # still falling: -50 %
 
 
 def test_range_study_summary_judges_the_arm_against_each_rival_per_world(tmp_path):
-    from experiments import range_study
-    arm = range_study.CHOSEN
-    assert len(range_study.claims_of(arm)) == 4 * 3 * 2      # four rivals x three scenarios x two axes
+    from experiments import range_design, range_summary
+    arm = range_design.CHOSEN
+    assert len(range_summary.claims_of(arm)) == 4 * 3 * 2      # four rivals x three scenarios x two axes
     rows, rng = [], np.random.default_rng(0)
     errors = {arm: 4.0, "PID-range": 8.0, "PD-range": 8.0, "PID-ceiling": 4.0, "MLAE-frozen": 30.0}
     for label, e in errors.items():
-        training, seeds = ("-", (0,)) if label in range_study.BASELINES else ("F", range(5))
-        label = f"{range_study.FROZEN}-frozen" if label == "MLAE-frozen" else label
+        training, seeds = ("-", (0,)) if label in range_design.BASELINES else ("F", range(5))
+        label = f"{range_design.FROZEN}-frozen" if label == "MLAE-frozen" else label
         for s in seeds:
             for scenario in sc.SCENARIOS:
                 for i in range(16):
@@ -954,7 +954,7 @@ def test_range_study_summary_judges_the_arm_against_each_rival_per_world(tmp_pat
         run.mkdir(parents=True)
         files.write_csv(run / "curve.csv", [{"step": k * 1000, "phase": "F", "stage": 3, "val_E_cm": 10.0 / k}
                                             for k in range(1, 11)], ["step", "phase", "stage", "val_E_cm"])
-    text = range_study.summary(tmp_path)
+    text = range_summary.summary(tmp_path)
     line = next(l for l in text.splitlines() if l.startswith("| nominal (inside)"))
     cells = [c.strip() for c in line.split("|")[2:6]]
     assert cells[0] == cells[1] == "H H H H H H"              # beats the range-tuned PID and PD everywhere

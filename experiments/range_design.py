@@ -1,0 +1,58 @@
+"""The range study's design (decision 33): its held-out worlds, its rivals' labels and its arms, each
+a run_experiments grid under results/ranges/arms/<arm>/ with the command that trains it.
+experiments/range_study.py tunes the rivals and flies the held-out worlds; experiments/range_summary.py
+judges and writes the summary."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import checkpoints
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "results" / "ranges"
+RANGE = "ranges"                                  # the training distribution's world (ladder.ranges.RANGES)
+FROZEN_GRID = ROOT / "results" / "paper20"        # the frozen agents: trained in the nominal world
+FROZEN = "MLAE-F"
+# Held-out worlds, never used in training, tuning or selection; "inside" the range or just outside it.
+INSIDE = ("nominal", "latency_100ms", "latency_150ms", "autopilot_0.3", "autopilot_0.5", "wind_1.5",
+          "realistic_calibrated", "detector_apriltag", "engine_matched", "engine_stock")
+OUTSIDE = ("autopilot_0.6", "latency_200ms")
+HELD_OUT = INSIDE + OUTSIDE
+EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real parts: the chosen arm (others by --arm)
+# The ceiling PID is tuned in the world; where a gain search cannot fly (the detector renders every frame,
+# the engine steps a rigid body), in the cheap world that stands for it (the detector: the camera model's
+# world; the matched engine: the point mass; the stock engine: the point mass at its 0.5 s lag).
+CEILING_TUNED_IN = {"detector_apriltag": "nominal", "engine_matched": "nominal", "engine_stock": "autopilot_0.5"}
+BASELINES = ("PD-range", "PID-range", "PID-ceiling")
+H16 = "--action-history 16 --state-history 16"
+ARMS = {   # arm -> (training, world trained in, steps, its other run_experiments flags); the arm's folder arms/<arm>/
+    "MLAE-F-h16s16": ("F", RANGE, 100_000, f"--agent MLAE {H16}"),               # the design: k = 16
+    "MLAE-F-h0": ("F", RANGE, 100_000, "--agent MLAE"),                          # ablation: no history (k = 0)
+    "MLAE-F-h16s16-20k": ("F", RANGE, 20_000, f"--agent MLAE {H16}"),            # ablation: the paper's budget
+    "MLAE-F-h16s16-rungs": ("F", "randomised", 100_000, f"--agent MLAE {H16}"),  # ablation: a pick among rungs
+    "MLAE-F-h8s8": ("F", RANGE, 100_000, "--agent MLAE --action-history 8 --state-history 8"),   # pilot: k = 8
+    "MLAE-FM-h8s8": ("FM", RANGE, 100_000, "--agent MLAE --action-history 8 --state-history 8"),  # pilot: FM
+    "CA-F-h16s16": ("F", RANGE, 100_000, f"--agent CA {H16}"),                   # reward: combined + achievement
+    "C-F-h16s16": ("F", RANGE, 100_000, f"--agent C {H16}"),                     # reward: classical
+    # cost: N UAVs in lockstep, a TD3 update every K transitions, a batch of B (training.TrainConfig)
+    "MLAE-F-h16s16-n8u8": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 8 --update-every 8"),
+    "MLAE-F-h16s16-n8u4": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 8 --update-every 4"),
+    "MLAE-F-h16s16-n8u4-b512": ("F", RANGE, 100_000,                                                 # pilot only
+                                f"--agent MLAE {H16} --vehicles 8 --update-every 4 --batch-size 512"),
+    "MLAE-F-h16s16-n4u2": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 4 --update-every 2"),
+}
+CHOSEN = "MLAE-F-h16s16"
+ANSWERED = (CHOSEN, "CA-F-h16s16")       # the arms flown in every held-out world (the others: the cheap ones)
+
+
+def arm_command(arm: str, seeds: str = "--seeds 10") -> str:
+    """The command that trains (or resumes) an arm and merges its report."""
+    training, world, steps, flags = ARMS[arm]
+    return (f"python run_experiments.py {flags} --training {training} --train-fidelity {world} --hidden 64 "
+            f"--steps {steps} {seeds} --out results/ranges/arms/{arm}")
+
+
+def arm_runs(arm: str, out: Path = OUT) -> list:
+    """The run folders of an arm with a selected actor, seed order."""
+    return sorted((p.parent for p in (out / "arms" / arm / "runs").glob("*/actor.pt")),
+                  key=lambda p: checkpoints.parse_run_name(p.name)[2])
