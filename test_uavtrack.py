@@ -1398,7 +1398,7 @@ METHOD = ("quad_dynamics", "tag_camera", "rewards", "scenarios", "uavtrack", "ne
 
 def repository_imports() -> dict:
     """{module: the repository's modules it imports}, from the source of every non-test .py file."""
-    files = [p for p in HERE.rglob("*.py") if not p.name.startswith("test_") and p.name != "conftest.py" and "results" not in p.parts
+    files = [p for p in HERE.rglob("*.py") if not p.name.startswith("test_") and "results" not in p.parts
              and not any(part.startswith(".") for part in p.relative_to(HERE).parts)]
     name = lambda p: ".".join(p.relative_to(HERE).with_suffix("").parts).removesuffix(".__init__")
     modules = {name(p): p for p in files}
@@ -1483,7 +1483,7 @@ def test_layers_the_real_detector_and_its_extras_stay_off_the_reading_path():
     # frame is rendered or an engine built, and ladder.world imports those two modules by name only
     extras = {"cv2", "pupil_apriltags", "PyFlyt", "pybullet", "ladder.detector", "ladder.engine"}
     loaded = {}
-    for path in [p for p in HERE.rglob("*.py") if "results" not in p.parts and not p.name.startswith("test_") and p.name != "conftest.py"
+    for path in [p for p in HERE.rglob("*.py") if "results" not in p.parts and not p.name.startswith("test_")
                  and not any(part.startswith(".") for part in p.relative_to(HERE).parts)]:
         tree, names = ast.parse(path.read_text()), set()
         for node in tree.body:

@@ -164,12 +164,37 @@ def expose(img: np.ndarray, sensor: Sensor, rng: np.random.Generator) -> np.ndar
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+@functools.cache
+def _detector_class():
+    """pupil_apriltags' Detector, freed in the C library's order.
+
+    pupil-apriltags 1.0.4's own __del__ destroys the tag family first and the detector after it, and the
+    detector's destruction (apriltag_detector_clear_families -> quick_decode_uninit) then reads the freed
+    family and writes NULL into it: a use-after-free (valgrind shows it) that corrupts the heap, so that a
+    later free aborts the process (glibc: "corrupted size vs. prev_size").  Freed here as the C library's
+    own example frees them: the detector, then its family."""
+    _, apriltags = extras()
+
+    class Detector(apriltags.Detector):
+        def __del__(self):
+            ptr, self.tag_detector_ptr = getattr(self, "tag_detector_ptr", None), None
+            if ptr is None:
+                return
+            self.libc.apriltag_detector_destroy.restype = None
+            self.libc.apriltag_detector_destroy(ptr)
+            for family, tf in self.tag_families.items():
+                destroy = getattr(self.libc, f"{family}_destroy")
+                destroy.restype = None
+                destroy(tf)
+
+    return Detector
+
+
 @functools.lru_cache(maxsize=4)
 def apriltag_detector(quad_decimate: float, quad_sigma: float, refine_edges: bool):
     """One pupil_apriltags detector per setting, single-threaded (deterministic, one core each)."""
-    _, apriltags = extras()
-    return apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=quad_decimate,
-                              quad_sigma=quad_sigma, refine_edges=int(refine_edges))
+    return _detector_class()(families="tag36h11", nthreads=1, quad_decimate=quad_decimate,
+                             quad_sigma=quad_sigma, refine_edges=int(refine_edges))
 
 
 def detect_corners(image: np.ndarray, sensor: Sensor):

@@ -5,6 +5,7 @@ detector and the rigid-body engine (their tests skip without the extras).  Conve
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import re
@@ -538,6 +539,31 @@ def test_detector_tag_pattern_is_opencv_apriltag_36h11_id_0():
     marker = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), 0, 8,
                                            borderBits=1)
     assert np.array_equal(marker > 0, real.TAG_CELLS[1:9, 1:9])
+
+
+def test_detector_is_freed_before_its_tag_family():
+    # The C library's order (its destruction reads the family): pupil-apriltags' own __del__ frees the
+    # family first, a use-after-free that aborts a later free ("corrupted size vs. prev_size").
+    pytest.importorskip("pupil_apriltags")
+    from ladder import detector as real
+    det, calls = real._detector_class()(families="tag36h11", nthreads=1), []
+
+    class Recorder:                       # the library's functions, each call recorded by name
+        def __init__(self, libc):
+            self.libc = libc
+
+        def __getattr__(self, name):
+            fn = getattr(self.libc, name)
+            def call(*args):
+                calls.append(name)
+                return fn(*args)
+            call.restype = None
+            return call
+
+    det.libc = Recorder(det.libc)
+    del det
+    gc.collect()
+    assert calls == ["apriltag_detector_destroy", "tag36h11_destroy"]
 
 
 def test_detector_noise_free_frames_give_tag_camera_corners_and_the_true_pose():
