@@ -45,9 +45,13 @@ CHOSEN = "MLAE-F-h16s16"
 ANSWERED = (CHOSEN, "CA-F-h16s16")       # the arms flown in every held-out world (the others: the cheap ones)
 
 
-def arm_command(arm: str, seeds: str = "--seeds 10") -> str:
-    """The command that trains (or resumes) an arm and merges its report."""
+PILOTS = ("MLAE-F-h8s8", "MLAE-FM-h8s8", "MLAE-F-h16s16-n8u4-b512")   # trained on seeds 0 and 1 only
+
+
+def arm_command(arm: str, seeds: str | None = None) -> str:
+    """The command that trains (or resumes) an arm and merges its report: ten seeds, a pilot its two."""
     training, world, steps, flags = ARMS[arm]
+    seeds = ("--seed 0 1" if arm in PILOTS else "--seeds 10") if seeds is None else seeds
     return (f"python run_experiments.py {flags} --training {training} --train-fidelity {world} --hidden 64 "
             f"--steps {steps} {seeds} --out results/ranges/arms/{arm}")
 
