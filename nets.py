@@ -1,16 +1,14 @@
 """TD3's networks with the chain rule written out, and Adam on a flat parameter vector.
 
-Why by hand: at TD3's sizes an update is about a dozen 256x256x256 matmuls, and autograd plus
-torch.optim add bookkeeping of the same order (`run_experiments.py --bench`; docs/performance.md).
-A network is a stack of G identical-shaped MLPs (G = 1: the actor; G = 2: the twin critics) whose
-parameters are views into one flat tensor, so Adam and the soft update are a few vector operations.
-The tests check every gradient against autograd, and TD3 iterations against experiments/reference_td3.py.
-backward() takes the forward's output as a receipt: if another forward ran in between (replacing
-the activations it reads), it raises instead of returning wrong gradients.
+Why by hand: at TD3's sizes an update is about a dozen 256x256x256 matmuls, and autograd plus torch.optim add
+bookkeeping of the same order (`run_experiments.py --bench`; docs/performance.md). A network is a stack of G
+identical-shaped MLPs (G = 1: the actor; G = 2: the twin critics) whose parameters are views into one flat tensor,
+so Adam and the soft update are a few vector operations. The tests check every gradient against autograd, and TD3
+iterations against experiments/reference_td3.py. backward() takes the forward's output as a receipt: if another
+forward ran in between (replacing the activations it reads), it raises instead of returning wrong gradients.
 
-Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out),
-biases b_l (G, 1, out); layer l computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l)
-except after the last layer, which is returned as is.
+Shapes: x (G, B, in) or (B, in) shared by the G networks; weights W_l (G, in, out), biases b_l (G, 1, out); layer l
+computes z_l = x_l W_l + b_l, and x_{l+1} = relu(z_l) except after the last layer, which is returned as is.
 """
 from __future__ import annotations
 
@@ -80,9 +78,8 @@ class StackedMLP:
         """Back-propagate d loss / d output (nets, B, out) through the forward pass that returned
         `output` (or a view of it); raises if another forward of this network ran since.
 
-        Writes d loss / d parameters into `grad` when `param_grads` (networks not
-        in that forward pass get no gradient written); returns d loss / d input
-        (nets, B, in) when `input_grad`, else None.
+        Writes d loss / d parameters into `grad` when `param_grads` (networks not in that forward pass get no
+        gradient written); returns d loss / d input (nets, B, in) when `input_grad`, else None.
         """
         kept = self._output
         if kept is None or (output is not kept and output._base is not kept):

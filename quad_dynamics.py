@@ -1,10 +1,9 @@
 """Point-mass quadrotor with first-order attitude and thrust response.
 
-This is the "internal PID of commercial UAVs" of the paper's problem
-formulation (Sec. III.A) plus the inverse-kinematics block of its Fig. 2: the
-controllers command an acceleration in the level heading frame and a yaw rate;
-the autopilot turns that into a collective thrust and roll/pitch set-points,
-which the airframe follows with first-order lags.
+This is the "internal PID of commercial UAVs" of the paper's problem formulation (Sec. III.A) plus the
+inverse-kinematics block of its Fig. 2: the controllers command an acceleration in the level heading frame and a
+yaw rate; the autopilot turns that into a collective thrust and roll/pitch set-points, which the airframe follows
+with first-order lags.
 
 Everything is vectorised over a leading vehicle axis N: one call steps one
 vehicle or a thousand.  Units are SI throughout.
@@ -138,9 +137,8 @@ def step(state: QuadState, accel_cmd: np.ndarray, yaw_rate_cmd: np.ndarray,
     """Advance N vehicles by `duration_s` with commands held constant (zero-order hold): the
     autopilot's inverse kinematics (Fig. 2), then the airframe's response (`respond`).
 
-    accel_cmd (N, 3) in the heading frame, yaw_rate_cmd (N,), external_accel (N, 3) an optional
-    acceleration from outside the vehicle (e.g. wind through the drag), world frame.
-    Returns a new state; the input is not modified.
+    accel_cmd (N, 3) in the heading frame, yaw_rate_cmd (N,), external_accel (N, 3) an optional acceleration from
+    outside the vehicle (e.g. wind through the drag), world frame. Returns a new state; the input is not modified.
     """
     thrust_sp, roll_sp, pitch_sp = inverse_kinematics(accel_cmd, cfg)
     return respond(state, thrust_sp, roll_sp, pitch_sp, yaw_rate_cmd, duration_s, cfg, external_accel)

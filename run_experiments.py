@@ -130,7 +130,7 @@ def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
     env_cfg = replace(ut.EnvConfig(), exit_horizon_steps=a.exit_horizon, action_history=a.action_history,
                       state_history=a.state_history)
     tc = replace(tc, relabel_buffer=not a.stale_buffer, fidelity=a.train_fidelity, vehicles=a.vehicles,
-                 update_every=a.update_every)
+                 update_every=a.update_every, privileged_critic=a.privileged_critic)
     return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg), "env_cfg": asdict(env_cfg),
                                   "bf16": a.bf16, "hidden": a.hidden, "batch_size": a.batch_size}))
 
@@ -167,6 +167,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="UAVs flown in lockstep in training, a transition each per step (default: 1, Algorithm 1)")
     p.add_argument("--update-every", type=int, default=1, metavar="K",
                    help="transitions per TD3 update (default: 1, Algorithm 1's one update per env step)")
+    p.add_argument("--privileged-critic", action="store_true",
+                   help="the critics also see the world drawn per episode (an asymmetric actor-critic; the actor "
+                        "does not): --train-fidelity ranges")
     p.add_argument("--batch-size", type=int, default=TD3Config().batch_size, metavar="B",
                    help="TD3's minibatch (default: %(default)s, Fujimoto's)")
     p.add_argument("--state-history", type=int, default=0, metavar="J",
@@ -226,9 +229,12 @@ def check_args(a: argparse.Namespace) -> None:
     if a.state_history < 0:
         raise UsageError(f"--state-history must be a non-negative number of states, got {a.state_history}")
     try:
-        ladder.world(a.train_fidelity)
+        world = ladder.world(a.train_fidelity)
     except (ValueError, ImportError) as e:
         raise UsageError(f"--train-fidelity: {e}")
+    if a.privileged_critic and world.privileged_dim is None:
+        raise UsageError(f"--privileged-critic needs a world drawn per episode to show the critic "
+                         f"(--train-fidelity ranges), got --train-fidelity {a.train_fidelity}")
     try:
         pr.resolve(a.test_protocol)
     except ValueError as e:

@@ -183,10 +183,9 @@ def scenario_episodes(scenario: str, n: int, seed: int, cfg: World) -> EpisodeSe
 
 
 def paper_test_episodes(scenario: str, n: int, cfg: World) -> EpisodeSet:
-    """A scenario's n test episodes (Sec. IV.A-C), seeded by TEST_SEEDS: with n =
-    paper_tests.N_TEST_EPISODES (the default of --test-episodes) the ones every agent in results/ is
-    scored on.  The set depends on n as a whole (the blinking jumps are drawn after all n starts), so
-    4 episodes are not the first 4 of a larger set."""
+    """A scenario's n test episodes (Sec. IV.A-C), seeded by TEST_SEEDS: with n = paper_tests.N_TEST_EPISODES (the
+    default of --test-episodes) the ones every agent in results/ is scored on.  The set depends on n as a whole
+    (the blinking jumps are drawn after all n starts), so 4 episodes are not the first 4 of a larger set."""
     return scenario_episodes(scenario, n, TEST_SEEDS[scenario], cfg)
 
 

@@ -89,8 +89,7 @@ def tag_visible(drone_pos, roll, pitch, yaw, tag_center, cfg: CameraConfig) -> n
 
 
 def _visible(R: np.ndarray, rel_world: np.ndarray, dist: np.ndarray, cfg: CameraConfig) -> np.ndarray:
-    """tag_visible from the rotations R (N, 3, 3), the tag centre relative to the UAV (N, 3)
-    and its distance (N,).
+    """tag_visible from the rotations R (N, 3, 3), the tag centre relative to the UAV (N, 3) and its distance (N,).
 
     Corners go to the leading axis, (4, N): numpy reduces over a short leading axis
     fast, over a short last one slowly (docs/performance.md)."""
@@ -132,11 +131,10 @@ class TagDetector:
     def measure(self, drone_pos, roll, pitch, yaw, tag_center):
         """One camera frame: (measured relative position (N, 3), detected (N,)).
 
-        The relative position is target minus UAV in the level heading frame: the geometric
-        detection and Gaussian noise of `frame`, missed where the channel is bad (`channel`); on a
-        miss the last measurement is held (`hold`).  Another world (another detector, frames that
-        come late or not at all) composes the same three calls in its own way, in this order, so
-        the channel's and the noise's draws stay what they are.
+        The relative position is target minus UAV in the level heading frame: the geometric detection and Gaussian
+        noise of `frame`, missed where the channel is bad (`channel`); on a miss the last measurement is held
+        (`hold`).  Another world (another detector, frames that come late or not at all) composes the same three
+        calls in its own way, in this order, so the channel's and the noise's draws stay what they are.
         """
         channel_ok = self.channel()
         noisy, seen = self.frame(drone_pos, roll, pitch, yaw, tag_center)

@@ -1,10 +1,9 @@
 """TD3: Twin Delayed Deep Deterministic policy gradient (Fujimoto et al., 2018).
 
-Depends on nothing of uavtrack's but nets.py: any continuous-control environment with Gymnasium's
-`reset`/`step` can be trained with it (see README).  `TD3.train` reads in the algorithm's order:
-target policy smoothing -> clipped double-Q target -> critic step -> delayed actor step -> soft
-target updates.  Endings follow Gymnasium: a transition stores `terminated` (no bootstrap), never
-`truncated` (a time limit: bootstrap from the next state).
+Depends on nothing of uavtrack's but nets.py: any continuous-control environment with Gymnasium's `reset`/`step`
+can be trained with it (see README).  `TD3.train` reads in the algorithm's order: target policy smoothing ->
+clipped double-Q target -> critic step -> delayed actor step -> soft target updates.  Endings follow Gymnasium: a
+transition stores `terminated` (no bootstrap), never `truncated` (a time limit: bootstrap from the next state).
 """
 from __future__ import annotations
 
@@ -75,36 +74,41 @@ class TwinCritic(StackedMLP):
 
 
 class Minibatch(NamedTuple):
-    state: torch.Tensor          # (B, state_dim)
+    state: torch.Tensor          # (B, state_dim): the actor's input
     action: torch.Tensor         # (B, action_dim)
     next_state: torch.Tensor     # (B, state_dim)
     reward: torch.Tensor         # (B, 1)
     not_done: torch.Tensor       # (B, 1): 1 - terminated
-    state_action: torch.Tensor   # (B, state_dim + action_dim): [state | action], the critic's input
+    state_action: torch.Tensor   # (B, state_dim + extra_dim + action_dim): [state | extra | action], the critics' input
+    critic_state: torch.Tensor   # (B, state_dim + extra_dim): [state | extra], what the critics see of s
+    next_critic_state: torch.Tensor   # (B, state_dim + extra_dim): [next_state | next_extra]
 
 
 class ReplayBuffer:
     """Ring buffer of transitions, one preallocated row per transition:
-    [state | action | reward | not_done | next_state].  A minibatch is one gather
-    whose columns are the fields (one index op instead of five)."""
+    [state | extra | action | reward | not_done | next_state | next_extra], `extra` what only the critic
+    sees (none by default).  A minibatch is one gather whose columns are the fields (one index op)."""
 
-    def __init__(self, state_dim: int, action_dim: int, size: int):
+    def __init__(self, state_dim: int, action_dim: int, size: int, extra_dim: int = 0):
         self.size, self.ptr, self.count = size, 0, 0
-        self.state_dim, self.action_dim = state_dim, action_dim
-        self.rows = torch.zeros(size, 2 * state_dim + action_dim + 2)
-        sd, ad = state_dim, action_dim
-        self.columns = {"state": slice(0, sd), "action": slice(sd, sd + ad), "reward": slice(sd + ad, sd + ad + 1),
-                        "not_done": slice(sd + ad + 1, sd + ad + 2), "next_state": slice(sd + ad + 2, None),
-                        "state_action": slice(0, sd + ad)}      # a row's fields, as column slices
+        self.state_dim, self.action_dim, self.extra_dim = state_dim, action_dim, extra_dim
+        self.rows = torch.zeros(size, 2 * (state_dim + extra_dim) + action_dim + 2)
+        sd, ad, cd = state_dim, action_dim, state_dim + extra_dim
+        self.columns = {"state": slice(0, sd), "action": slice(cd, cd + ad), "reward": slice(cd + ad, cd + ad + 1),
+                        "not_done": slice(cd + ad + 1, cd + ad + 2), "next_state": slice(cd + ad + 2, cd + ad + 2 + sd),
+                        "state_action": slice(0, cd + ad), "critic_state": slice(0, cd),
+                        "next_critic_state": slice(cd + ad + 2, None)}      # a row's fields, as column slices
 
-    def add(self, state, action, next_state, reward, terminated) -> None:
-        """Add a batch of transitions (leading axis) or a single one."""
+    def add(self, state, action, next_state, reward, terminated, extra=(), next_extra=()) -> None:
+        """Add a batch of transitions (leading axis) or a single one; `extra` and `next_extra` the
+        critic's own inputs at s and s' (extra_dim values each), if it has any."""
         s = np.asarray(state, np.float32).reshape(-1, self.state_dim)
         n = s.shape[0]
-        rows = np.concatenate([s, np.asarray(action, np.float32).reshape(n, self.action_dim),
+        e = [np.asarray(x, np.float32).reshape(n, self.extra_dim) for x in (extra, next_extra)]
+        rows = np.concatenate([s, e[0], np.asarray(action, np.float32).reshape(n, self.action_dim),
                                np.asarray(reward, np.float32).reshape(n, 1),
                                1.0 - np.asarray(terminated, np.float32).reshape(n, 1),
-                               np.asarray(next_state, np.float32).reshape(n, self.state_dim)], axis=1)
+                               np.asarray(next_state, np.float32).reshape(n, self.state_dim), e[1]], axis=1)
         idx = (self.ptr + np.arange(n)) % self.size
         if n == 1 or idx[-1] == idx[0] + n - 1:                    # contiguous: a slice copy
             self.rows[idx[0]:idx[0] + n] = torch.from_numpy(rows)
@@ -132,17 +136,20 @@ class ReplayBuffer:
 
 
 class TD3:
+    """With `critic_extra_dim` > 0 an asymmetric actor-critic: the critics also see the transitions' `extra`."""
+
     def __init__(self, state_dim: int, action_dim: int, max_action: float = 1.0,
-                 cfg: TD3Config = TD3Config(), seed: int = 0):
-        self.cfg, self.max_action, self.state_dim = cfg, max_action, state_dim
+                 cfg: TD3Config = TD3Config(), seed: int = 0, critic_extra_dim: int = 0):
+        self.cfg, self.max_action, self.state_dim, self.critic_dim = cfg, max_action, state_dim, state_dim + \
+            critic_extra_dim                                   # the critics' state: the actor's, then the extra
         self.generator = torch.Generator().manual_seed(seed)   # replay sampling and target noise
         init = torch.Generator().manual_seed(seed)             # network initialisation
         self.actor = Actor(state_dim, action_dim, cfg.hidden, max_action, init, cfg.bf16_hidden)
-        self.critic = TwinCritic(state_dim, action_dim, cfg.hidden, init, cfg.bf16_hidden)
+        self.critic = TwinCritic(self.critic_dim, action_dim, cfg.hidden, init, cfg.bf16_hidden)
         self.actor_target, self.critic_target = self.actor.copy(), self.critic.copy()
         self.actor_optimizer = Adam(self.actor.flat, self.actor.grad, cfg.actor_lr)
         self.critic_optimizer = Adam(self.critic.flat, self.critic.grad, cfg.critic_lr)
-        self.buffer = ReplayBuffer(state_dim, action_dim, cfg.buffer_size)
+        self.buffer = ReplayBuffer(state_dim, action_dim, cfg.buffer_size, critic_extra_dim)
         self.total_it = 0
 
     def select_action(self, state: np.ndarray) -> np.ndarray:
@@ -159,13 +166,12 @@ class TD3:
     def train(self) -> dict:
         """One TD3 iteration on a minibatch from the replay buffer; returns losses.
 
-        Gradients are written out (nets.py): for L = sum_k mean_B (Q_k - y)^2,
-        dL/dQ_k = 2 (Q_k - y) / B; for the actor, L = -mean_B Q1(s, mu(s)),
-        dL/dQ1 = -1 / B, back through Q1 to the action and on through mu."""
+        Gradients are written out (nets.py): for L = sum_k mean_B (Q_k - y)^2, dL/dQ_k = 2 (Q_k - y) / B; for the
+        actor, L = -mean_B Q1(s, mu(s)), dL/dQ1 = -1 / B, back through Q1 to the action and on through mu."""
         cfg, m = self.cfg, self.max_action
         self.total_it += 1
-        state, action, next_state, reward, not_done, state_action = self.buffer.sample(
-            cfg.batch_size, self.generator)
+        state, action, next_state, reward, not_done, state_action, critic_state, next_critic_state = \
+            self.buffer.sample(cfg.batch_size, self.generator)
         B = state.shape[0]
 
         # Target policy smoothing: a' = clip(mu'(s') + clip(eps, -c, c), -max, max).
@@ -173,7 +179,7 @@ class TD3:
         noise = noise.clamp_(-cfg.noise_clip * m, cfg.noise_clip * m)
         next_action = (self.actor_target(next_state) + noise).clamp_(-m, m)
         # Clipped double-Q target: y = r + gamma (1 - terminated) min(Q1', Q2').
-        target_q = self.critic_target(next_state, next_action).amin(dim=0)
+        target_q = self.critic_target(next_critic_state, next_action).amin(dim=0)
         target_q = torch.addcmul(reward, not_done, target_q, value=cfg.discount)
 
         # Critic step: both critics regress onto the same target.
@@ -187,10 +193,10 @@ class TD3:
         # Delayed policy update: the actor and the targets move every policy_delay critic steps.
         if self.total_it % cfg.policy_delay == 0:
             pi = self.actor(state)
-            q1 = self.critic.q1(state, pi)
+            q1 = self.critic.q1(critic_state, pi)
             grad_x = self.critic.backward(q1, torch.full_like(q1, -1.0 / B)[None], param_grads=False,
                                           input_grad=True)                         # d(-mean Q1)/d[s, a]
-            self.actor.backward_from_action(pi, grad_x[0, :, self.state_dim:])
+            self.actor.backward_from_action(pi, grad_x[0, :, self.critic_dim:])
             self.actor_optimizer.step()
             # Soft target updates: theta' <- tau theta + (1 - tau) theta', one vector op per network.
             self.critic_target.flat.lerp_(self.critic.flat, cfg.tau)

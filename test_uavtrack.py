@@ -923,8 +923,10 @@ SMALL = TD3Config(hidden=32, batch_size=64, buffer_size=10_000)
 
 def _fill(agent, n=1000, seed=0, terminated_frac=0.1):
     rng = np.random.default_rng(seed)
-    agent.buffer.add(rng.normal(size=(n, 4)), rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 4)),
-                     rng.normal(size=n), rng.random(n) < terminated_frac)
+    fields = (rng.normal(size=(n, 4)), rng.uniform(-1, 1, (n, 2)), rng.normal(size=(n, 4)), rng.normal(size=n),
+              rng.random(n) < terminated_frac)
+    e = agent.buffer.extra_dim                         # the critic's own inputs at s and s', if it has any
+    agent.buffer.add(*fields, *((rng.normal(size=(n, e)), rng.normal(size=(n, e))) if e else ()))
 
 
 def _params(module):
@@ -1081,16 +1083,28 @@ def test_td3_replay_buffer_minibatch_fields_are_the_added_transition():
     buffer.set_rewards(np.array([-1.0, 2.0]))
     np.testing.assert_array_equal(buffer.rewards(), [-1.0, 2.0])
     np.testing.assert_array_equal(buffer.rows[1].numpy(), np.concatenate([s2, -a, [2.0, 1.0], s]))
+    # an asymmetric critic's buffer: the critic's own values e at s and e2 at s', beside each state
+    e, e2 = np.array([0.5, -2.0]), np.array([3.0, 0.125])
+    buffer = ReplayBuffer(4, 2, 10, extra_dim=2)
+    buffer.add(s, a, s2, 1.5, True, e, e2)
+    b = buffer.sample(3, torch.Generator().manual_seed(0))
+    for got, want in [(b.state, s), (b.action, a), (b.next_state, s2), (b.reward, [1.5]), (b.not_done, [0.0]),
+                      (b.critic_state, np.concatenate([s, e])), (b.next_critic_state, np.concatenate([s2, e2])),
+                      (b.state_action, np.concatenate([s, e, a]))]:
+        np.testing.assert_array_equal(got.numpy(), np.tile(np.asarray(want, np.float32), (3, 1)))
 
 
-def test_td3_train_matches_the_autograd_reference():
+@pytest.mark.parametrize("extra", [0, 3])
+def test_td3_train_matches_the_autograd_reference(extra):
     # td3.TD3.train (gradients by hand, flat Adam, one-vector soft updates) against experiments/reference_td3.py
     # (torch.nn, autograd, torch.optim.Adam) started from the same weights, sharing the replay buffer, with a
     # copy of the agent's generator: the same minibatches and target noise.  Six iterations at policy_delay 2:
-    # three critic-only steps and three with the delayed actor step and the soft target updates.
+    # three critic-only steps and three with the delayed actor step and the soft target updates.  extra 3: an
+    # asymmetric critic, which also sees 3 values per state that the actor does not.
     cfg = TD3Config(hidden=32, batch_size=64, buffer_size=10_000, discount=0.9, tau=0.05, policy_noise=0.3,
                     noise_clip=0.4, actor_lr=1e-3, critic_lr=2e-3)   # not the defaults: each is read from cfg
-    agent = TD3(4, 2, 2.0, cfg, seed=0)                               # max_action 2: the noise scales with it
+    agent = TD3(4, 2, 2.0, cfg, seed=0, critic_extra_dim=extra)      # max_action 2: the noise scales with it
+    assert agent.critic.sizes[0] == 4 + extra + 2 and agent.actor.sizes[0] == 4
     _fill(agent)
     ref = ReferenceTD3(agent)
     for it in range(1, 7):
@@ -1104,7 +1118,7 @@ def test_td3_train_matches_the_autograd_reference():
         for p, q in zip(expected.parameters(), getattr(ref, name).parameters()):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7, msg=name)
         moved = copy.deepcopy(expected)
-        load_stacked(moved, getattr(TD3(4, 2, 2.0, cfg, seed=0), name))  # and they did move from the start
+        load_stacked(moved, getattr(TD3(4, 2, 2.0, cfg, seed=0, critic_extra_dim=extra), name))  # they moved
         assert not all(torch.equal(p, q) for p, q in zip(moved.parameters(), expected.parameters())), name
 
 

@@ -1,6 +1,5 @@
-"""Training (Algorithm 1): one agent type and training type flown in the
-uavtrack environment, PD exploration boost, TD3 updates, multistage relabelling
-and best-validation agent selection."""
+"""Training (Algorithm 1): one agent type and training type flown in the uavtrack environment, PD exploration
+boost, TD3 updates, multistage relabelling and best-validation agent selection."""
 from __future__ import annotations
 
 import copy
@@ -69,6 +68,7 @@ class TrainConfig:
                                           # "nominal" = the paper's world; others name the ladder's (ladder.names())
     vehicles: int = 1                     # UAVs flown in lockstep, a transition each per env step (1: Algorithm 1)
     update_every: int = 1                 # transitions per TD3 update (1: Algorithm 1's one update per env step)
+    privileged_critic: bool = False       # the critics also see the world drawn (asymmetric actor-critic; the actor not)
 
     def __post_init__(self):
         # Refused here, not steps into a training run (a float budget, a NaN noise, a share past 1).
@@ -80,8 +80,9 @@ class TrainConfig:
                              f"got {self.pd_explr_stps}")
         for f, high in (("pd_explr_noise", np.inf), ("fm_fixed_fraction", 1.0), ("start_jitter_m", np.inf)):
             check_real(f"TrainConfig.{f}", getattr(self, f), 0.0, high)
-        if not isinstance(self.relabel_buffer, (bool, np.bool_)):
-            raise TypeError(f"TrainConfig.relabel_buffer must be True or False, got {self.relabel_buffer!r}")
+        for f in ("relabel_buffer", "privileged_critic"):
+            if not isinstance(getattr(self, f), (bool, np.bool_)):
+                raise TypeError(f"TrainConfig.{f} must be True or False, got {getattr(self, f)!r}")
         shares, need = self.stage_fractions, "3 finite non-negative shares adding up to 1"
         if not isinstance(shares, (tuple, list)) or len(shares) != 3 or not all(map(_is_real, shares)):
             raise TypeError(f"TrainConfig.stage_fractions must be {need}, got {shares!r}")
@@ -98,14 +99,12 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class Curriculum:
-    """Algorithms 1-2's schedule on one clock, the env steps of a training run: which
-    targets an episode gets (F: fixed; FM: fixed, then moving squares) and which
-    Algorithm 2 stage rewards it.  Both change only at an episode start.  An episode
-    source of the env (scenarios.EpisodeSource).
+    """Algorithms 1-2's schedule on one clock, the env steps of a training run: which targets an episode gets (F:
+    fixed; FM: fixed, then moving squares) and which Algorithm 2 stage rewards it.  Both change only at an episode
+    start.  An episode source of the env (scenarios.EpisodeSource).
 
-    The stage clock runs over the TD3 phase only (env steps after PDExplrStps, one
-    TD3 update each), so each stage gets its `stage_fractions` share of the TD3
-    updates at any budget; the PD exploration steps are in stage 1."""
+    The stage clock runs over the TD3 phase only (env steps after PDExplrStps, one TD3 update each), so each stage
+    gets its `stage_fractions` share of the TD3 updates at any budget; the PD exploration steps are in stage 1."""
     training: str                        # F or FM
     cfg: TrainConfig = TrainConfig()     # the schedule's numbers
     env_cfg: EnvConfig = EnvConfig()     # where the targets are
@@ -199,25 +198,23 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
           reward_cfg: rw.RewardConfig = rw.RewardConfig(), progress=None, world=None) -> TrainResult:
     """Algorithm 1 for one agent type (Table 4 label) and training type (F or FM).
 
-    The first PDExplrStps steps are flown by the PD (with noise) and only fill
-    the replay buffer; then TD3 flies y and z with Gaussian exploration noise,
-    one TD3 update per environment step.  Every `validate_every` steps the
-    current actor is scored on the validation set and the best one is kept; FM
-    keeps the best actor of its moving phase only (validated on fixed and square
-    episodes), so an FM agent is always one that has met moving targets.
+    The first PDExplrStps steps are flown by the PD (with noise) and only fill the replay buffer; then TD3 flies y
+    and z with Gaussian exploration noise, one TD3 update per environment step.  Every `validate_every` steps the
+    current actor is scored on the validation set and the best one is kept; FM keeps the best actor of its moving
+    phase only (validated on fixed and square episodes), so an FM agent is always one that has met moving targets.
 
-    The env owns the schedule (`Curriculum`: target type and Algorithm 2 stage
-    of each episode).  When the stage changes, a multistage agent's replay
-    buffer is relabelled with the new stage's rewards (`RewardLabels`), so
-    every minibatch carries the current stage's reward, unless
-    `tc.relabel_buffer` is off (then stored rewards keep their own stage's).
+    The env owns the schedule (`Curriculum`: target type and Algorithm 2 stage of each episode).  When the stage
+    changes, a multistage agent's replay buffer is relabelled with the new stage's rewards (`RewardLabels`), so
+    every minibatch carries the current stage's reward, unless `tc.relabel_buffer` is off (then stored rewards keep
+    their own stage's).
 
     Beyond the paper, a cheaper schedule (decision 33): `tc.vehicles` UAVs in lockstep, a TD3 update
-    every `tc.update_every` transitions (the budget and every schedule count transitions).
+    every `tc.update_every` transitions (the budget and every schedule count transitions); with
+    `tc.privileged_critic`, an asymmetric actor-critic: the critics also see the world's `privileged()`.
 
-    `world` is the world trained in (TrackingEnv's world=; the paper's by default), and its
-    `validation` (if it has one; else itself) the one agent selection validates in; its `name` must
-    be tc.fidelity, the name the run records (a world beyond the paper's comes from outside: ladder.world(tc.fidelity)).
+    `world` is the world trained in (TrackingEnv's world=; the paper's by default), and its `validation` (if it has
+    one; else itself) the one agent selection validates in; its `name` must be tc.fidelity, the name the run
+    records (a world beyond the paper's comes from outside: ladder.world(tc.fidelity)).
     """
     agent_type = agent_of(agent_label)
     world = NominalWorld() if world is None else world
@@ -227,8 +224,12 @@ def train(agent_label: str, training: str, seed: int, tc: TrainConfig = TrainCon
     curriculum = Curriculum(training, tc, env_cfg)     # raises on a training other than F or FM
     check_count("seed", seed, least=0)
     check_discount(env_cfg, td3_cfg.discount)
+    extra = getattr(world, "privileged_dim", None) if tc.privileged_critic else 0
+    if extra is None:
+        raise ValueError(f"TrainConfig.privileged_critic needs a world that shows the critic what it drew "
+                         f"(ladder.world('ranges')), got {world!r}")
     rng = np.random.default_rng([seed, 1])            # exploration noise, independent of the env's stream
-    agent = TD3(state_dim(env_cfg), ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed)
+    agent = TD3(state_dim(env_cfg), ACTION_DIM, MAX_ACTION, td3_cfg, seed=seed, critic_extra_dim=extra)
     env = TrackingEnv(tc.vehicles, curriculum, agent_type, env_cfg, reward_cfg, seed=seed, world=world)
     labels = RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
     selection = Selection(validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent,
@@ -265,7 +266,7 @@ class _Run:
         # FM's agent is selected among the actors that have flown moving targets only.
         self.selectable = self.training == "F" or env.episodes.moving
         self.phase = "M" if env.episodes.moving else "F"
-        flying = np.ones(env.n, bool)                  # the UAVs whose episode goes on
+        flying, p = np.ones(env.n, bool), self.privileged()    # the UAVs whose episode goes on; the critic's extra
         while flying.any() and self.step < tc.total_steps:
             room = tc.total_steps - self.step          # the budget is exact: no transition past it
             if room < env.n:
@@ -277,11 +278,12 @@ class _Run:
                 a = agent.explore(s, self.rng)
             s2, r, terminated, truncated, info = env.step(a, flying)
             check_finite(self.name, self.step + 1, observation=s2[flying], reward=r[flying])   # never train on a NaN
-            agent.buffer.add(s[flying], a[flying], s2[flying], r[flying], terminated[flying])   # AddExperienceToBuffer
+            p2 = self.privileged()                     # AddExperienceToBuffer (and the critic's extra at s and s')
+            agent.buffer.add(s[flying], a[flying], s2[flying], r[flying], terminated[flying], p[flying], p2[flying])
             if self.labels is not None:
                 self.labels.add(info, flying)
             before, self.step = self.step, self.step + int(np.count_nonzero(flying))
-            s, flying = s2, flying & ~(terminated | truncated)
+            s, p, flying = s2, p2, flying & ~(terminated | truncated)
             self.owed += max(self.step - max(before, tc.pd_explr_stps), 0)    # TD3 learns after the boost
             while self.owed >= tc.update_every:                  # Algorithm 1: TD3 update
                 self.owed -= tc.update_every
@@ -292,6 +294,10 @@ class _Run:
                 check_finite(self.name, self.step, **losses)
             if self.step >= self.next_val:
                 self.validate()
+
+    def privileged(self) -> np.ndarray:
+        """What only an asymmetric critic sees of each UAV's world now; (N, 0) for TD3's own critic."""
+        return self.env.world.privileged() if self.agent.buffer.extra_dim else np.zeros((self.env.n, 0))
 
     def validate(self) -> None:
         self.next_val += self.tc.validate_every

@@ -69,8 +69,8 @@ def check_discount(cfg: EnvConfig, learner_discount: float) -> None:
 def pd_accel(O: np.ndarray, gains: PDGains, cfg: EnvConfig, kp=None, kd=None) -> np.ndarray:
     """PD on the measured observation O_t (N, 9): commanded acceleration (N, 3).
 
-    e = (x_rel - d_ref, y_rel, z_rel), de/dt = relative velocity; `kp`/`kd`
-    (N, 3) override the gains per vehicle (used by the vectorised gain search).
+    e = (x_rel - d_ref, y_rel, z_rel), de/dt = relative velocity; `kp`/`kd` (N, 3) override the gains per vehicle
+    (used by the vectorised gain search).
     """
     kp = np.asarray(gains.kp if kp is None else kp)
     kd = np.asarray(gains.kd if kd is None else kd)
@@ -145,16 +145,15 @@ class TrackingEnv:
     so a stored transition can be priced again for another stage (`price`).
     There is no auto-reset: call reset() again.
 
-    `world`, the world the UAVs fly in (default the paper's, `NominalWorld`; the ladder's: ladder.world),
-    has `random` (whether it draws numbers of its own), `streams(seed_words)` (its generators) and
-    `build(n, streams, dt_s, quad_cfg, keys)`, at each reset the batch's world, whose `fly(quad, accel,
-    yaw_rate_cmd)`, `camera_frame(camera, quad, tag, step)` and `odometry(v_true)` the step delegates to.
-    Seeding, the one convention: `rng` (episodes, the camera's noise and misses) is default_rng(s) of
-    reset(seed=s), else of the constructor's seed; a world's streams are seeded by (s,) at
-    reset(seed=s), else (seed, 1) by the constructor's seed, else by one word drawn from `rng` at the
-    first reset, and run on over the resets that follow.  `draw_keys` (N,) ints: vehicles with equal
-    keys meet equal draws (the camera's and the world's), so the gain searches and
-    paper_tests.score_batch fly every gain or policy on the same draws.
+    `world`, the world the UAVs fly in (default the paper's, `NominalWorld`; the ladder's: ladder.world), has
+    `random` (whether it draws numbers of its own), `streams(seed_words)` (its generators) and `build(n, streams,
+    dt_s, quad_cfg, keys)`, at each reset the batch's world, whose `fly(quad, accel, yaw_rate_cmd)`,
+    `camera_frame(camera, quad, tag, step)` and `odometry(v_true)` the step delegates to. Seeding, the one
+    convention: `rng` (episodes, the camera's noise and misses) is default_rng(s) of reset(seed=s), else of the
+    constructor's seed; a world's streams are seeded by (s,) at reset(seed=s), else (seed, 1) by the constructor's
+    seed, else by one word drawn from `rng` at the first reset, and run on over the resets that follow.
+    `draw_keys` (N,) ints: vehicles with equal keys meet equal draws (the camera's and the world's), so the gain
+    searches and paper_tests.score_batch fly every gain or policy on the same draws.
     """
 
     def __init__(self, n: int, source: EpisodeSource, agent: rw.AgentType | None = None,
@@ -304,10 +303,7 @@ class TrackingEnv:
     def _state(self) -> np.ndarray:
         """s_t = (y_rel, z_rel, vy_rel, vz_rel), (N, 4), then the last action_history actions (N, 2k) and the
         last state_history states (N, 4k), each newest first."""
-        if self.cfg.action_history or self.cfg.state_history:
-            return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:], self.last_actions, self.last_states],
-                                  axis=1).astype(np.float32)
-        return np.concatenate([self.rel_pos[:, 1:], self.rel_vel[:, 1:]], axis=1).astype(np.float32)
+        return np.concatenate([self._paper_state(), self.last_actions, self.last_states], axis=1).astype(np.float32)
 
     def _info(self, detected, true_rel, success=None, area_exceeded=None) -> dict:
         z = np.zeros(self.n, bool)
@@ -329,9 +325,9 @@ def evaluate(policy, episodes: EpisodeSet, steps: int, seed: int, record: bool =
     errors of every step, "err" and "err_meas" (steps, N, 2) in m, and "success_step" (N,), the step of
     the first Algorithm 3 terminal state in the area (0: never; fixed targets only).
 
-    `env_kwargs` go to TrackingEnv, e.g. world= a world of the fidelity ladder (ladder.world(name)),
-    whose draws are seeded by `seed` as well.  A policy with a `reset(n)` method (a stateful controller,
-    e.g. PIDPolicy's integrator) is reset first.
+    `env_kwargs` go to TrackingEnv, e.g. world= a world of the fidelity ladder (ladder.world(name)), whose draws
+    are seeded by `seed` as well.  A policy with a `reset(n)` method (a stateful controller, e.g. PIDPolicy's
+    integrator) is reset first.
     """
     env = TrackingEnv(len(episodes), episodes, max_steps=steps, **env_kwargs)
     s, info = env.reset(seed=seed)

@@ -56,13 +56,14 @@ class ReferenceTD3:
 
     def __init__(self, agent: td3.TD3):
         cfg, sd, ad, m = agent.cfg, agent.state_dim, agent.buffer.action_dim, agent.max_action
+        cd = agent.critic_dim                        # the critics' state: the actor's, and what only they see
         if cfg.bf16_hidden:
             raise ValueError("the reference update is fp32 only: TD3Config(bf16_hidden=True) has no reference")
         self.cfg, self.max_action, self.buffer, self.total_it = cfg, m, agent.buffer, agent.total_it
         self.generator = torch.Generator()
         self.generator.set_state(agent.generator.get_state())
         with torch.random.fork_rng():                # nn.Linear's own initialisation is overwritten below
-            self.actor, self.critic = Actor(sd, ad, cfg.hidden, m), Critic(sd, ad, cfg.hidden)
+            self.actor, self.critic = Actor(sd, ad, cfg.hidden, m), Critic(cd, ad, cfg.hidden)
         self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
         for mine, theirs in ((self.actor, agent.actor), (self.actor_target, agent.actor_target),
                              (self.critic, agent.critic), (self.critic_target, agent.critic_target)):
@@ -76,6 +77,7 @@ class ReferenceTD3:
         batch = self.buffer.sample(cfg.batch_size, self.generator)
         state, action, next_state, reward, not_done = (batch.state, batch.action, batch.next_state,
                                                        batch.reward, batch.not_done)
+        critic_state, next_critic_state = batch.critic_state, batch.next_critic_state
 
         with torch.no_grad():
             # Target policy smoothing: clipped noise on the target actor's action.
@@ -83,11 +85,11 @@ class ReferenceTD3:
                      ).clamp(-cfg.noise_clip * m, cfg.noise_clip * m)
             next_action = (self.actor_target(next_state) + noise).clamp(-m, m)
             # Clipped double-Q target.
-            target_Q1, target_Q2 = self.critic_target(next_state, next_action)
+            target_Q1, target_Q2 = self.critic_target(next_critic_state, next_action)
             target_Q = reward + not_done * cfg.discount * torch.min(target_Q1, target_Q2)
 
         # Critic step.
-        current_Q1, current_Q2 = self.critic(state, action)
+        current_Q1, current_Q2 = self.critic(critic_state, action)
         critic_loss = F.mse_loss(current_Q1, target_Q) + F.mse_loss(current_Q2, target_Q)
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
@@ -96,7 +98,7 @@ class ReferenceTD3:
 
         # Delayed policy update.
         if self.total_it % cfg.policy_delay == 0:
-            actor_loss = -self.critic.Q1(state, self.actor(state)).mean()
+            actor_loss = -self.critic.Q1(critic_state, self.actor(state)).mean()
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
             self.actor_optimizer.step()

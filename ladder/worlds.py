@@ -154,6 +154,11 @@ class World:
             return World(fd.RUNGS[rung], rung)
         return self
 
+    @property
+    def privileged_dim(self) -> int | None:
+        """Values an asymmetric critic sees of the world drawn per episode (PRIVILEGED); None: none to see."""
+        return len(PRIVILEGED) if isinstance(self.fidelity, ranges.Ranges) else None
+
     def streams(self, seed_words: tuple) -> dict | None:
         return fd.generators(seed_words) if self.random else None
 
@@ -287,6 +292,18 @@ class PerturbedWorld:
         """The UAV's velocity in the heading frame as its odometry reports it, (N, 3)."""
         return self.perturb.odometry(v_true)
 
+    def privileged(self) -> np.ndarray:
+        """The world as only an asymmetric critic sees it now, (N, len(PRIVILEGED)), in PRIVILEGED's units."""
+        f, p, n = self.fid, self.perturb, self.n
+        gain = np.ones(n) if p.thrust_gain is None else p.thrust_gain
+        static = (self.plant_cfg.tau_attitude_s, self.plant_cfg.tau_thrust_s, 0.0, f.perception.latency_s,
+                  1.0 / f.perception.detection_rate_hz, f.odometry.noise_mps, f.odometry.bias_walk_mps_sqrt_s,
+                  f.tag_pose.misalignment_rad)
+        out = np.concatenate([np.broadcast_to(np.array(static), (n, len(static))), p.wind_mean + p.gust,
+                              p.odometry_bias], axis=1)
+        out[:, 2] = gain - 1.0
+        return out
+
 
 class MixedWorld:
     """N episodes each in a world of its own, drawn from a ranges.Ranges: one PerturbedWorld per episode
@@ -307,7 +324,7 @@ class MixedWorld:
             fid = spec.draw(np.random.default_rng([int(words[key]), RANGE_STREAM]))
             self.groups.append((idx, PerturbedWorld(fid, len(idx), fd.generators((int(words[key]),)), dt_s, quad_cfg,
                                                     np.zeros(len(idx), int), airframe)))
-        self.n = n
+        self.n, self.scale = n, spec.privileged_scale()
 
     @property
     def fidelities(self) -> list:
@@ -344,5 +361,20 @@ class MixedWorld:
             out[idx] = w.odometry(v_true[idx])
         return out
 
+    def privileged(self) -> np.ndarray:
+        """What only an asymmetric critic sees of each vehicle's world now, (N, len(PRIVILEGED)), each
+        value over the top of its range (Ranges.privileged_scale): about [0, 1], the signed ones [-1, 1]."""
+        out = np.empty((self.n, len(PRIVILEGED)))
+        for idx, w in self.groups:
+            out[idx] = w.privileged()
+        return out / self.scale
+
 
 RANGE_STREAM = 23                          # seed word of a key's draw of its world, apart from its perturbations'
+# What an asymmetric critic sees of a world (TrainConfig.privileged_critic; the actor never does): the drawn
+# autopilot lags (s), its thrust error (true / commanded - 1), the latency (s) and frame period (s), the
+# odometry's noise (m/s) and bias walk (m/s/sqrt(s)), the camera's misalignment (rad), and now: the wind
+# (mean + gust, m/s, world frame) and the odometry's bias (m/s).
+PRIVILEGED = ("tau_attitude_s", "tau_thrust_s", "thrust_error", "latency_s", "frame_period_s", "odometry_noise_mps",
+              "odometry_bias_walk_mps_sqrt_s", "misalignment_rad", "wind_x_mps", "wind_y_mps", "wind_z_mps",
+              "odometry_bias_x_mps", "odometry_bias_y_mps", "odometry_bias_z_mps")

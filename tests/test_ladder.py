@@ -489,6 +489,59 @@ def test_ranges_world_draws_one_world_per_episode_key_whoever_flies_beside_it():
     assert [g.plant_cfg.tau_attitude_s for _, g in mixed.groups] == [f.autopilot.tau_attitude_s for f in mixed.fidelities]
 
 
+PINNED = ranges.Ranges(tau_attitude_s=(0.3, 0.3), tau_thrust_s=(0.08, 0.08), hover_thrust_error=(0.05, 0.05),
+                       latency_s=(0.1, 0.1), detection_rates_hz=(5.0,), wind_mean_mps=(1.0, 1.0),
+                       gust_sigma_mps=(0.0, 0.0), odometry_noise_mps=(0.05, 0.05),
+                       odometry_bias_walk_mps_sqrt_s=(0.0, 0.0), camera_misalignment_rad=(0.0, 0.0))
+
+
+def test_ranges_privileged_is_the_drawn_world_over_the_top_of_each_range():
+    # Every range pinned: each static value over its range's top is 1 (a range pinned at 0 stays 0), the thrust
+    # error carries the episode's sign, and the wind (mean 1 m/s, no gusts, scale 1 + 0 m/s) is a unit vector
+    # in the horizontal plane in the episode's direction.
+    w = worlds.World(PINNED, "pinned")
+    assert w.privileged_dim == len(worlds.PRIVILEGED) == 14 and ladder.world("latency_100ms").privileged_dim is None
+    mixed = w.build(6, fd.generators((3,)), 0.1, qd.QuadConfig())
+    p = mixed.privileged()
+    gains = np.array([g.perturb.thrust_gain[0] for _, g in mixed.groups])
+    np.testing.assert_allclose(p[:, [0, 1, 3, 4, 5]], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(p[:, 2], (gains - 1.0) / 0.05, rtol=1e-12)
+    assert set(np.round(p[:, 2], 12)) == {-1.0, 1.0}                       # both signs among six episodes
+    np.testing.assert_array_equal(p[:, [6, 7, 10, 11, 12, 13]], 0.0)
+    np.testing.assert_allclose(np.hypot(p[:, 8], p[:, 9]), 1.0, rtol=1e-12)
+    assert len(set(np.round(p[:, 8], 9))) == 6                             # a direction per episode
+
+
+def test_training_privileged_critic_stores_the_world_beside_each_state_and_the_actor_never_sees_it(monkeypatch):
+    import training as trn
+    from td3 import TD3, TD3Config
+    made = []
+
+    class Kept(TD3):                                  # the run's agent, kept to read its replay buffer
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(trn, "TD3", Kept)
+    tc = trn.TrainConfig(total_steps=300, pd_explr_stps=100, validate_every=300, n_validation=1, fidelity="pinned",
+                         privileged_critic=True)
+    trn.train("C", "F", 0, tc, TD3Config(hidden=16, batch_size=32), world=worlds.World(PINNED, "pinned"))
+    agent = made[0]
+    sd = ut.state_dim(ut.EnvConfig())
+    assert agent.actor.sizes[0] == sd and agent.critic.sizes[0] == sd + 14 + 2
+    rows = agent.buffer.rows[:agent.buffer.count].numpy()
+    assert agent.buffer.count == 300
+    extra, next_extra = rows[:, sd:sd + 14], rows[:, -14:]
+    for e in (extra, next_extra):                     # the pinned world's values at s and at s'
+        np.testing.assert_allclose(e[:, [0, 1, 3, 4, 5]], 1.0, rtol=1e-6)
+        np.testing.assert_allclose(np.abs(e[:, 2]), 1.0, rtol=1e-6)
+        np.testing.assert_allclose(np.hypot(e[:, 8], e[:, 9]), 1.0, rtol=1e-5)
+    with pytest.raises(ValueError, match="privileged_critic needs a world"):
+        trn.train("C", "F", 0, dataclasses.replace(tc, fidelity="latency_100ms"), world=ladder.world("latency_100ms"))
+    with pytest.raises(TypeError, match="privileged_critic must be True or False"):
+        trn.TrainConfig(privileged_critic="yes")
+
+
 # =============================================================================
 # ladder.detector (the real AprilTag detector behind the camera; its extras may be absent)
 # =============================================================================
