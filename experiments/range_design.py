@@ -42,12 +42,14 @@ ARMS = {   # arm -> (training, world trained in, steps, its other run_experiment
     "MLAE-F-h16s16-n4u2": ("F", RANGE, 100_000, f"--agent MLAE {H16} --vehicles 4 --update-every 2"),
     # the critics also see the drawn world (an asymmetric actor-critic, training.TrainConfig.privileged_critic)
     "MLAE-F-h16s16-pc": ("F", RANGE, 100_000, f"--agent MLAE {H16} --privileged-critic"),
+    "CA-F-h16s16-pc": ("F", RANGE, 100_000, f"--agent CA {H16} --privileged-critic"),
 }
 CHOSEN = "MLAE-F-h16s16"
-ANSWERED = (CHOSEN, "CA-F-h16s16")       # the arms flown in every held-out world (the others: the cheap ones)
+# the arms flown in every held-out world (the others: in the cheap ones)
+ANSWERED = (CHOSEN, "CA-F-h16s16", "MLAE-F-h16s16-pc", "CA-F-h16s16-pc")
 
 
-PILOTS = ("MLAE-F-h8s8", "MLAE-FM-h8s8", "MLAE-F-h16s16-n8u4-b512", "MLAE-F-h16s16-pc")   # seeds 0 and 1 only
+PILOTS = ("MLAE-F-h8s8", "MLAE-FM-h8s8", "MLAE-F-h16s16-n8u4-b512")   # trained on seeds 0 and 1 only
 
 
 def arm_command(arm: str, seeds: str | None = None) -> str:

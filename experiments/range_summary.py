@@ -183,21 +183,25 @@ def _arms_section(out: Path) -> list:
         L += ["## The arms", "",
               "Each arm is 64-unit networks (`--hidden 64`) trained in its world; seeds 0 and 1 of every arm are the "
               "pilot that chose the design. UAVs x K: UAVs flown in lockstep, a TD3 update every K transitions "
-              "(`--vehicles`, `--update-every`; 1 x 1 is Algorithm 1), B the minibatch. Training time: the median over "
+              "(`--vehicles`, `--update-every`; 1 x 1 is Algorithm 1), B the minibatch. Critic: what the critics "
+              "see, the state or also the drawn world (`--privileged-critic`, `ladder.worlds.PRIVILEGED`; the actor "
+              "sees the state only). Training time: the median over "
               "seeds of `train_wall_s` (meta.json), one core each, two or three runs at once on this machine's two "
               "cores (`python run_experiments.py --bench`, section (e), times settings alone).", "",
-              "| arm | training | world | steps | UAVs x K, B | TD3 updates | seeds | training time (min) | command |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+              "| arm | training | world | steps | UAVs x K, B | critic | TD3 updates | seeds | training time (min) "
+              "| command |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for a in arms:
             metas = [json.loads((r / "meta.json").read_text()) for r in arm_runs(a, out)]
             walls = [m["train_wall_s"] for m in metas if m.get("train_wall_s") is not None]
             wall = np.median(walls) / 60 if walls else float("nan")
             tc, s = metas[0]["settings"]["train_cfg"], metas[0]["settings"]
             setting = f"{tc.get('vehicles', 1)} x {tc.get('update_every', 1)}, {s.get('batch_size', 256)}"
+            critic = "state + world" if tc.get("privileged_critic") else "state"
             updates = int(np.median([sum(m["updates_per_stage"]) for m in metas]))
             training, world, steps, _ = ARMS[a]
-            L.append(f"| {a} | {training} | {world} | {steps} | {setting} | {updates} | {len(metas)} | {wall:.1f} | "
-                     f"`{arm_command(a)}` |")
+            L.append(f"| {a} | {training} | {world} | {steps} | {setting} | {critic} | {updates} | {len(metas)} | "
+                     f"{wall:.1f} | `{arm_command(a)}` |")
         L.append("")
     got = curves(out)
     if got:
