@@ -80,8 +80,10 @@ def plot_curves(got: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for name, (steps, val) in got.items():
-        ax.plot(steps / 1000, np.median(val, axis=0), label=f"{name} ({len(val)} seeds)")
+    colours = plt.get_cmap("tab20").colors                        # one colour an arm (the default cycle has 10)
+    for i, (name, (steps, val)) in enumerate(got.items()):
+        ax.plot(steps / 1000, np.median(val, axis=0), color=colours[i % len(colours)],
+                linestyle="--" if "-pc" in name else "-", label=f"{name} ({len(val)} seeds)")
     ax.set_xlabel("env steps (thousands)")
     ax.set_ylabel("validation E over the range, median of seeds (cm)")
     ax.set_yscale("log")
