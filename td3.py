@@ -140,8 +140,8 @@ class TD3:
 
     def __init__(self, state_dim: int, action_dim: int, max_action: float = 1.0,
                  cfg: TD3Config = TD3Config(), seed: int = 0, critic_extra_dim: int = 0):
-        self.cfg, self.max_action, self.state_dim, self.critic_dim = cfg, max_action, state_dim, state_dim + \
-            critic_extra_dim                                   # the critics' state: the actor's, then the extra
+        self.cfg, self.max_action, self.state_dim = cfg, max_action, state_dim
+        self.critic_dim = state_dim + critic_extra_dim          # the critics' state: the actor's, then the extra
         self.generator = torch.Generator().manual_seed(seed)   # replay sampling and target noise
         init = torch.Generator().manual_seed(seed)             # network initialisation
         self.actor = Actor(state_dim, action_dim, cfg.hidden, max_action, init, cfg.bf16_hidden)
@@ -195,7 +195,7 @@ class TD3:
             pi = self.actor(state)
             q1 = self.critic.q1(critic_state, pi)
             grad_x = self.critic.backward(q1, torch.full_like(q1, -1.0 / B)[None], param_grads=False,
-                                          input_grad=True)                         # d(-mean Q1)/d[s, a]
+                                          input_grad=True)                         # d(-mean Q1)/d[s, extra, a]
             self.actor.backward_from_action(pi, grad_x[0, :, self.critic_dim:])
             self.actor_optimizer.step()
             # Soft target updates: theta' <- tau theta + (1 - tau) theta', one vector op per network.

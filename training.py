@@ -68,7 +68,7 @@ class TrainConfig:
                                           # "nominal" = the paper's world; others name the ladder's (ladder.names())
     vehicles: int = 1                     # UAVs flown in lockstep, a transition each per env step (1: Algorithm 1)
     update_every: int = 1                 # transitions per TD3 update (1: Algorithm 1's one update per env step)
-    privileged_critic: bool = False       # the critics also see the world drawn (asymmetric actor-critic; the actor not)
+    privileged_critic: bool = False       # the critics also see the drawn world (asymmetric actor-critic)
 
     def __post_init__(self):
         # Refused here, not steps into a training run (a float budget, a NaN noise, a share past 1).

@@ -176,16 +176,18 @@ def _detector_class():
     _, apriltags = extras()
 
     class Detector(apriltags.Detector):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            # the destructors, bound while the library is whole (not looked up at interpreter shutdown)
+            self._destroy = [(self.libc.apriltag_detector_destroy, self.tag_detector_ptr)] + \
+                [(getattr(self.libc, f"{family}_destroy"), tf) for family, tf in self.tag_families.items()]
+            for fn, _ in self._destroy:
+                fn.restype = None
+
         def __del__(self):
-            ptr, self.tag_detector_ptr = getattr(self, "tag_detector_ptr", None), None
-            if ptr is None:
-                return
-            self.libc.apriltag_detector_destroy.restype = None
-            self.libc.apriltag_detector_destroy(ptr)
-            for family, tf in self.tag_families.items():
-                destroy = getattr(self.libc, f"{family}_destroy")
-                destroy.restype = None
-                destroy(tf)
+            destroy, self._destroy, self.tag_detector_ptr = getattr(self, "_destroy", ()), (), None
+            for fn, ptr in destroy:              # the detector first, then its family
+                fn(ptr)
 
     return Detector
 

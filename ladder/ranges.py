@@ -72,7 +72,8 @@ class Ranges:
 
     def privileged_scale(self) -> np.ndarray:
         """worlds.PRIVILEGED's scales: the top of each range (the frame period's, 1 / the lowest rate; the
-        wind's, its mean's and gusts' tops; the odometry bias's, its walk over a 20 s episode)."""
+        wind's, its mean's and gusts' tops, on every axis; the odometry bias's, its walk over a 20 s
+        episode, EnvConfig's 200 steps)."""
         wind, bias = self.wind_mean_mps[1] + self.gust_sigma_mps[1], self.odometry_bias_walk_mps_sqrt_s[1] * 20 ** 0.5
         tops = (self.tau_attitude_s[1], self.tau_thrust_s[1], self.hover_thrust_error[1], self.latency_s[1],
                 1.0 / min(self.detection_rates_hz), self.odometry_noise_mps[1], self.odometry_bias_walk_mps_sqrt_s[1],

@@ -119,10 +119,12 @@ class Perturbations:
 
 class World:
     """A world of the ladder for `uavtrack.TrackingEnv(world=)`: the rung `fidelity` (a fidelity.Fidelity;
-    a fidelity.Randomised: a rung drawn for the batch at each reset, from the stream "rung"), flown by `airframe` (a callable () -> a step with quad_dynamics.step's signature,
-    made once per World at its first episode batch, e.g. a rigid-body engine's; None: the model's) and
-    seen through `detector` (a real tag detector's frame function, see PerturbedWorld; None: the
-    camera model).  `name` labels it (TrainConfig.fidelity, the studies' files)."""
+    a fidelity.Randomised: a rung drawn for the batch at each reset, from the stream "rung"; a
+    ranges.Ranges: a world drawn per episode key, MixedWorld, whose `privileged_dim` values an
+    asymmetric critic may see), flown by `airframe` (a callable () -> a step with quad_dynamics.step's
+    signature, made once per World at its first episode batch, e.g. a rigid-body engine's; None: the
+    model's) and seen through `detector` (a real tag detector's frame function, see PerturbedWorld;
+    None: the camera model).  `name` labels it (TrainConfig.fidelity, the studies' files)."""
 
     def __init__(self, fidelity, name: str, airframe=None, detector=None):
         self.fidelity, self.name, self._airframe, self.detector, self._step = fidelity, name, airframe, detector, None
@@ -293,7 +295,7 @@ class PerturbedWorld:
         return self.perturb.odometry(v_true)
 
     def privileged(self) -> np.ndarray:
-        """The world as only an asymmetric critic sees it now, (N, len(PRIVILEGED)), in PRIVILEGED's units."""
+        """The world as only an asymmetric critic sees it at this step, (N, len(PRIVILEGED)), in PRIVILEGED's units."""
         f, p, n = self.fid, self.perturb, self.n
         gain = np.ones(n) if p.thrust_gain is None else p.thrust_gain
         static = (self.plant_cfg.tau_attitude_s, self.plant_cfg.tau_thrust_s, 0.0, f.perception.latency_s,
@@ -362,8 +364,9 @@ class MixedWorld:
         return out
 
     def privileged(self) -> np.ndarray:
-        """What only an asymmetric critic sees of each vehicle's world now, (N, len(PRIVILEGED)), each
-        value over the top of its range (Ranges.privileged_scale): about [0, 1], the signed ones [-1, 1]."""
+        """What only an asymmetric critic sees of each vehicle's world at this step, (N, len(PRIVILEGED)), each
+        value over the top of its range (Ranges.privileged_scale): of order 1 (the wind and bias, with gusts
+        and walks, can pass 1)."""
         out = np.empty((self.n, len(PRIVILEGED)))
         for idx, w in self.groups:
             out[idx] = w.privileged()
@@ -373,8 +376,8 @@ class MixedWorld:
 RANGE_STREAM = 23                          # seed word of a key's draw of its world, apart from its perturbations'
 # What an asymmetric critic sees of a world (TrainConfig.privileged_critic; the actor never does): the drawn
 # autopilot lags (s), its thrust error (true / commanded - 1), the latency (s) and frame period (s), the
-# odometry's noise (m/s) and bias walk (m/s/sqrt(s)), the camera's misalignment (rad), and now: the wind
-# (mean + gust, m/s, world frame) and the odometry's bias (m/s).
+# odometry's noise (m/s) and bias walk (m/s/sqrt(s)), the camera's misalignment (rad), and at the current step
+# the wind (mean + gust, m/s, world frame) and the odometry's bias (m/s).
 PRIVILEGED = ("tau_attitude_s", "tau_thrust_s", "thrust_error", "latency_s", "frame_period_s", "odometry_noise_mps",
               "odometry_bias_walk_mps_sqrt_s", "misalignment_rad", "wind_x_mps", "wind_y_mps", "wind_z_mps",
               "odometry_bias_x_mps", "odometry_bias_y_mps", "odometry_bias_z_mps")

@@ -525,17 +525,24 @@ def test_training_privileged_critic_stores_the_world_beside_each_state_and_the_a
     monkeypatch.setattr(trn, "TD3", Kept)
     tc = trn.TrainConfig(total_steps=300, pd_explr_stps=100, validate_every=300, n_validation=1, fidelity="pinned",
                          privileged_critic=True)
-    trn.train("C", "F", 0, tc, TD3Config(hidden=16, batch_size=32), world=worlds.World(PINNED, "pinned"))
+    gusty = dataclasses.replace(PINNED, gust_sigma_mps=(0.5, 0.5), odometry_bias_walk_mps_sqrt_s=(0.01, 0.01))
+    trn.train("C", "F", 0, tc, TD3Config(hidden=16, batch_size=32), world=worlds.World(gusty, "pinned"))
     agent = made[0]
     sd = ut.state_dim(ut.EnvConfig())
     assert agent.actor.sizes[0] == sd and agent.critic.sizes[0] == sd + 14 + 2
     rows = agent.buffer.rows[:agent.buffer.count].numpy()
     assert agent.buffer.count == 300
+    state, next_state = rows[:, :sd], rows[:, -14 - sd:-14]
     extra, next_extra = rows[:, sd:sd + 14], rows[:, -14:]
-    for e in (extra, next_extra):                     # the pinned world's values at s and at s'
-        np.testing.assert_allclose(e[:, [0, 1, 3, 4, 5]], 1.0, rtol=1e-6)
+    for e in (extra, next_extra):                     # the pinned world's static values at s and at s'
+        np.testing.assert_allclose(e[:, [0, 1, 3, 4, 5, 6]], 1.0, rtol=1e-6)
         np.testing.assert_allclose(np.abs(e[:, 2]), 1.0, rtol=1e-6)
-        np.testing.assert_allclose(np.hypot(e[:, 8], e[:, 9]), 1.0, rtol=1e-5)
+    # the wind and bias now: s' of a transition is s of the next one while the episode goes on, and so is its
+    # extra; within a transition they move (gusts, bias walk)
+    goes_on = np.all(next_state[:-1] == state[1:], axis=1)
+    assert goes_on.sum() > 250
+    np.testing.assert_array_equal(next_extra[:-1][goes_on], extra[1:][goes_on])
+    assert np.all(np.abs(next_extra[:, 8:] - extra[:, 8:]).max(axis=1) > 0)
     with pytest.raises(ValueError, match="privileged_critic needs a world"):
         trn.train("C", "F", 0, dataclasses.replace(tc, fidelity="latency_100ms"), world=ladder.world("latency_100ms"))
     with pytest.raises(TypeError, match="privileged_critic must be True or False"):
@@ -601,19 +608,13 @@ def test_detector_is_freed_before_its_tag_family():
     from ladder import detector as real
     det, calls = real._detector_class()(families="tag36h11", nthreads=1), []
 
-    class Recorder:                       # the library's functions, each call recorded by name
-        def __init__(self, libc):
-            self.libc = libc
+    def recorded(fn):                     # the library's destructor, each call recorded by name
+        def call(ptr):
+            calls.append(fn.__name__)
+            return fn(ptr)
+        return call
 
-        def __getattr__(self, name):
-            fn = getattr(self.libc, name)
-            def call(*args):
-                calls.append(name)
-                return fn(*args)
-            call.restype = None
-            return call
-
-    det.libc = Recorder(det.libc)
+    det._destroy = [(recorded(fn), ptr) for fn, ptr in det._destroy]
     del det
     gc.collect()
     assert calls == ["apriltag_detector_destroy", "tag36h11_destroy"]
