@@ -34,10 +34,26 @@ def claims_of(arm: str) -> list:
     return out
 
 
-def world_verdicts(rows: list, arm: str) -> dict:
-    """{(rival, scenario, axis): Verdict or None} of the arm's claims on one world's rows."""
-    cells = verdicts.Cells(rows)
-    return {(c.args[1][0], c.args[0][2], c.args[0][3]): verdicts.judge(cells, c) for c in claims_of(arm)}
+class Judged:
+    """The held-out worlds' rows (each world's file read once) and the claims judged on them, each once: one
+    verdicts.Cells a world, shared by every arm (its bootstrap's draws are fixed by their purpose, not by the
+    order of the calls), and one set of verdicts a world and arm."""
+
+    def __init__(self, rows_of: dict):
+        self.rows_of, self._cells, self._verdicts = rows_of, {}, {}
+
+    def cells(self, world: str) -> verdicts.Cells:
+        if world not in self._cells:
+            self._cells[world] = verdicts.Cells(self.rows_of[world])
+        return self._cells[world]
+
+    def verdicts(self, world: str, arm: str) -> dict:
+        """{(rival, scenario, axis): Verdict or None} of the arm's claims in the world."""
+        if (world, arm) not in self._verdicts:
+            cells = self.cells(world)
+            self._verdicts[(world, arm)] = {(c.args[1][0], c.args[0][2], c.args[0][3]): verdicts.judge(cells, c)
+                                            for c in claims_of(arm)}
+        return self._verdicts[(world, arm)]
 
 
 def cell_median(rows: list, label: str, scenario: str, axis: str) -> float | None:
@@ -101,14 +117,14 @@ def scenario_wins(v: dict, rival: str) -> list:
                                            for a in ("y", "z"))]
 
 
-def answer(rows_of: dict, arm: str = CHOSEN) -> list:
+def answer(judged: Judged, arm: str = CHOSEN) -> list:
     """The answer to the user's question, from the chosen arm's verdicts: in how many of the held-out worlds
     inside the range it beats the range-tuned PID (both axes) on at least 2 of the 3 scenarios, and the
     ceiling PID likewise; where it falls short."""
-    inside = {w: r for w, r in rows_of.items() if w in INSIDE}
+    inside = {w: r for w, r in judged.rows_of.items() if w in INSIDE}
     if not inside:
         return []
-    v = {w: world_verdicts(r, arm) for w, r in inside.items() if any(x["agent"] == arm for x in r)}
+    v = {w: judged.verdicts(w, arm) for w, r in inside.items() if any(x["agent"] == arm for x in r)}
     L = [f"### {arm}", "",
          f"Does `{arm}` (one policy, trained across the range) beat the PID tuned over the same range, and the PID "
          f"tuned for each world, on worlds it never saw? The goal: on at least 2 of the 3 scenarios (both axes "
@@ -123,13 +139,13 @@ def answer(rows_of: dict, arm: str = CHOSEN) -> list:
     return L + [""]
 
 
-def levers(rows_of: dict) -> list:
+def levers(judged: Judged) -> list:
     """Every arm against the rivals in the inside worlds every arm flies (the cheap ones): in how many the goal
     is met (2 of 3 scenarios, both axes), and how many of their scenarios it wins: the levers side by side."""
-    cheap = [w for w in rows_of if w in INSIDE and w not in EXPENSIVE]
+    cheap = [w for w in judged.rows_of if w in INSIDE and w not in EXPENSIVE]
     if not cheap:
         return []
-    rows = {w: rows_of[w] for w in cheap}
+    rows = {w: judged.rows_of[w] for w in cheap}
     rivals = ("PID-range", "PD-range", "PID-ceiling", f"{FROZEN}-frozen")
     L = ["## The levers side by side", "",
          f"Every arm in the {len(cheap)} inside worlds every arm is flown in ({', '.join(cheap)}): the worlds where it "
@@ -140,7 +156,7 @@ def levers(rows_of: dict) -> list:
     for arm in ARMS:
         if not all(any(r["agent"] == arm for r in rows[w]) for w in cheap):
             continue
-        v = {w: world_verdicts(rows[w], arm) for w in cheap}
+        v = {w: judged.verdicts(w, arm) for w in cheap}
         seeds = len({r["seed"] for r in rows[cheap[0]] if r["agent"] == arm})
         cells = []
         for rival in rivals:
@@ -153,7 +169,7 @@ def levers(rows_of: dict) -> list:
 REWARD_PAIRS = (("CA-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "CA-F-h16s16"))
 
 
-def reward_claims(rows_of: dict) -> list:
+def reward_claims(judged: Judged) -> list:
     """The paper's reward lessons under the range: "achievement beats classical" (CA against C), and MLAE against
     both, judged by the grid's rule per world, scenario and axis in every world both arms fly."""
     L = ["## The rewards under the range", "",
@@ -161,11 +177,11 @@ def reward_claims(rows_of: dict) -> list:
          "| world | " + " | ".join(f"{a} vs {b}" for a, b in REWARD_PAIRS) + " |",
          "| --- | " + " | ".join("---" for _ in REWARD_PAIRS) + " |"]
     any_world = False
-    for world, rows in rows_of.items():
+    for world, rows in judged.rows_of.items():
         have = {r["agent"] for r in rows}
         if not all(a in have and b in have for a, b in REWARD_PAIRS):
             continue
-        any_world, cells = True, verdicts.Cells(rows)
+        any_world, cells = True, judged.cells(world)
         row = []
         for a, b in REWARD_PAIRS:
             marks = []
@@ -218,17 +234,17 @@ def _arms_section(out: Path) -> list:
     return L
 
 
-def _claims_section(rows_of: dict) -> list:
+def _claims_section(judged: Judged) -> list:
     """Per arm, the claims table over the held-out worlds flown so far."""
     L = ["## Claims over the held-out worlds", ""]
-    missing = [w for w in HELD_OUT if w not in rows_of]
+    missing = [w for w in HELD_OUT if w not in judged.rows_of]
     for arm in sorted(ARMS):
         table, any_rows = [], False
-        for world, rows in rows_of.items():
+        for world, rows in judged.rows_of.items():
             if not any(r["agent"] == arm for r in rows):
                 continue
             any_rows = True
-            v = world_verdicts(rows, arm)
+            v = judged.verdicts(world, arm)
             cells = []
             for rival in ("PID-range", "PD-range", "PID-ceiling", f"{FROZEN}-frozen"):
                 cells.append(" ".join(SYMBOL[v[(rival, s, a)].verdict] if v[(rival, s, a)] else "·"
@@ -274,10 +290,11 @@ def summary(out: Path = OUT) -> str:
               f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
               f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
     L += _arms_section(out)
-    L += ["## The answer", ""] + [line for arm in ANSWERED for line in answer(rows_of, arm)]
-    L += levers(rows_of)
-    L += reward_claims(rows_of)
-    L += _claims_section(rows_of)
+    judged = Judged(rows_of)
+    L += ["## The answer", ""] + [line for arm in ANSWERED for line in answer(judged, arm)]
+    L += levers(judged)
+    L += reward_claims(judged)
+    L += _claims_section(judged)
     text = "\n".join(L)
     (out / "summary.md").write_text(text)
     return text

@@ -27,8 +27,6 @@ from experiments.files import UsageError, atomic_write, gains, n_test_episodes, 
 RESULTS_VERSION = 3
 
 
-# --------------------------------------------------------------------------- atomic files
-
 # --------------------------------------------------------------------------- settings
 
 # normalise_settings and configs (a run's settings as today's configs) are checkpoints.py's, imported

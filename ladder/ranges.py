@@ -70,16 +70,6 @@ class Ranges:
             tag_pose=fd.TagPose(misalignment_rad=float(at(self.camera_misalignment_rad, u[10])), calibrated=True),
             dropout=fd.Dropout(flight=True, calibrated=True))
 
-    def privileged_scale(self) -> np.ndarray:
-        """worlds.PRIVILEGED's scales: the top of each range (the frame period's, 1 / the lowest rate; the
-        wind's, its mean's and gusts' tops, on every axis; the odometry bias's, its walk over a 20 s
-        episode, EnvConfig's 200 steps)."""
-        wind, bias = self.wind_mean_mps[1] + self.gust_sigma_mps[1], self.odometry_bias_walk_mps_sqrt_s[1] * 20 ** 0.5
-        tops = (self.tau_attitude_s[1], self.tau_thrust_s[1], self.hover_thrust_error[1], self.latency_s[1],
-                1.0 / min(self.detection_rates_hz), self.odometry_noise_mps[1], self.odometry_bias_walk_mps_sqrt_s[1],
-                self.camera_misalignment_rad[1], wind, wind, wind, bias, bias, bias)
-        return np.array([t if t > 0 else 1.0 for t in tops])      # a range pinned at 0 stays 0
-
     def candidates(self) -> tuple:
         """The corners a draw can reach that a check of the whole range needs: the lowest and highest
         of every range (World checks what an airframe or a detector could not fly)."""

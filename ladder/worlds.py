@@ -297,14 +297,11 @@ class PerturbedWorld:
     def privileged(self) -> np.ndarray:
         """The world as only an asymmetric critic sees it at this step, (N, len(PRIVILEGED)), in PRIVILEGED's units."""
         f, p, n = self.fid, self.perturb, self.n
-        gain = np.ones(n) if p.thrust_gain is None else p.thrust_gain
-        static = (self.plant_cfg.tau_attitude_s, self.plant_cfg.tau_thrust_s, 0.0, f.perception.latency_s,
-                  1.0 / f.perception.detection_rate_hz, f.odometry.noise_mps, f.odometry.bias_walk_mps_sqrt_s,
-                  f.tag_pose.misalignment_rad)
-        out = np.concatenate([np.broadcast_to(np.array(static), (n, len(static))), p.wind_mean + p.gust,
-                              p.odometry_bias], axis=1)
-        out[:, 2] = gain - 1.0
-        return out
+        thrust_error = 0.0 if p.thrust_gain is None else p.thrust_gain - 1.0
+        drawn = (self.plant_cfg.tau_attitude_s, self.plant_cfg.tau_thrust_s, thrust_error, f.perception.latency_s,
+                 1.0 / f.perception.detection_rate_hz, f.odometry.noise_mps, f.odometry.bias_walk_mps_sqrt_s,
+                 f.tag_pose.misalignment_rad)
+        return np.column_stack([np.broadcast_to(v, n) for v in drawn] + [p.wind_mean + p.gust, p.odometry_bias])
 
 
 class MixedWorld:
@@ -326,7 +323,7 @@ class MixedWorld:
             fid = spec.draw(np.random.default_rng([int(words[key]), RANGE_STREAM]))
             self.groups.append((idx, PerturbedWorld(fid, len(idx), fd.generators((int(words[key]),)), dt_s, quad_cfg,
                                                     np.zeros(len(idx), int), airframe)))
-        self.n, self.scale = n, spec.privileged_scale()
+        self.n, self.scale = n, privileged_scale(spec)
 
     @property
     def fidelities(self) -> list:
@@ -365,7 +362,7 @@ class MixedWorld:
 
     def privileged(self) -> np.ndarray:
         """What only an asymmetric critic sees of each vehicle's world at this step, (N, len(PRIVILEGED)), each
-        value over the top of its range (Ranges.privileged_scale): of order 1 (the wind and bias, with gusts
+        value over the top of its range (privileged_scale): of order 1 (the wind and bias, with gusts
         and walks, can pass 1)."""
         out = np.empty((self.n, len(PRIVILEGED)))
         for idx, w in self.groups:
@@ -381,3 +378,14 @@ RANGE_STREAM = 23                          # seed word of a key's draw of its wo
 PRIVILEGED = ("tau_attitude_s", "tau_thrust_s", "thrust_error", "latency_s", "frame_period_s", "odometry_noise_mps",
               "odometry_bias_walk_mps_sqrt_s", "misalignment_rad", "wind_x_mps", "wind_y_mps", "wind_z_mps",
               "odometry_bias_x_mps", "odometry_bias_y_mps", "odometry_bias_z_mps")
+
+
+def privileged_scale(spec: ranges.Ranges) -> np.ndarray:
+    """PRIVILEGED's scales, in its order: the top of each range (the frame period's, 1 / the lowest rate; the
+    wind's, its mean's and gusts' tops, on every axis; the odometry bias's, its walk over a 20 s episode,
+    EnvConfig's 200 steps); a range pinned at 0 is scaled by 1, so it stays 0."""
+    wind, bias = spec.wind_mean_mps[1] + spec.gust_sigma_mps[1], spec.odometry_bias_walk_mps_sqrt_s[1] * 20 ** 0.5
+    tops = (spec.tau_attitude_s[1], spec.tau_thrust_s[1], spec.hover_thrust_error[1], spec.latency_s[1],
+            1.0 / min(spec.detection_rates_hz), spec.odometry_noise_mps[1], spec.odometry_bias_walk_mps_sqrt_s[1],
+            spec.camera_misalignment_rad[1], wind, wind, wind, bias, bias, bias)
+    return np.array([t if t > 0 else 1.0 for t in tops])
