@@ -126,6 +126,32 @@ def robust_objective(E: np.ndarray, n_gains: int, statistic: str = "median") -> 
     return np.median(per_episode, axis=1) if statistic == "median" else per_episode.mean(axis=1)
 
 
+def robust_objectives(kind: str, combos: np.ndarray, episodes, world, seed: int, cfg: EnvConfig = EnvConfig(),
+                       statistic: str = "median") -> np.ndarray:
+    """`robust_objective` of each row of `combos` (G, 2): (kp, kd) for kind "PD"; (G, 3): (kp, ki, kd) for "PID"):
+    every gain flies every episode in the same drawn world and meets the same draws (keys), seeded by `seed`, so a
+    gain's objective does not depend on which other gains are flown beside it."""
+    if kind not in ("PD", "PID"):
+        raise ValueError(f"kind must be 'PD' or 'PID', got {kind!r}")
+    m, g = len(episodes), len(combos)
+    batch = concat_episodes([episodes] * g)
+    rows = np.repeat(np.asarray(combos, float), m, axis=0)
+    if kind == "PD":
+        policy = _pd_search_policy(rows[:, 0], rows[:, 1], cfg)
+    else:
+        policy = PIDPolicy(PIDGains(), cfg, kp=rows[:, [0, 0]], ki=rows[:, [1, 1]], kd=rows[:, [2, 2]])
+    res = evaluate(policy, batch, cfg.max_epsd_stps, seed, env_cfg=cfg, world=ladder.world(world),
+                   draw_keys=np.tile(np.arange(m), g))
+    return robust_objective(res["E"], g, statistic)
+
+
+def gains_of(kind: str, best: dict):
+    """PDGains or PIDGains of y-z gains {"kp", "kd"} (and "ki" for a PID), the same on both axes."""
+    if kind == "PD":
+        return _pd_gains(best["kp"], best["kd"])
+    return PIDGains(kp=(best["kp"],) * 2, ki=(best["ki"],) * 2, kd=(best["kd"],) * 2)
+
+
 def tune_robust(kind: str, episodes, world, seed: int, cfg: EnvConfig = EnvConfig(), grid: dict | None = None,
                 statistic: str = "median"):
     """y-z gains (PDGains for kind "PD", PIDGains for "PID") that minimise `robust_objective` over `episodes`
@@ -138,19 +164,6 @@ def tune_robust(kind: str, episodes, world, seed: int, cfg: EnvConfig = EnvConfi
     grid = grid or (ROBUST_PD_GRID if kind == "PD" else ROBUST_PID_GRID)
     names = ("kp", "kd") if kind == "PD" else ("kp", "ki", "kd")
     combos = np.array(np.meshgrid(*(grid[k] for k in names), indexing="ij")).reshape(len(names), -1).T   # (G, k)
-    m, g = len(episodes), len(combos)
-    batch = concat_episodes([episodes] * g)
-    rows = np.repeat(combos, m, axis=0)
-    if kind == "PD":
-        policy = _pd_search_policy(rows[:, 0], rows[:, 1], cfg)
-    else:
-        policy = PIDPolicy(PIDGains(), cfg, kp=rows[:, [0, 0]], ki=rows[:, [1, 1]], kd=rows[:, [2, 2]])
-    res = evaluate(policy, batch, cfg.max_epsd_stps, seed, env_cfg=cfg, world=ladder.world(world),
-                   draw_keys=np.tile(np.arange(m), g))
-    objective = robust_objective(res["E"], g, statistic)
+    objective = robust_objectives(kind, combos, episodes, world, seed, cfg, statistic)
     best = {k: float(v) for k, v in zip(names, combos[int(np.argmin(objective))])}
-    if kind == "PD":
-        gains = _pd_gains(best["kp"], best["kd"])
-    else:
-        gains = PIDGains(kp=(best["kp"],) * 2, ki=(best["ki"],) * 2, kd=(best["kd"],) * 2)
-    return gains, float(objective.min()), dict(zip(map(tuple, combos.tolist()), objective.tolist()))
+    return gains_of(kind, best), float(objective.min()), dict(zip(map(tuple, combos.tolist()), objective.tolist()))

@@ -19,11 +19,29 @@ INSIDE = ("nominal", "latency_100ms", "latency_150ms", "autopilot_0.3", "autopil
 OUTSIDE = ("autopilot_0.6", "latency_200ms")
 HELD_OUT = INSIDE + OUTSIDE
 EXPENSIVE = ("detector_apriltag", "engine_matched", "engine_stock")   # the real parts: the chosen arm (others by --arm)
-# The ceiling PID is tuned in the world; where a gain search cannot fly (the detector renders every frame,
-# the engine steps a rigid body), in the cheap world that stands for it (the detector: the camera model's
-# world; the matched engine: the point mass; the stock engine: the point mass at its 0.5 s lag).
-CEILING_TUNED_IN = {"detector_apriltag": "nominal", "engine_matched": "nominal", "engine_stock": "autopilot_0.5"}
-BASELINES = ("PD-range", "PID-range", "PID-ceiling")
+# The ceilings (the PID and the PD tuned in each world) are tuned in the world itself.  Where the full grid cannot
+# be flown (the detector renders every frame, the engine steps a rigid body), the search starts from the best
+# of the cheap world that stands for it (the detector: the camera model's world; the matched engine: the point
+# mass; the stock engine: the point mass at its 0.5 s lag, results/realparts/engine_lags.json) and is widened
+# until the best is interior (experiments.range_study.local_search).
+PROXY = {"detector_apriltag": "nominal", "engine_matched": "nominal", "engine_stock": "autopilot_0.5"}
+# What each held-out world is, for the summary's reader.
+WORLD_WORDS = {
+    "nominal": "the paper's world: the model's 0.15 s attitude lag, no delay, no wind, exact odometry",
+    "latency_100ms": "100 ms from camera frame to command",
+    "latency_150ms": "150 ms from camera frame to command (the top of the range)",
+    "autopilot_0.3": "a 0.3 s attitude lag, a 0.1 s thrust lag, 10 % thrust error",
+    "autopilot_0.5": "a 0.5 s attitude lag (the top of the range)",
+    "wind_1.5": "a 1.5 m/s mean wind with gusts (the top of the range)",
+    "realistic_calibrated": "the middle level of every departure at once, the calibrated tag pose and dropout",
+    "detector_apriltag": "AprilTag 3 on rendered frames in place of the camera model",
+    "engine_matched": "PyFlyt's rigid-body QuadX, its attitude loop set to the model's lag",
+    "engine_stock": "PyFlyt's rigid-body QuadX at its stock gains (a 0.5 s attitude lag)",
+    "autopilot_0.6": "a 0.6 s attitude lag (past the range's 0.5 s)",
+    "latency_200ms": "200 ms from camera frame to command (past the range's 150 ms)",
+}
+BASELINES = ("PD-range", "PID-range", "PID-ceiling", "PD-ceiling")
+CEILINGS = ("PID-ceiling", "PD-ceiling")          # the specialists: tuned in each world itself
 H16 = "--action-history 16 --state-history 16"
 ARMS = {   # arm -> (training, world trained in, steps, its other run_experiments flags); the arm's folder arms/<arm>/
     "MLAE-F-h16s16": ("F", RANGE, 100_000, f"--agent MLAE {H16}"),               # the design: k = 16

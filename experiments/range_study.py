@@ -21,11 +21,14 @@ the same draws (paper_tests.score_batch), and each claim is judged by the grid's
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
+
+import numpy as np
 
 import baselines
 import checkpoints
@@ -35,7 +38,7 @@ import training as trn
 import uavtrack as ut
 from experiments import files, range_summary
 from experiments.files import RESULT_FIELDS
-from experiments.range_design import (ARMS, CEILING_TUNED_IN, CHOSEN, EXPENSIVE, FROZEN, FROZEN_GRID, HELD_OUT, OUT,
+from experiments.range_design import (ARMS, CEILINGS, CHOSEN, EXPENSIVE, FROZEN, FROZEN_GRID, HELD_OUT, OUT, PROXY,
                                       RANGE, arm_runs)
 
 
@@ -44,37 +47,93 @@ def validation_episodes() -> sc.EpisodeSet:
     return trn.validation_set("FM", ut.EnvConfig(), trn.TrainConfig())
 
 
-def tune(out: Path = OUT) -> dict:
-    """Robust PD and PID over the range, and the ceiling PID of every held-out world -> tuned.json."""
-    eps, seed, got = validation_episodes(), trn.TrainConfig().validation_seed, {}
+AXES = {"PD": ("kp", "kd"), "PID": ("kp", "ki", "kd")}
+
+
+def local_search(kind: str, eps, world: str, seed: int, centre: dict) -> tuple:
+    """The gains of `kind` that minimise the tuners' objective in `world`, searched on the robust tuner's grid
+    (baselines.ROBUST_PD_GRID, ROBUST_PID_GRID) from `centre`: each round flies the grid's neighbours of the
+    best so far (one step on every axis, corners included) not flown before, until the best is the centre of
+    its neighbourhood (interior, or at the grid's edge).  Returns (gains, objective, {gains: objective}, rounds)."""
+    grid = baselines.ROBUST_PD_GRID if kind == "PD" else baselines.ROBUST_PID_GRID
+    axes = [tuple(float(v) for v in grid[k]) for k in AXES[kind]]
+    at = [axis.index(float(centre[k])) for axis, k in zip(axes, AXES[kind])]
+    flown, rounds = {}, 0
+    while True:
+        window = [axis[max(i - 1, 0):i + 2] for axis, i in zip(axes, at)]
+        new = [c for c in itertools.product(*window) if c not in flown]
+        if new:
+            rounds += 1
+            flown.update(zip(new, baselines.robust_objectives(kind, np.array(new), eps, world, seed).tolist()))
+        best = min(itertools.product(*window), key=lambda c: flown[c])
+        if [axis.index(v) for axis, v in zip(axes, best)] == at:
+            return baselines.gains_of(kind, dict(zip(AXES[kind], best))), flown[best], flown, rounds
+        at = [axis.index(v) for axis, v in zip(axes, best)]
+
+
+def best_gains(entry: dict, kind: str) -> dict:
+    """The y-z gains {kp, (ki,) kd} of a tuned.json entry."""
+    return {k: entry["gains"][k][-1] for k in AXES[kind]}
+
+
+def tune(out: Path = OUT, worlds=HELD_OUT) -> dict:
+    """Robust PD and PID over the range, and the PD and PID ceilings of every held-out world tuned in that world
+    -> tuned.json, written after each entry; an entry tuned before in its own world is kept (resumable)."""
+    path = out / "tuned.json"
+    eps, seed = validation_episodes(), trn.TrainConfig().validation_seed
+    got = json.loads(path.read_text()) if path.exists() else {}
+
+    def keep(key, gains, best, t0, where, search):
+        got[key] = {"gains": asdict(gains), "objective_cm": round(best, 4),
+                    "seconds": round(time.perf_counter() - t0, 1), "tuned_in": where, "search": search}
+        out.mkdir(parents=True, exist_ok=True)
+        files.write_json(path, got)
+        print(f"{key}: {gains} ({best:.2f} cm, {got[key]['seconds']:.0f} s; {search})", flush=True)
+
+    grid_words = lambda kind: (f"the robust tuner's grid, {np.prod([len(v) for v in (baselines.ROBUST_PD_GRID if kind == 'PD' else baselines.ROBUST_PID_GRID).values()])} gains")
     for kind in ("PD", "PID"):
-        t0 = time.perf_counter()
-        gains, best, _ = baselines.tune_robust(kind, eps, RANGE, seed)
-        got[f"{kind}-range"] = {"gains": asdict(gains), "objective_cm": round(best, 4),
-                                "seconds": round(time.perf_counter() - t0, 1), "tuned_in": RANGE}
-        print(f"{kind}-range: {gains} (median episode error {best:.2f} cm)", flush=True)
-    for world in HELD_OUT:
-        where = CEILING_TUNED_IN.get(world, world)
-        gains, best, _ = baselines.tune_robust("PID", eps, where, seed)
-        got[f"PID-ceiling@{world}"] = {"gains": asdict(gains), "objective_cm": round(best, 4), "tuned_in": where}
-        print(f"PID-ceiling@{world} (tuned in {where}): {gains} ({best:.2f} cm)", flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    files.write_json(out / "tuned.json", got)
+        if got.get(f"{kind}-range", {}).get("tuned_in") != RANGE:
+            t0 = time.perf_counter()
+            gains, best, _ = baselines.tune_robust(kind, eps, RANGE, seed)
+            keep(f"{kind}-range", gains, best, t0, RANGE, grid_words(kind))
+    for world in worlds:
+        for kind in ("PID", "PD"):
+            key = f"{kind}-ceiling@{world}"
+            if got.get(key, {}).get("tuned_in") == world:
+                continue
+            t0 = time.perf_counter()
+            if world in PROXY:
+                proxy = f"{kind}-ceiling@{PROXY[world]}"
+                if got.get(proxy, {}).get("tuned_in") != PROXY[world]:
+                    raise files.UsageError(f"{key} starts from {proxy}: tune {PROXY[world]} first")
+                centre = best_gains(got[proxy], kind)
+                gains, best, flown, rounds = local_search(kind, eps, world, seed, centre)
+                search = (f"around {proxy}'s best {centre}, widened until the best is interior: {len(flown)} gains "
+                          f"in {rounds} rounds")
+            else:
+                gains, best, _ = baselines.tune_robust(kind, eps, world, seed)
+                search = grid_words(kind)
+            keep(key, gains, best, t0, world, search)
     return got
 
 
-def baseline_policies(world: str, out: Path = OUT) -> list:
-    """(policy, label, env_cfg) of the three tuned baselines flown in `world`."""
+def baseline_policies(world: str, out: Path = OUT, labels=("PD-range", "PID-range", *CEILINGS)) -> list:
+    """(policy, label, env_cfg) of the tuned baselines `labels` flown in `world`."""
     path = out / "tuned.json"
     if not path.exists():
         raise files.UsageError(f"{path} does not exist: run `python -m experiments.range_study tune` first")
     tuned = json.loads(path.read_text())
-    pd = files.gains(ut.PDGains, tuned["PD-range"]["gains"])
-    pid = files.gains(baselines.PIDGains, tuned["PID-range"]["gains"])
-    ceiling = files.gains(baselines.PIDGains, tuned[f"PID-ceiling@{world}"]["gains"])
-    return [(ut.pd_policy(pd), ("PD-range", "-", 0), ut.EnvConfig()),
-            (baselines.PIDPolicy(pid), ("PID-range", "-", 0), ut.EnvConfig()),
-            (baselines.PIDPolicy(ceiling), ("PID-ceiling", "-", 0), ut.EnvConfig())]
+    key = lambda label: label if label.endswith("-range") else f"{label}@{world}"
+    missing = [key(label) for label in labels if key(label) not in tuned]
+    if missing:
+        raise files.UsageError(f"{path} has no {', '.join(missing)}: run `python -m experiments.range_study tune`")
+    out_ = []
+    for label in labels:
+        kind = label.split("-")[0]
+        gains = files.gains(ut.PDGains if kind == "PD" else baselines.PIDGains, tuned[key(label)]["gains"])
+        out_.append((ut.pd_policy(gains) if kind == "PD" else baselines.PIDPolicy(gains), (label, "-", 0),
+                     ut.EnvConfig()))
+    return out_
 
 
 def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> list:
@@ -93,20 +152,24 @@ def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> lis
     return got
 
 
-def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT, arm: str | None = None) -> Path:
+def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT, arm: str | None = None,
+           ceilings: bool = False) -> Path:
     """Every policy of `world` on its test episodes -> worlds/<world>.csv (one batch per state layout).  With
-    `arm`, that arm's actors alone, their rows put in place of any it had in the file (the others are kept:
-    every policy meets the same draws whoever flies beside it, paper_tests.score_batch)."""
+    `arm`, that arm's actors alone, with `ceilings` the ceilings alone (CEILINGS), their rows put in place of any
+    they had in the file (the others are kept: every policy meets the same draws whoever flies beside it,
+    paper_tests.score_batch)."""
     if world not in HELD_OUT:
         raise files.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
     path = out / "worlds" / f"{world}.csv"
-    if arm is None:
+    if arm is None and not ceilings:
         policies, kept = baseline_policies(world, out) + agent_policies(world, out), []
     else:
-        if arm not in ARMS or not path.exists():
+        if (arm is not None and arm not in ARMS) or not path.exists():
             raise files.UsageError(f"--arm {arm!r}: give an arm of {', '.join(ARMS)}, for a world flown before")
-        policies = [p for p in agent_policies(world, out, arms=[arm]) if p[1][0] == arm]
-        kept = [r for r in files.read_csv(path) if r["agent"] != arm]
+        policies = baseline_policies(world, out, CEILINGS) if ceilings else \
+            [p for p in agent_policies(world, out, arms=[arm]) if p[1][0] == arm]
+        replaced = set(CEILINGS) if ceilings else {arm}
+        kept = [r for r in files.read_csv(path) if r["agent"] not in replaced]
     rows, t0 = [], time.perf_counter()
     for cfg in dict.fromkeys(p[2] for p in policies):            # a batch per state layout, in first-seen order
         group = [p for p in policies if p[2] == cfg]
@@ -115,7 +178,8 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
             rows += batch
     path.parent.mkdir(parents=True, exist_ok=True)
     files.write_csv(path, kept + rows, RESULT_FIELDS)
-    timing = path.with_suffix(".timing.json") if arm is None else path.with_name(f"{world}.{arm}.timing.json")
+    timing = path.with_name(f"{world}.{'ceilings' if ceilings else arm}.timing.json") if arm or ceilings else \
+        path.with_suffix(".timing.json")
     files.write_json(timing, {"n_test": n_test, "policies": len(policies), "seconds": round(time.perf_counter() - t0, 1)})
     print(f"{world}: {len(policies)} policies, {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
     return path
@@ -124,12 +188,15 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    sub.add_parser("tune")
+    tu = sub.add_parser("tune")
+    tu.add_argument("worlds", nargs="*", help="the held-out worlds whose ceilings to tune (default: all)")
     r = sub.add_parser("retest")
     r.add_argument("worlds", nargs="+")
     r.add_argument("--n-test", type=int, default=paper_tests.N_TEST_EPISODES)
     r.add_argument("--arm", help="fly this arm's actors alone, in place of its rows (e.g. a reward arm in the "
                                  "expensive worlds, where only the design is flown by default)")
+    r.add_argument("--ceilings", action="store_true", help="fly the ceilings (PID and PD tuned in the world) alone, "
+                                                          "in place of their rows")
     sub.add_parser("summary")
     a = p.parse_args(argv)
 
@@ -137,14 +204,17 @@ def main(argv=None) -> int:
         import torch
         torch.set_num_threads(1)
         if a.cmd == "tune":
-            tune()
+            bad = [w for w in a.worlds if w not in HELD_OUT]
+            if bad:
+                raise files.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}")
+            tune(worlds=a.worlds or HELD_OUT)
         elif a.cmd == "retest":
             bad = [w for w in a.worlds if w not in HELD_OUT]
             if bad or a.n_test < 1:
                 raise files.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}" if bad
                                        else f"--n-test must be positive, got {a.n_test}")
             for w in a.worlds:
-                retest(w, a.n_test, arm=a.arm)
+                retest(w, a.n_test, arm=a.arm, ceilings=a.ceilings)
         else:
             print(range_summary.summary())
     return files.run_command(body)
