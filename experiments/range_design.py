@@ -7,12 +7,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import checkpoints
+import ladder.fidelity as fd
+import ladder.ranges as ranges
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "results" / "ranges"
 RANGE = "ranges"                                  # the training distribution's world (ladder.ranges.RANGES)
 FROZEN_GRID = ROOT / "results" / "paper20"        # the frozen agents: trained in the nominal world
 FROZEN = "MLAE-F"
+FROZEN_WORLD = "nominal"                          # the frozen agents' world
 # Held-out worlds, never used in training, tuning or selection; "inside" the range or just outside it.
 INSIDE = ("nominal", "latency_100ms", "latency_150ms", "autopilot_0.3", "autopilot_0.5", "wind_1.5",
           "realistic_calibrated", "detector_apriltag", "engine_matched", "engine_stock")
@@ -62,9 +65,19 @@ ARMS = {   # arm -> (training, world trained in, steps, its other run_experiment
     "MLAE-F-h16s16-pc": ("F", RANGE, 100_000, f"--agent MLAE {H16} --privileged-critic"),
     "CA-F-h16s16-pc": ("F", RANGE, 100_000, f"--agent CA {H16} --privileged-critic"),
 }
+# the specialists of reinforcement learning: the range design trained in one held-out world, judged there only
+SPECIALISTS = {"CA-F-h16s16@nominal": "nominal", "CA-F-h16s16@wind_1.5": "wind_1.5"}
+for _arm, _world in SPECIALISTS.items():
+    ARMS[_arm] = ("F", _world, 100_000, f"--agent CA {H16}")
+# adaptation from history (experiments.adaptation): a teacher whose actor and critics see the drawn world, and
+# a student that sees only its history, trained by DAgger to act as the teacher would
+TEACHER, STUDENT = "CA-F-h16s16-teacher", "CA-F-h16s16-student"
+ADAPTATION = {TEACHER: ("F", RANGE, 100_000, "teacher --agent CA --history 16"),
+              STUDENT: ("F", RANGE, 50_000, f"student --teacher results/ranges/arms/{TEACHER}")}
+ARMS.update(ADAPTATION)
 CHOSEN = "MLAE-F-h16s16"
 # the arms flown in every held-out world (the others: in the cheap ones)
-ANSWERED = (CHOSEN, "CA-F-h16s16", "MLAE-F-h16s16-pc", "CA-F-h16s16-pc")
+ANSWERED = (CHOSEN, "CA-F-h16s16", "MLAE-F-h16s16-pc", "CA-F-h16s16-pc", TEACHER, STUDENT)
 
 
 PILOTS = ("MLAE-F-h8s8", "MLAE-FM-h8s8", "MLAE-F-h16s16-n8u4-b512")   # trained on seeds 0 and 1 only
@@ -74,6 +87,8 @@ def arm_command(arm: str, seeds: str | None = None) -> str:
     """The command that trains (or resumes) an arm and merges its report: ten seeds, a pilot its two."""
     training, world, steps, flags = ARMS[arm]
     seeds = ("--seed 0 1" if arm in PILOTS else "--seeds 10") if seeds is None else seeds
+    if arm in ADAPTATION:
+        return f"python -m experiments.adaptation {flags} {seeds} --out results/ranges/arms/{arm}"
     return (f"python run_experiments.py {flags} --training {training} --train-fidelity {world} --hidden 64 "
             f"--steps {steps} {seeds} --out results/ranges/arms/{arm}")
 
@@ -82,3 +97,20 @@ def arm_runs(arm: str, out: Path = OUT) -> list:
     """The run folders of an arm with a selected actor, seed order."""
     return sorted((p.parent for p in (out / "arms" / arm / "runs").glob("*/actor.pt")),
                   key=lambda p: checkpoints.parse_run_name(p.name)[2])
+
+
+def trained_on(arm: str) -> set:
+    """The named worlds an arm's training distribution holds: a rung its own name, a pick among rungs the names
+    of its rungs; a continuous range none (a draw meets a named world with probability zero).  The baselines
+    tuned over the range hold none; a ceiling, tuned in its world, is a specialist and judged as none."""
+    if arm not in ARMS and arm != f"{FROZEN}-frozen":
+        return set()
+    world = FROZEN_WORLD if arm == f"{FROZEN}-frozen" else ARMS[arm][1]
+    if world == "randomised":
+        return set(fd.RANDOMISED.rungs)
+    return set() if world in ranges.RANGES else {world}
+
+
+def in_distribution(arm: str) -> set:
+    """The held-out worlds that an arm's training distribution holds: its rows there are not held out."""
+    return trained_on(arm) & set(HELD_OUT)

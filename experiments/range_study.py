@@ -36,10 +36,11 @@ import paper_tests
 import scenarios as sc
 import training as trn
 import uavtrack as ut
-from experiments import files, range_summary
+import ladder.fidelity as fd
+from experiments import adaptation, files, range_summary
 from experiments.files import RESULT_FIELDS
 from experiments.range_design import (ARMS, CEILINGS, CHOSEN, EXPENSIVE, FROZEN, FROZEN_GRID, HELD_OUT, OUT, PROXY,
-                                      RANGE, arm_runs)
+                                      RANGE, SPECIALISTS, TEACHER, arm_runs)
 
 
 def validation_episodes() -> sc.EpisodeSet:
@@ -142,6 +143,8 @@ def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> lis
     arms = arms if arms is not None else [CHOSEN] if world in EXPENSIVE else sorted(ARMS)
     got = []
     for arm in arms:
+        if arm == TEACHER or SPECIALISTS.get(arm, world) != world:   # the teacher: teacher_rows; a specialist: its world
+            continue
         for run in arm_runs(arm, out):
             a = checkpoints.load_agent(run)
             got.append((a.policy, (arm, a.training, a.seed), a.env_cfg))
@@ -150,6 +153,19 @@ def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> lis
         a = checkpoints.load_agent(run)
         got.append((a.policy, (f"{FROZEN}-frozen", a.training, a.seed), a.env_cfg))
     return got
+
+
+def teacher_rows(world: str, n_test: int, out: Path = OUT) -> list:
+    """The teacher's rows in `world`: each seed flown alone (paper_tests.score: the rows score_batch would give
+    it), shown the world's values beside its state (adaptation.Seen); a world without perturbation processes
+    of its own (the engines') is told the values of the world that stands for it (PROXY)."""
+    told = fd.RUNGS[PROXY.get(world, "nominal")]
+    rows = []
+    for run in arm_runs(TEACHER, out):
+        policy, seen, env_cfg, ckpt = adaptation.teacher_policy(run, world, told)
+        rows += paper_tests.score(policy, n_test, TEACHER, ckpt["training"], int(ckpt["seed"]), fidelity=seen,
+                                  env_cfg=env_cfg)
+    return rows
 
 
 def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT, arm: str | None = None,
@@ -161,6 +177,8 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
     if world not in HELD_OUT:
         raise files.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
     path = out / "worlds" / f"{world}.csv"
+    if arm in SPECIALISTS and SPECIALISTS[arm] != world:
+        raise files.UsageError(f"--arm {arm}: a specialist is flown in its own world, {SPECIALISTS[arm]}, only")
     if arm is None and not ceilings:
         policies, kept = baseline_policies(world, out) + agent_policies(world, out), []
     else:
@@ -171,6 +189,8 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
         replaced = set(CEILINGS) if ceilings else {arm}
         kept = [r for r in files.read_csv(path) if r["agent"] not in replaced]
     rows, t0 = [], time.perf_counter()
+    if arm == TEACHER or (arm is None and not ceilings and world not in EXPENSIVE and arm_runs(TEACHER, out)):
+        rows += teacher_rows(world, n_test, out)
     for cfg in dict.fromkeys(p[2] for p in policies):            # a batch per state layout, in first-seen order
         group = [p for p in policies if p[2] == cfg]
         for batch in paper_tests.score_batch([p[0] for p in group], [p[1] for p in group], n_test, fidelity=world,

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 
 import scenarios as sc
-from experiments import claims, files, provenance, verdicts
+from experiments import claims, files, provenance, range_regret, verdicts
 from experiments.range_design import (ANSWERED, ARMS, CHOSEN, EXPENSIVE, FROZEN, HELD_OUT, INSIDE, OUT, ROOT,
-                                      arm_command, arm_runs)
+                                      SPECIALISTS, STUDENT, TEACHER, WORLD_WORDS, arm_command, arm_runs,
+                                      in_distribution)
 
 
 def less_claim(a: tuple, b: tuple, scenario: str, axis: str, words: str) -> claims.Claim:
@@ -148,22 +149,27 @@ def levers(judged: Judged) -> list:
     rows = {w: judged.rows_of[w] for w in cheap}
     rivals = ("PID-range", "PD-range", "PID-ceiling", f"{FROZEN}-frozen")
     L = ["## The levers side by side", "",
-         f"Every arm in the {len(cheap)} inside worlds every arm is flown in ({', '.join(cheap)}): the worlds where it "
-         "meets the goal against each rival (at least 2 of the 3 scenarios, both axes holding), and the scenarios it "
-         f"wins of the {3 * len(cheap)}.", "",
+         f"Every arm in the {len(cheap)} inside worlds every arm is flown in ({', '.join(cheap)}) that its training "
+         "distribution does not hold: the worlds where it meets the goal against each rival (at least 2 of the 3 "
+         "scenarios, both axes holding), and the scenarios it wins.", "",
          "| arm | seeds | " + " | ".join(f"vs {r}: worlds, scenarios" for r in rivals) + " |",
          "| --- | --- | " + " | ".join("---" for _ in rivals) + " |"]
+    marked = []
     for arm in ARMS:
         if not all(any(r["agent"] == arm for r in rows[w]) for w in cheap):
             continue
-        v = {w: judged.verdicts(w, arm) for w in cheap}
+        held = [w for w in cheap if w not in in_distribution(arm)]     # judged only where it never trained
+        v = {w: judged.verdicts(w, arm) for w in held}
         seeds = len({r["seed"] for r in rows[cheap[0]] if r["agent"] == arm})
         cells = []
         for rival in rivals:
-            won = [scenario_wins(v[w], rival) for w in cheap]
-            cells.append(f"{sum(len(s) >= 2 for s in won)}, {sum(map(len, won))}")
+            won = [scenario_wins(v[w], rival) for w in held]
+            cells.append(f"{sum(len(s) >= 2 for s in won)} of {len(held)}, {sum(map(len, won))} of {3 * len(held)}")
+        if len(held) < len(cheap):
+            marked.append(f"`{arm}` trained on {', '.join(sorted(in_distribution(arm)))} (its pick among rungs holds "
+                          "them): its rows there are in its training distribution, not held out, and are not counted")
         L.append(f"| {arm} | {seeds} | " + " | ".join(cells) + " |")
-    return L + [""]
+    return L + [""] + ([f"{'; '.join(marked)}.", ""] if marked else [])
 
 
 REWARD_PAIRS = (("CA-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "CA-F-h16s16"))
@@ -205,8 +211,11 @@ def _arms_section(out: Path) -> list:
               "see, the state or also the drawn world (`--privileged-critic`, `ladder.worlds.PRIVILEGED`; the actor "
               "sees the state only). Training time: the median over "
               "seeds of `train_wall_s` (meta.json), one core each, two or three runs at once on this machine's two "
-              "cores (`python run_experiments.py --bench`, section (e), times settings alone).", "",
-              "| arm | training | world | steps | UAVs x K, B | critic | TD3 updates | seeds | training time (min) "
+              "cores (`python run_experiments.py --bench`, section (e), times settings alone). The teacher's actor also sees "
+              "the drawn world; the student is trained by DAgger on its own rollouts, labelled with the teacher's "
+              "actions (`experiments.adaptation`): its updates are imitation steps (Adam on the squared action error), "
+              "not TD3's, and its time excludes the teacher's.", "",
+              "| arm | training | world | steps | UAVs x K, B | critic | updates | seeds | training time (min) "
               "| command |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for a in arms:
@@ -215,7 +224,8 @@ def _arms_section(out: Path) -> list:
             wall = np.median(walls) / 60 if walls else float("nan")
             tc, s = metas[0]["settings"]["train_cfg"], metas[0]["settings"]
             setting = f"{tc.get('vehicles', 1)} x {tc.get('update_every', 1)}, {s.get('batch_size', 256)}"
-            critic = "state + world" if tc.get("privileged_critic") else "state"
+            critic = ("state + world (the actor's too)" if "teacher" in s else "none: imitates the teacher"
+                      if "student" in s else "state + world" if tc.get("privileged_critic") else "state")
             updates = int(np.median([sum(m["updates_per_stage"]) for m in metas]))
             training, world, steps, _ = ARMS[a]
             L.append(f"| {a} | {training} | {world} | {steps} | {setting} | {critic} | {updates} | {len(metas)} | "
@@ -250,7 +260,8 @@ def _claims_section(judged: Judged) -> list:
                 cells.append(" ".join(SYMBOL[v[(rival, s, a)].verdict] if v[(rival, s, a)] else "·"
                                       for s in sc.SCENARIOS for a in ("y", "z")))
             med = lambda label, s: "/".join(f"{cell_median(rows, label, s, a):.1f}" for a in ("y", "z"))
-            where = "inside" if world in INSIDE else "outside"
+            where = ("inside" if world in INSIDE else "outside") + \
+                ("; in its training distribution" if world in in_distribution(arm) else "")
             table.append(f"| {world} ({where}) | " + " | ".join(cells) + " | " +
                          " | ".join(f"{med(arm, s)} vs {med('PID-range', s)} vs {med('PID-ceiling', s)}"
                                     for s in sc.SCENARIOS) + " |")
@@ -266,11 +277,106 @@ def _claims_section(judged: Judged) -> list:
     return L
 
 
+def held_out_section() -> list:
+    """What each held-out world is, and which arms' training distributions hold it (their rows there are marked)."""
+    L = ["## The held-out worlds", "",
+         "Never used in training, tuning or selection, but by the specialists tuned or trained in them. Inside: "
+         "every departure within the training range (`ladder.ranges.RANGES[\"ranges\"]`); outside: one past it.", "",
+         "| world | where | what it is | arms whose training distribution holds it |", "| --- | --- | --- | --- |"]
+    for w in HELD_OUT:
+        holders = [a for a in ARMS if a not in SPECIALISTS and w in in_distribution(a)]
+        holders += [f"{FROZEN}-frozen"] if w in in_distribution(f"{FROZEN}-frozen") else []
+        L.append(f"| {w} | {'inside' if w in INSIDE else 'outside'} | {WORLD_WORDS[w]} | {', '.join(holders) or '—'} |")
+    return L + [""]
+
+
+def regret_section(judged: Judged, out: Path) -> list:
+    """The regret table (experiments.range_regret) and the goal's answer for the student."""
+    labels = [a for a in ANSWERED if arm_runs(a, out)] + ["PID-range", "PD-range", f"{FROZEN}-frozen"]
+    others = [a for a in ARMS if a not in labels and a not in SPECIALISTS and arm_runs(a, out)]
+    cells_of = {w: judged.cells(w) for w in judged.rows_of}
+    rows = range_regret.regret_rows(cells_of, labels + others)
+    range_regret.write_rows(out / "regret.csv", rows)
+    L = ["## The regret: what not knowing the world costs", "",
+         "Each controller's cell over the best specialist's cell in the same world and scenario (the best of the PID "
+         "and the PD tuned in the world, the PID and the PD tuned over the range, and the range design trained in "
+         "the world where there is one): 1 is as good as the best controller the user could have tuned had they "
+         "known the world. Both axes: each episode's (E_y + E_z) / 2. Worst and geometric mean over the inside "
+         "worlds the controller was flown in, leaving out those its training distribution holds; the interval of "
+         "each ratio is its 2.5 and 97.5 percentiles over the grid's bootstrap (seeds and episodes resampled, "
+         "paired). Every ratio, per axis too: `regret.csv` (experiments/range_regret.py).", ""]
+    L += range_regret.headline(rows, labels + others) + [""]
+    L += ["Both axes, every held-out world (* in the controller's training distribution; · not flown):", ""]
+    L += range_regret.per_world(rows, labels) + [""]
+    L += goal_lines(judged, rows)
+    return L
+
+
+GOAL_WORST, GOAL_WORLDS = 1.10, 8      # the goal for a student (decision 34): fixed in advance, not fitted
+
+
+def goal_lines(judged: Judged, rows: list) -> list:
+    """Whether the student meets the goal: a worst both-axes regret <= GOAL_WORST over the inside worlds on the
+    fixed and square tests, and holding against the PID ceiling on >= 2 of 3 scenarios in >= GOAL_WORLDS of the
+    10 inside worlds; and how much of the specialists' lead the teacher recovers and the student keeps."""
+    base = "CA-F-h16s16-pc"                  # the teacher without the world in its actor's input
+    got = {a: range_regret.worst_and_mean(rows, a) for a in (base, TEACHER, STUDENT)}
+    if got[STUDENT] is None or got[TEACHER] is None or got[base] is None:
+        return []
+    flown = [w for w in INSIDE if any(r["agent"] == STUDENT for r in judged.rows_of.get(w, []))]
+    wins = sum(len(scenario_wins(judged.verdicts(w, STUDENT), "PID-ceiling")) >= 2 for w in flown)
+    (sw, swhere, sgm, _), (tw, twhere, tgm, _), (bw, _, bgm, _) = got[STUDENT], got[TEACHER], got[base]
+    met = sw <= GOAL_WORST and wins >= GOAL_WORLDS and len(flown) == len(INSIDE)
+    recovered = lambda a, b: (a - b) / a if a > 0 else float("nan")
+    return [f"**The goal** (a student whose worst regret over the inside worlds is at most {GOAL_WORST:.2f} on the "
+            f"fixed and square tests, both axes, and which holds against the PID ceiling on at least 2 of 3 "
+            f"scenarios in at least {GOAL_WORLDS} of the 10 inside worlds) **is {'met' if met else 'not met'}**: "
+            f"`{STUDENT}`'s worst is {sw:.2f} ({swhere}), geometric mean {sgm:.2f}; it holds against the PID "
+            f"ceiling in {wins} of {len(flown)} inside worlds flown. The teacher, which sees the world: worst {tw:.2f} "
+            f"({twhere}), geometric mean {tgm:.2f}; its twin that does not (`{base}`, the same design and critic): "
+            f"worst {bw:.2f}, geometric mean {bgm:.2f}. Of that twin's excess over the specialists (its geometric "
+            f"mean less 1, {bgm - 1:+.3f}) the teacher recovers {100 * recovered(bgm - 1, tgm - 1):.0f} %, and the "
+            f"student keeps {100 * (bgm - sgm) / (bgm - tgm) if bgm != tgm else float('nan'):.0f} % of the teacher's "
+            "gain (per world: the table above).", ""]
+
+
+def specialists_section(judged: Judged) -> list:
+    """Does reinforcement learning beat the PID in a world it knows?  The range design trained in one world
+    against the ceilings tuned there."""
+    L = ["## Reinforcement learning in a world it knows", "",
+         "The range design (CA, its last 16 states and actions, 64 units, 100 000 steps) trained in one held-out "
+         "world and flown there, against the PID and the PD tuned there. Verdict cells: fixed Y Z, square Y Z, "
+         "blinking Y Z of the claim \"the specialist has less error\"; errors: E_y/E_z cells (cm).", "",
+         "| specialist | seeds | vs PID-ceiling | vs PD-ceiling | fixed | square | blinking |",
+         "| --- | --- | --- | --- | --- | --- | --- |"]
+    any_rows = False
+    for arm, world in SPECIALISTS.items():
+        rows = judged.rows_of.get(world, [])
+        if not any(r["agent"] == arm for r in rows):
+            continue
+        any_rows, cells = True, judged.cells(world)
+        marks = []
+        for rival in ("PID-ceiling", "PD-ceiling"):
+            m = []
+            for s in sc.SCENARIOS:
+                for ax in ("y", "z"):
+                    v = verdicts.judge(cells, less_claim((arm, "F"), (rival, "F"), s, ax, rival))
+                    m.append(SYMBOL[v.verdict] if v else "·")
+            marks.append(" ".join(m))
+        med = lambda label, s: "/".join(f"{cell_median(rows, label, s, a):.1f}" for a in ("y", "z"))
+        seeds = len({r["seed"] for r in rows if r["agent"] == arm})
+        L.append(f"| {arm} | {seeds} | " + " | ".join(marks) + " | " +
+                 " | ".join(f"{med(arm, s)} vs {med('PID-ceiling', s)} vs {med('PD-ceiling', s)}"
+                            for s in sc.SCENARIOS) + " |")
+    return L + [""] if any_rows else []
+
+
 def summary(out: Path = OUT) -> str:
     """summary.md from the committed files: the arms, the learning curves, the claims table per held-out world."""
     worlds = [w for w in HELD_OUT if (out / "worlds" / f"{w}.csv").exists()]
     rows_of = {w: files.read_csv(out / "worlds" / f"{w}.csv") for w in worlds}    # each world's rows, read once
-    inputs = [Path(__file__), Path(__file__).with_name("range_design.py"), ROOT / "ladder" / "ranges.py",
+    inputs = [Path(__file__), Path(__file__).with_name("range_design.py"), Path(__file__).with_name("range_regret.py"),
+              ROOT / "ladder" / "ranges.py",
               out / "tuned.json"] + \
         [out / "worlds" / f"{w}.csv" for w in worlds]
     L = ["# A tracker for a UAV known only as a range", "",
@@ -291,7 +397,10 @@ def summary(out: Path = OUT) -> str:
               f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
     L += _arms_section(out)
     judged = Judged(rows_of)
-    L += ["## The answer", ""] + [line for arm in ANSWERED for line in answer(judged, arm)]
+    L += held_out_section()
+    L += ["## The answer", ""] + [line for arm in ANSWERED if arm_runs(arm, out) for line in answer(judged, arm)]
+    L += regret_section(judged, out)
+    L += specialists_section(judged)
     L += levers(judged)
     L += reward_claims(judged)
     L += _claims_section(judged)

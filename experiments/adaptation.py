@@ -1,0 +1,429 @@
+"""Adaptation from history (decision 34): a teacher that sees the world, a student that sees only its history.
+
+The teacher is TD3 (training.train's loop) whose state also holds the values of the world drawn for its episode
+(`ladder.worlds.PRIVILEGED`, each over the top of its range): its actor and its critics see them.  Trained
+over the range, it bounds what adaptation can give: how near one policy gets to each world's specialists
+when it knows the world.  The student sees only the range design's state (its last 16 states and actions) and
+is trained to act as the teacher would, on its own rollouts over the range, by DAgger (Ross et al., AISTATS
+2011): the teacher flies the first batch of episodes, the student every later one, and every state the
+student meets is labelled with the teacher's action there; the student regresses the labels (mean squared
+error, Adam).  This is RMA's second phase (Kumar et al., RSS 2021) without the latent and RAPTOR's
+meta-imitation (Eschmann et al., 2025) with one teacher that sees the world in place of one a world.
+
+    python -m experiments.adaptation teacher --agent CA --seeds 10 --out results/ranges/arms/CA-F-h16s16-teacher
+    python -m experiments.adaptation student --teacher results/ranges/arms/CA-F-h16s16-teacher --seeds 10 \\
+        --out results/ranges/arms/CA-F-h16s16-student
+
+Each writes the arm's run folders as run_experiments does (actor.pt, curve.csv, meta.json, episodes.csv):
+the student's actor.pt is an ordinary checkpoint (checkpoints.load_agent flies it); the teacher's needs the
+world's values beside the state, so it flies through `teacher_policy` in a `Seen` world.  Nothing here is on
+the paper's reading path: it plugs into training.train's loop and TrackingEnv from outside.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+import checkpoints
+import ladder
+import ladder.fidelity as fd
+import paper_tests
+import training as trn
+import uavtrack as ut
+from experiments import files, merge, provenance, store
+from experiments.files import RESULT_FIELDS
+from experiments.store import RunDir
+from ladder.worlds import PRIVILEGED, MixedWorld, privileged_scale
+from quad_dynamics import QuadConfig
+from td3 import TD3
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# --------------------------------------------------------------------------- what the teacher sees
+
+def told_values(fid: fd.Fidelity, n: int) -> np.ndarray:
+    """PRIVILEGED's values (its units) of a world with no perturbation processes of its own (the paper's world,
+    a rigid-body engine flying it), as the fidelity `fid` that stands for it gives them: its autopilot's lags,
+    latency, frame period, odometry and misalignment; no thrust error, wind or odometry bias.  (N, 14)."""
+    plant = fid.autopilot.plant(QuadConfig())
+    v = (plant.tau_attitude_s, plant.tau_thrust_s, 0.0, fid.perception.latency_s, 1.0 / fid.perception.detection_rate_hz,
+         fid.odometry.noise_mps, fid.odometry.bias_walk_mps_sqrt_s, fid.tag_pose.misalignment_rad)
+    return np.column_stack([np.broadcast_to(x, n) for x in v] + [np.zeros((n, 6))])
+
+
+def world_values(built, n: int, scale: np.ndarray, told: fd.Fidelity = fd.NOMINAL) -> np.ndarray:
+    """The teacher's view of a batch's world (TrackingEnv.world, built at reset) at this step: PRIVILEGED's
+    values over `scale` (the training range's privileged_scale), (N, 14).  A range's world and a rung's have
+    them (the critic's `privileged`); a world without perturbation processes is told them by `told`."""
+    if isinstance(built, MixedWorld):                     # a world per episode: each group's values, in their units
+        raw = np.empty((built.n, len(PRIVILEGED)))
+        for idx, w in built.groups:
+            raw[idx] = w.privileged()
+    elif hasattr(built, "privileged"):
+        raw = built.privileged()
+    else:
+        raw = told_values(told, n)
+    return raw / scale
+
+
+class TeacherEnv(ut.TrackingEnv):
+    """TrackingEnv whose state is followed by its world's values (world_values): the teacher's state."""
+
+    def __init__(self, *args, scale: np.ndarray, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.scale = scale
+
+    def _state(self) -> np.ndarray:
+        return np.concatenate([super()._state(), world_values(self.world, self.n, self.scale)],
+                              axis=1).astype(np.float32)
+
+
+class Seen:
+    """A world (ladder.world's) whose batch world, built at each reset, is kept, so a policy flown in it can be
+    shown the world's values (`values`) beside the state evaluate gives it: how the teacher is flown in
+    uavtrack.evaluate, paper_tests.score and training.Selection, which know nothing of it.  `told`: what a
+    world without perturbation processes is told it is (world_values)."""
+
+    def __init__(self, world, scale: np.ndarray, told: fd.Fidelity = fd.NOMINAL):
+        self.inner, self.scale, self.told, self.built = ladder.world(world), scale, told, None
+
+    def __getattr__(self, name):                          # name, random, streams, privileged_dim: the world's
+        return getattr(self.inner, name)
+
+    def build(self, n, *args, **kwargs):
+        self.built = self.inner.build(n, *args, **kwargs)
+        self.n = n
+        return self.built
+
+    def blinking(self, period_s: float, off_s: float) -> "Seen":
+        out = Seen(self.inner.blinking(period_s, off_s), self.scale, self.told)
+        self._blind = out                                 # the blinking test's world: its values are its own
+        return out
+
+    def values(self, n: int) -> np.ndarray:
+        src = getattr(self, "_blind", None)
+        src = src if src is not None and src.built is not None and src.n == n else self
+        if src.built is None:
+            raise RuntimeError("Seen.values before the world was built (a policy called before reset)")
+        return world_values(src.built, n, self.scale, self.told)
+
+
+class Seeing:
+    """A TD3 agent whose actor sees the state and the world's values, as training.Selection's agent and as a
+    policy (s, O) -> actions: the values come from the Seen world the episodes are flown in."""
+
+    def __init__(self, agent, seen: Seen):
+        self.agent, self.seen, self.actor = agent, seen, agent.actor
+
+    def select_action(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, np.float32).reshape(-1, np.shape(s)[-1])
+        return self.agent.select_action(np.concatenate([s, self.seen.values(len(s))], axis=1).astype(np.float32))
+
+    def __call__(self, s, O):
+        return self.select_action(s)
+
+
+class _SeeingSelection(trn.Selection):
+    """training.Selection of a teacher: it validates the actor with the validation world's values beside the state."""
+
+    def __init__(self, *args, seen: Seen, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.seen = seen
+
+    def validate(self, agent, *args):
+        return super().validate(Seeing(agent, self.seen), *args)     # (finish validates through this too)
+
+
+def range_scale(world) -> np.ndarray:
+    spec = getattr(ladder.world(world), "fidelity", None)
+    if not isinstance(spec, ladder.ranges.Ranges):
+        raise ValueError(f"a teacher is trained over a range (ladder.ranges.RANGES), got the world {world!r}")
+    return privileged_scale(spec)
+
+
+@trn._flushing_denormals
+def train_teacher(agent_label: str, training: str, seed: int, tc: trn.TrainConfig, td3_cfg, env_cfg: ut.EnvConfig,
+                  reward_cfg, progress=None) -> trn.TrainResult:
+    """training.train's Algorithm 1 and selection, the state followed by the drawn world's values."""
+    agent_type, world = trn.agent_of(agent_label), ladder.world(tc.fidelity)
+    scale = range_scale(world)
+    if tc.privileged_critic:
+        raise ValueError("a teacher's critics see the world through its state: leave privileged_critic off")
+    trn.check_count("seed", seed, least=0)
+    ut.check_discount(env_cfg, td3_cfg.discount)
+    rng = np.random.default_rng([seed, 1])
+    agent = TD3(ut.state_dim(env_cfg) + len(PRIVILEGED), ut.ACTION_DIM, ut.MAX_ACTION, td3_cfg, seed=seed)
+    env = TeacherEnv(tc.vehicles, trn.Curriculum(training, tc, env_cfg), agent_type, env_cfg, reward_cfg, seed=seed,
+                     world=world, scale=scale)
+    labels = trn.RewardLabels(tc.total_steps) if agent_type.multistage and tc.relabel_buffer else None
+    seen = Seen(getattr(world, "validation", world), scale)
+    selection = _SeeingSelection(trn.validation_set(training, env_cfg, tc), tc, env_cfg, reward_cfg, agent, seen,
+                                 seen=seen)
+    run = trn._Run(trn.run_name(agent_label, training, seed), training, tc, agent, env, labels, selection, rng,
+                   progress)
+    while run.step < tc.total_steps:
+        run.episode()
+    selection.finish(agent, run.step, run.phase, env.stage, run.selectable)
+    res = run.result
+    res.actor_state, res.curve, res.best_step, res.best_score = (selection.actor_state, selection.curve,
+                                                                 selection.best_step, selection.best_score)
+    res.wall_s = time.perf_counter() - run.t0
+    return res
+
+
+def load_teacher(path) -> tuple:
+    """(TD3 agent holding the teacher's actor, its checkpoint) of a teacher run folder or its actor.pt; a
+    checkpoint that is not a teacher's raises CheckpointError naming the path."""
+    path = Path(path)
+    path = path / checkpoints.ACTOR_FILE if path.is_dir() else path
+    ckpt = checkpoints.read_checkpoint(path)
+    if "teacher" not in ckpt["settings"]:
+        raise checkpoints.CheckpointError(f"{path} is not a teacher's checkpoint (python -m experiments.adaptation "
+                                          "teacher writes them)")
+    _, _, env_cfg, td3_cfg = checkpoints.configs(ckpt["settings"])
+    agent = TD3(ut.state_dim(env_cfg) + len(PRIVILEGED), ut.ACTION_DIM, ut.MAX_ACTION,
+                replace(td3_cfg, buffer_size=1))
+    agent.actor.load_state_dict(ckpt["actor"])
+    return agent, ckpt
+
+
+def teacher_policy(path, world, told: fd.Fidelity = fd.NOMINAL) -> tuple:
+    """(policy, the Seen world to fly it in, env_cfg, checkpoint) of a teacher, to fly in `world`."""
+    agent, ckpt = load_teacher(path)
+    tc, _, env_cfg, _ = checkpoints.configs(ckpt["settings"])
+    seen = Seen(world, range_scale(tc.fidelity), told)
+    return Seeing(agent, seen), seen, env_cfg, ckpt
+
+
+# --------------------------------------------------------------------------- the student
+
+class _Imitator:
+    """A bare actor as training.Selection's agent."""
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    def select_action(self, s):
+        import torch
+        s = torch.as_tensor(np.asarray(s, np.float32))
+        return self.actor(s.reshape(-1, s.shape[-1])).numpy().reshape(*s.shape[:-1], -1)
+
+
+def dagger_labels(student, teacher, s_aug: np.ndarray, state_dim: int, teacher_flies: bool) -> tuple:
+    """One DAgger step: the action flown (the teacher's on the first batch, else the student's own) and the
+    label of the student's state s_aug[:, :state_dim], the teacher's action on the whole state."""
+    label = teacher.select_action(s_aug)
+    flown = label if teacher_flies else student.select_action(s_aug[:, :state_dim])
+    return flown, label
+
+
+def imitation_step(actor, optimiser, states, labels, batch: int, generator) -> float:
+    """One Adam step on the mean over a minibatch of |mu(s) - a_teacher|^2 (the actions' two entries summed)."""
+    import torch
+    idx = torch.randint(len(states), (batch,), generator=generator)
+    s, a = states[idx], labels[idx]
+    pi = actor(s)
+    diff = pi - a
+    actor.backward_from_action(pi, diff * (2.0 / batch))
+    optimiser.step()
+    return float(diff.square().sum() / batch)
+
+
+@trn._flushing_denormals
+def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 32, lr: float = 1e-3,
+                  batch: int = 256, validate_every: int = 5_000, progress=None) -> tuple:
+    """DAgger over the teacher's range: `steps` transitions of `vehicles` UAVs in lockstep (F's fixed targets,
+    RP starts, the whole 200 steps unless the UAV leaves the area), one Adam step per transition on the
+    aggregated labels; every `validate_every` transitions the student flies the teacher's validation episodes
+    and the best is kept (training.Selection).  Returns (TrainResult, the student's settings)."""
+    import torch
+    from nets import Adam
+    from td3 import Actor
+    teacher, ckpt = load_teacher(teacher_path)
+    tc, reward_cfg, env_cfg, td3_cfg = checkpoints.configs(ckpt["settings"])
+    for name, v in (("steps", steps), ("vehicles", vehicles), ("batch", batch), ("seed", seed),
+                    ("validate_every", validate_every)):
+        trn.check_count(name, v, least=0 if name == "seed" else 1)
+    trn.check_real("lr", lr)
+    tc = replace(tc, total_steps=steps, pd_explr_stps=0, vehicles=vehicles, validate_every=validate_every)
+    world = ladder.world(tc.fidelity)
+    d = ut.state_dim(env_cfg)
+    generator = torch.Generator().manual_seed(seed)
+    student = Actor(d, ut.ACTION_DIM, td3_cfg.hidden, ut.MAX_ACTION, torch.Generator().manual_seed(seed))
+    optimiser = Adam(student.flat, student.grad, lr)
+    imitator = _Imitator(student)
+    env = TeacherEnv(vehicles, trn.Curriculum(ckpt["training"], tc, env_cfg), trn.agent_of(ckpt["agent"]), env_cfg,
+                     reward_cfg, seed=seed, world=world, scale=range_scale(world))
+    selection = trn.Selection(trn.validation_set(ckpt["training"], env_cfg, tc), tc, env_cfg, reward_cfg, imitator,
+                              getattr(world, "validation", world))
+    S, A = torch.zeros((steps, d)), torch.zeros((steps, ut.ACTION_DIM))
+    res, t0, step, batches, next_val = trn.TrainResult(actor_state={}), time.perf_counter(), 0, 0, tc.validate_every
+    while step < steps:
+        s_aug, info = env.reset()
+        flying = np.ones(env.n, bool)
+        while flying.any() and step < steps:
+            flying &= np.cumsum(flying) <= steps - step            # the budget is exact
+            a, label = dagger_labels(imitator, teacher, s_aug, d, teacher_flies=batches == 0)
+            k = int(np.count_nonzero(flying))
+            S[step:step + k], A[step:step + k] = torch.as_tensor(s_aug[flying, :d]), torch.as_tensor(label[flying])
+            s_aug, _, terminated, truncated, info = env.step(a, flying)
+            for _ in range(k):
+                step += 1
+                t_update = time.perf_counter()
+                imitation_step(student, optimiser, S[:step], A[:step], batch, generator)
+                res.update_s += time.perf_counter() - t_update
+                res.updates_per_stage[0] += 1
+            # Tests fly the whole horizon (no success ending): so does the student, until it leaves the area.
+            flying &= ~info["area_exceeded"] & ~truncated
+            if step >= next_val:
+                next_val += tc.validate_every
+                score = selection.validate(imitator, step, "F", 1, True)
+                if progress is not None:
+                    progress(step=step, episode=batches * vehicles, stage=1, phase="F", score=score,
+                             best=selection.best_score, elapsed=time.perf_counter() - t0)
+        batches += 1
+    selection.finish(imitator, step, "F", 1, True)
+    res.actor_state, res.curve, res.best_step, res.best_score = (selection.actor_state, selection.curve,
+                                                                 selection.best_step, selection.best_score)
+    res.wall_s = time.perf_counter() - t0
+    teacher_file = Path(teacher_path) / checkpoints.ACTOR_FILE if Path(teacher_path).is_dir() else Path(teacher_path)
+    settings = {k: v for k, v in ckpt["settings"].items() if k != "teacher"}
+    settings["train_cfg"] = json.loads(json.dumps(asdict(tc)))
+    settings["student"] = {"teacher": str(teacher_file.resolve().relative_to(ROOT)) if teacher_file.resolve().is_relative_to(ROOT)
+                           else str(teacher_file),
+                           "teacher_sha256": hashlib.sha256(teacher_file.read_bytes()).hexdigest(),
+                           "steps": steps, "vehicles": vehicles, "lr": lr, "batch": batch,
+                           "rule": "DAgger: the teacher flies the first batch, the student every later one"}
+    return res, settings
+
+
+# --------------------------------------------------------------------------- the arms' runs
+
+def _write_run(run: RunDir, res: trn.TrainResult, agent: str, training: str, seed: int, settings: dict) -> None:
+    run.path.mkdir(parents=True, exist_ok=True)
+    files.write_csv(run.curve, [dict(zip(merge.CURVE_FIELDS, c)) for c in res.curve], merge.CURVE_FIELDS)
+    files.write_json(run.meta, {
+        "run": trn.run_name(agent, training, seed), "agent": agent, "training": training, "seed": seed,
+        "results_version": store.RESULTS_VERSION, "commit": provenance.git_commit(), "machine": provenance.machine(),
+        "settings": settings, "best_step": res.best_step, "best_val_E_cm": res.best_score,
+        "updates_per_stage": res.updates_per_stage, "train_wall_s": round(res.wall_s, 1),
+        "update_wall_s": round(res.update_s, 1)})
+    store.save_checkpoint(run, res.actor_state, agent, training, seed, res.best_step, settings)
+
+
+def teacher_settings(agent: str, steps: int, hidden: int, history: int) -> dict:
+    tc = trn.TrainConfig(fidelity="ranges").with_budget(steps)
+    env_cfg = replace(ut.EnvConfig(), action_history=history, state_history=history)
+    import rewards as rw
+    return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(rw.RewardConfig()),
+                                  "env_cfg": asdict(env_cfg), "bf16": False, "hidden": hidden, "batch_size": 256,
+                                  "teacher": {"sees": list(PRIVILEGED), "over": "privileged_scale(ranges)"}}))
+
+
+class _Progress:
+    """A progress line at each validation (run_experiments.Progress's, without its rate)."""
+
+    def __init__(self, name: str, total: int):
+        self.name, self.total = name, total
+
+    def __call__(self, step, episode, stage, phase, score, best, elapsed):
+        eta = (self.total - step) * elapsed / max(step, 1)
+        print(f"[{self.name}] step {step:6d}/{self.total} val E {score:6.2f} cm (best {best:6.2f}) "
+              f"{elapsed / 60:4.1f} min, ETA {eta / 60:4.1f} min", flush=True)
+
+
+def run_arm(kind: str, seeds: list, out: Path, **kw) -> None:
+    """Train (or resume: a run with its episodes.csv is kept) and test every seed of a teacher or student arm."""
+    import torch
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    for seed in seeds:
+        agent, training = kw["agent"], "F"
+        name = trn.run_name(agent, training, seed)
+        run = RunDir(out / "runs" / name)
+        if run.finished():
+            print(f"[{name}] finished before: kept", flush=True)
+            continue
+        progress = _Progress(name, kw["steps"])
+        if kind == "teacher":
+            settings = teacher_settings(agent, kw["steps"], kw["hidden"], kw["history"])
+            tc, reward_cfg, env_cfg, td3_cfg = checkpoints.configs(settings)
+            res = train_teacher(agent, training, seed, tc, td3_cfg, env_cfg, reward_cfg, progress)
+        else:
+            teacher_run = Path(kw["teacher"]) / "runs" / name
+            res, settings = train_student(teacher_run, seed, kw["steps"], kw["vehicles"],
+                                          validate_every=kw["validate_every"], progress=progress)
+        _write_run(run, res, agent, training, seed, settings)
+        env_cfg = checkpoints.configs(settings)[2]
+        if kind == "teacher":
+            policy, seen, _, _ = teacher_policy(run.path, "nominal")
+            rows = paper_tests.score(policy, paper_tests.N_TEST_EPISODES, agent, training, seed, fidelity=seen,
+                                     env_cfg=env_cfg)
+        else:
+            a = checkpoints.load_agent(run.path)
+            rows = paper_tests.score(a.policy, paper_tests.N_TEST_EPISODES, agent, training, seed, env_cfg=env_cfg)
+        files.write_csv(run.episodes, rows, RESULT_FIELDS)
+        print(f"[{name}] {kind} done: {res.wall_s / 60:.1f} min, selected step {res.best_step}, "
+              f"val E {res.best_score:.2f} cm", flush=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name in ("teacher", "student"):
+        q = sub.add_parser(name)
+        q.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1")
+        q.add_argument("--seed", type=int, nargs="+", help="explicit seeds (instead of --seeds)")
+        q.add_argument("--steps", type=int, help="transitions (default: a teacher 100 000, a student 50 000)")
+        q.add_argument("--out", required=True)
+        if name == "teacher":
+            q.add_argument("--agent", default="CA")
+            q.add_argument("--hidden", type=int, default=64)
+            q.add_argument("--history", type=int, default=16, help="the last K states and actions in the state")
+        else:
+            q.add_argument("--teacher", required=True, help="the teacher arm's folder (its runs/<run>/actor.pt)")
+            q.add_argument("--vehicles", type=int, default=32)
+            q.add_argument("--validate-every", type=int, default=5_000)
+    a = p.parse_args(argv)
+
+    def body():
+        seeds = a.seed if a.seed is not None else list(range(a.seeds))
+        a.steps = a.steps if a.steps is not None else 100_000 if a.cmd == "teacher" else 50_000
+        if a.steps < 1 or not seeds or min(seeds) < 0:
+            raise files.UsageError(f"--steps must be positive and seeds non-negative, got {a.steps} and {seeds}")
+        kw = {"steps": a.steps}
+        if a.cmd == "student":
+            kw["validate_every"] = a.validate_every
+        if a.cmd == "teacher":
+            trn.agent_of(a.agent)
+            if a.hidden < 1 or a.history < 0:
+                raise files.UsageError(f"--hidden must be positive and --history non-negative, got {a.hidden}, "
+                                       f"{a.history}")
+            kw.update(agent=a.agent, hidden=a.hidden, history=a.history)
+        else:
+            teacher = Path(a.teacher)
+            found = sorted((teacher / "runs").glob("*/actor.pt"))
+            if not found:
+                raise files.UsageError(f"--teacher {a.teacher}: no teacher runs there ({teacher}/runs/<run>/actor.pt)")
+            agent = checkpoints.read_checkpoint(found[0])["agent"]
+            missing = [s for s in seeds if not (teacher / "runs" / trn.run_name(agent, "F", s) / "actor.pt").exists()]
+            if missing:
+                raise files.UsageError(f"--teacher {a.teacher} has no teacher of seed(s) {missing}")
+            if a.vehicles < 1:
+                raise files.UsageError(f"--vehicles must be positive, got {a.vehicles}")
+            load_teacher(found[0])                             # a folder of another kind of run is refused here
+            kw.update(agent=agent, teacher=teacher, vehicles=a.vehicles)
+        run_arm(a.cmd, seeds, Path(a.out), **kw)
+    return files.run_command(body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
