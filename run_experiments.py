@@ -62,7 +62,7 @@ def train_and_test(job: dict) -> dict:
         actor_state, note = ckpt["actor"], f"tested the checkpoint of step {ckpt['best_step']}"
     else:
         result = trn.train(job["agent"], job["training"], job["seed"], tc, td3_cfg, env_cfg, reward_cfg,
-                           progress=Progress(name, tc.total_steps), world=ladder.world(tc.fidelity))
+                           progress=Progress(name, tc.total_steps), world=train_world(settings))
         files.write_csv(run.curve, [dict(zip(merge.CURVE_FIELDS, c)) for c in result.curve], merge.CURVE_FIELDS)
         files.write_json(run.meta, {
             "run": name, "agent": job["agent"], "training": job["training"], "seed": job["seed"],
@@ -84,6 +84,15 @@ def train_and_test(job: dict) -> dict:
     wall = time.perf_counter() - t_start
     print(f"[{name}] done in {wall / 60:.1f} min ({note})", flush=True)
     return {"name": name, "wall_s": wall}
+
+
+def train_world(settings: dict) -> ladder.World:
+    """The world a run trains in: the range it records (read from a range file when the command started,
+    settings "train_range"), else the world its TrainConfig.fidelity names."""
+    name = settings["train_cfg"]["fidelity"]
+    if "train_range" in settings:
+        return ladder.World(ladder.range_file.from_dict(settings["train_range"], f"the range of {name}"), name)
+    return ladder.world(name)
 
 
 class Progress:
@@ -131,8 +140,10 @@ def run_settings(a: argparse.Namespace, tc: trn.TrainConfig) -> dict:
                       state_history=a.state_history)
     tc = replace(tc, relabel_buffer=not a.stale_buffer, fidelity=a.train_fidelity, vehicles=a.vehicles,
                  update_every=a.update_every, privileged_critic=a.privileged_critic)
+    rng = ({"train_range": ladder.range_file.as_dict(ladder.range_file.read(a.train_fidelity))}
+           if ladder.range_file.is_range_file(a.train_fidelity) else {})     # a range file: the range read, recorded
     return json.loads(json.dumps({"train_cfg": asdict(tc), "reward_cfg": asdict(reward_cfg), "env_cfg": asdict(env_cfg),
-                                  "bf16": a.bf16, "hidden": a.hidden, "batch_size": a.batch_size}))
+                                  "bf16": a.bf16, "hidden": a.hidden, "batch_size": a.batch_size, **rng}))
 
 
 # --------------------------------------------------------------------------- command line
@@ -159,7 +170,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="leaving the area pays the worst step reward for this many steps (default: for ever)")
     p.add_argument("--train-fidelity", default="nominal", metavar="WORLD",
                    help="train (and select) in this world of the fidelity ladder (a name of ladder.names(): a rung, "
-                        "'randomised' (a rung per episode), the real detector's or an engine's); tests stay the "
+                        "'randomised' (a rung per episode), the real detector's or an engine's) or a range file "
+                        "(FILE.json: the fields of ladder.ranges.Ranges, docs/onboard.md); tests stay the "
                         "paper's (default: nominal, the paper's world)")
     p.add_argument("--hidden", type=int, default=TD3Config().hidden, metavar="UNITS",
                    help="units of each hidden layer of the actor and the critics (default: 256, the paper's)")

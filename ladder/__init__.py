@@ -20,6 +20,7 @@ the install command.
 from __future__ import annotations
 
 import ladder.fidelity as fd
+import ladder.range_file as range_file
 import ladder.ranges as ranges
 from ladder.worlds import World
 
@@ -34,10 +35,13 @@ def names() -> tuple:
 
 
 def world(spec) -> World:
-    """The world of `spec`: a World (itself), a name (names()), a fidelity.Fidelity, a fidelity.Randomised
-    or a ranges.Ranges.  A bad name raises ValueError listing the names."""
+    """The world of `spec`: a World (itself), a name (names()), a fidelity.Fidelity, a fidelity.Randomised,
+    a ranges.Ranges or a range file (a path ending in .json, range_file.read; the world named by the path).
+    A bad name raises ValueError listing the names; a bad range file, one naming the file and the field."""
     if isinstance(spec, World) or (hasattr(spec, "build") and hasattr(spec, "streams")):
         return spec
+    if range_file.is_range_file(spec):
+        return World(range_file.read(spec), str(spec))
     if isinstance(spec, fd.Fidelity):
         name = next((k for k, v in fd.RUNGS.items() if v == spec), "custom")
         return World(spec, name)
