@@ -210,6 +210,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="in tables.md, check the verdicts against the training seeds of another grid's results.csv "
                         "that this command lacks (\"Independent seeds\")")
     p.add_argument("--bench", action="store_true", help="run the performance benchmark instead")
+    p.add_argument("--export", metavar="RUN_OR_ACTOR",
+                   help="write a run's actor (a run folder or its actor.pt) as a policy file and its card to --to "
+                        "instead (actor.npz, policy.json, POLICY.md; docs/onboard.md)")
+    p.add_argument("--to", metavar="DIR", help="the folder --export writes")
     return p.parse_args(argv)
 
 
@@ -285,6 +289,9 @@ def check_args(a: argparse.Namespace) -> None:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    if a.export is not None or a.to is not None:         # a policy file and its card: nothing trains
+        from experiments import export
+        return files.run_command(lambda: export.export_command(a.export, a.to))
     try:
         check_args(a)
         return run(a, argv)
