@@ -1394,10 +1394,12 @@ LAYERS = {
     "nets": 2, "td3": 3,                                                                        # the learner
     "training": 4,                                                                              # Algorithms 1-2
     "ladder.fidelity": 3, "ladder.detector": 4, "ladder.ranges": 4, "ladder.worlds": 5, "ladder.engine": 5,
+    "ladder.range_file": 5, "onboard": 0,                          # a range from a file; the loop on board (numpy alone)
     "ladder": 6,                                                                                # the ladder
     "baselines": 7, "protocols": 7, "paper_tests": 8, "checkpoints": 8, "uavtrack_gym": 9,      # composed
     "experiments": 10, "experiments.claims": 10, "experiments.files": 9, "experiments.store": 10,
     "experiments.provenance": 9,
+    "experiments.export": 10, "experiments.onboard_sim": 10,
     "experiments.reference_td3": 10, "experiments.pack": 11, "experiments.reproduce": 12, "experiments.benchmark": 11,
     "experiments.animate": 11, "experiments.verdicts": 11, "experiments.stability": 12, "experiments.design": 12,
     "experiments.figures": 12, "experiments.merge": 15, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
