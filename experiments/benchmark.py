@@ -13,6 +13,8 @@ Prints one table and writes it to DIR/bench.json:
   (e) the range study's training setting (64-unit networks, the world "ranges", the last 16 states and
       actions; experiments/range_study.py) against the paper's (256 units, nominal, no history), and its
       cost arm of 8 UAVs in lockstep with an update every 8 transitions: one run's env steps/s each;
+  (f) the onboard loop (onboard.py, one vehicle, a committed range agent's card): one control tick with
+      its numpy actor and with the torch actor in its place, and the numpy tick over the control period;
 and the same (b)-(d) for the opt-in bfloat16 hidden layers (TD3Config.bf16_hidden),
 with the ceiling also from the bf16 matmul rate; that section only where the CPU multiplies
 bfloat16 natively (`native_bf16`), elsewhere it is skipped, saying so (without it a bf16 update is
@@ -154,6 +156,41 @@ def settings_end_to_end(steps: int, repeats: int = 1) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- (f) the onboard loop
+
+ONBOARD_AGENT = Path(__file__).resolve().parent.parent / "results/ranges/arms/CA-F-h16s16/runs/CA-F-s0"
+
+
+def onboard_cost(ticks: int, repeats: int = 5) -> dict:
+    """(f): us per control tick of the onboard loop, its numpy actor against the torch actor (TD3.select_action)
+    in its place, interleaved repeats of `ticks` ticks each on noisy measurements with a miss every tenth."""
+    import tempfile
+    import checkpoints
+    import onboard
+    from experiments import export
+    agent = checkpoints.load_agent(ONBOARD_AGENT)
+    with tempfile.TemporaryDirectory() as tmp:
+        export.export(ONBOARD_AGENT, tmp)
+        card = onboard.load(tmp)
+    rng = np.random.default_rng(0)
+    tags = np.array([1.5, 0.0, 0.0]) + 0.05 * rng.standard_normal((ticks, 3))
+    vels = 0.1 * rng.standard_normal((ticks, 3))
+    loops = {"numpy": lambda: onboard.Loop(card), "torch": lambda: onboard.Loop(card, policy=lambda s: agent.policy(s, None))}
+    times = {k: [] for k in loops}
+    for _ in range(repeats):
+        for name, make in loops.items():
+            loop = make()
+            t = time.perf_counter()
+            for k in range(ticks):
+                loop.step(None if k % 10 == 9 else tags[k], vels[k], 0.0)
+            times[name].append(1e6 * (time.perf_counter() - t) / ticks)
+    out = {f"onboard_{k}_us_per_tick": float(np.median(v)) for k, v in times.items()}
+    out["onboard_torch_vs_numpy"] = out["onboard_torch_us_per_tick"] / out["onboard_numpy_us_per_tick"]
+    out["onboard_numpy_share_of_period"] = out["onboard_numpy_us_per_tick"] / (1e6 * card.dt_s)
+    say("    " + ", ".join(f"{k} {v:.4g}" for k, v in out.items()))
+    return out
+
+
 # The performance targets (docs/performance.md): (key, comparison, bound).
 TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", "<=", 100.0),
            ("td3_vs_plain", ">=", 1.5), ("td3_fraction_of_ceiling", ">=", 0.5),
@@ -162,7 +199,7 @@ TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", 
 
 # `--bench --quick`: a smoke run of every section, bf16 included on any CPU (on one without native bfloat16
 # a bf16 update is ~50x slower, so the quick budgets stay tiny: 60 env steps = 48 TD3 updates per end-to-end run)
-QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=60, mm_reps=20, bf16=True)
+QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=60, mm_reps=20, bf16=True, onboard_ticks=20)
 # CPU flags of a native bfloat16 matmul (/proc/cpuinfo): x86 AVX512-BF16 (Cooper Lake, Zen 4) or AMX
 # (Sapphire Rapids); Arm's BF16 extension.  torch.backends.cpu.get_cpu_capability() cannot tell: it
 # names the vector width of ATen's kernels (AVX2, AVX512), not whether bf16 is multiplied in hardware.
@@ -181,7 +218,7 @@ def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
 
 
 def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500,
-         mm_reps: int = 2000, bf16: bool | None = None) -> dict:
+         mm_reps: int = 2000, bf16: bool | None = None, onboard_ticks: int = 2000) -> dict:
     """Run every section, announcing each as it starts, then print the table and write DIR/bench.json.
     `bf16`: fly the bf16 section (None: where `native_bf16`)."""
     torch.set_num_threads(1)
@@ -216,6 +253,8 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
     e2e = end_to_end(e2e_steps, repeats=e2e_reps)
     say(f"(e) the range study's training setting against the paper's: {e2e_reps} x one run of {e2e_steps} env steps each")
     e2e.update(settings_end_to_end(e2e_steps, repeats=e2e_reps))
+    say(f"(f) the onboard loop: {repeats} interleaved x {onboard_ticks} control ticks, numpy and torch actor")
+    e2e.update(onboard_cost(onboard_ticks, repeats))
     table = {
         "sim_vehicle_steps_per_s_N1": float(sim1), "sim_us_per_step_N1": 1e6 / float(sim1),
         "sim_vehicle_steps_per_s_N1024": float(sim1024),
