@@ -1,4 +1,4 @@
-"""Adaptation from history (decision 34): a teacher that sees the world, a student that sees only its history.
+"""Adaptation from history (decision 35): a teacher that sees the world, a student that sees only its history.
 
 The teacher is TD3 (training.train's loop) whose state also holds the values of the world drawn for its episode
 (`ladder.worlds.PRIVILEGED`, each over the top of its range): its actor and its critics see them.  Trained
@@ -90,30 +90,27 @@ class Seen:
     """A world (ladder.world's) whose batch world, built at each reset, is kept, so a policy flown in it can be
     shown the world's values (`values`) beside the state evaluate gives it: how the teacher is flown in
     uavtrack.evaluate, paper_tests.score and training.Selection, which know nothing of it.  `told`: what a
-    world without perturbation processes is told it is (world_values)."""
+    world without perturbation processes is told it is (world_values).  Its blinking-camera copy (a test
+    protocol's reading) keeps its batch world here too."""
 
-    def __init__(self, world, scale: np.ndarray, told: fd.Fidelity = fd.NOMINAL):
-        self.inner, self.scale, self.told, self.built = ladder.world(world), scale, told, None
+    def __init__(self, world, scale: np.ndarray, told: fd.Fidelity = fd.NOMINAL, keeper: "Seen | None" = None):
+        self.inner, self.scale, self.told, self.keeper, self.built = ladder.world(world), scale, told, keeper, None
 
     def __getattr__(self, name):                          # name, random, streams, privileged_dim: the world's
         return getattr(self.inner, name)
 
     def build(self, n, *args, **kwargs):
-        self.built = self.inner.build(n, *args, **kwargs)
-        self.n = n
-        return self.built
+        built = self.inner.build(n, *args, **kwargs)
+        (self.keeper or self).built = built
+        return built
 
     def blinking(self, period_s: float, off_s: float) -> "Seen":
-        out = Seen(self.inner.blinking(period_s, off_s), self.scale, self.told)
-        self._blind = out                                 # the blinking test's world: its values are its own
-        return out
+        return Seen(self.inner.blinking(period_s, off_s), self.scale, self.told, self.keeper or self)
 
     def values(self, n: int) -> np.ndarray:
-        src = getattr(self, "_blind", None)
-        src = src if src is not None and src.built is not None and src.n == n else self
-        if src.built is None:
+        if self.built is None:
             raise RuntimeError("Seen.values before the world was built (a policy called before reset)")
-        return world_values(src.built, n, self.scale, self.told)
+        return world_values(self.built, n, self.scale, self.told)
 
 
 class Seeing:
@@ -191,7 +188,11 @@ def load_teacher(path) -> tuple:
     _, _, env_cfg, td3_cfg = checkpoints.configs(ckpt["settings"])
     agent = TD3(ut.state_dim(env_cfg) + len(PRIVILEGED), ut.ACTION_DIM, ut.MAX_ACTION,
                 replace(td3_cfg, buffer_size=1))
-    agent.actor.load_state_dict(ckpt["actor"])
+    try:
+        agent.actor.load_state_dict(ckpt["actor"])
+    except (KeyError, ValueError, RuntimeError) as e:
+        raise checkpoints.CheckpointError(f"{path}: the teacher's actor does not fit its settings' state (history "
+                                          f"{env_cfg.state_history}, {len(PRIVILEGED)} world values): {e}") from None
     return agent, ckpt
 
 
@@ -238,34 +239,33 @@ def imitation_step(actor, optimiser, states, labels, batch: int, generator) -> f
 
 
 @trn._flushing_denormals
-def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 32, lr: float = 1e-3,
-                  batch: int = 256, validate_every: int = 5_000, progress=None) -> tuple:
-    """DAgger over the teacher's range: `steps` transitions of `vehicles` UAVs in lockstep (F's fixed targets,
-    RP starts, the whole 200 steps unless the UAV leaves the area), one Adam step per transition on the
-    aggregated labels; every `validate_every` transitions the student flies the teacher's validation episodes
-    and the best is kept (training.Selection).  Returns (TrainResult, the student's settings)."""
+def dagger(teacher, settings: dict, seed: int, world, scale: np.ndarray, steps: int = 50_000, vehicles: int = 32,
+           lr: float = 1e-3, batch: int = 256, validate_every: int = 5_000, progress=None) -> tuple:
+    """DAgger: a student of the run settings' state and width imitates `teacher` (select_action on the state
+    followed by the world's values over `scale`) in `world`: `steps` transitions of `vehicles` UAVs in lockstep
+    (F's fixed targets, RP starts, the whole 200 steps unless the UAV leaves the area), one Adam step per
+    transition on the aggregated labels; every `validate_every` transitions the student flies the validation
+    episodes of the settings and the best is kept (training.Selection).  Returns (TrainResult, TrainConfig)."""
     import torch
     from nets import Adam
     from td3 import Actor
-    teacher, ckpt = load_teacher(teacher_path)
-    tc, reward_cfg, env_cfg, td3_cfg = checkpoints.configs(ckpt["settings"])
     for name, v in (("steps", steps), ("vehicles", vehicles), ("batch", batch), ("seed", seed),
                     ("validate_every", validate_every)):
         trn.check_count(name, v, least=0 if name == "seed" else 1)
     trn.check_real("lr", lr)
+    tc, reward_cfg, env_cfg, td3_cfg = checkpoints.configs(settings)
     tc = replace(tc, total_steps=steps, pd_explr_stps=0, vehicles=vehicles, validate_every=validate_every)
-    world = ladder.world(tc.fidelity)
     d = ut.state_dim(env_cfg)
     generator = torch.Generator().manual_seed(seed)
     student = Actor(d, ut.ACTION_DIM, td3_cfg.hidden, ut.MAX_ACTION, torch.Generator().manual_seed(seed))
     optimiser = Adam(student.flat, student.grad, lr)
     imitator = _Imitator(student)
-    env = TeacherEnv(vehicles, trn.Curriculum(ckpt["training"], tc, env_cfg), trn.agent_of(ckpt["agent"]), env_cfg,
-                     reward_cfg, seed=seed, world=world, scale=range_scale(world))
-    selection = trn.Selection(trn.validation_set(ckpt["training"], env_cfg, tc), tc, env_cfg, reward_cfg, imitator,
+    env = TeacherEnv(vehicles, trn.Curriculum("F", tc, env_cfg), None, env_cfg, reward_cfg, seed=seed, world=world,
+                     scale=scale)
+    selection = trn.Selection(trn.validation_set("F", env_cfg, tc), tc, env_cfg, reward_cfg, imitator,
                               getattr(world, "validation", world))
     S, A = torch.zeros((steps, d)), torch.zeros((steps, ut.ACTION_DIM))
-    res, t0, step, batches, next_val = trn.TrainResult(actor_state={}), time.perf_counter(), 0, 0, tc.validate_every
+    res, t0, step, batches, next_val = trn.TrainResult(actor_state={}), time.perf_counter(), 0, 0, validate_every
     while step < steps:
         s_aug, info = env.reset()
         flying = np.ones(env.n, bool)
@@ -274,7 +274,7 @@ def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 
             a, label = dagger_labels(imitator, teacher, s_aug, d, teacher_flies=batches == 0)
             k = int(np.count_nonzero(flying))
             S[step:step + k], A[step:step + k] = torch.as_tensor(s_aug[flying, :d]), torch.as_tensor(label[flying])
-            s_aug, _, terminated, truncated, info = env.step(a, flying)
+            s_aug, _, _, truncated, info = env.step(a, flying)
             for _ in range(k):
                 step += 1
                 t_update = time.perf_counter()
@@ -284,7 +284,7 @@ def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 
             # Tests fly the whole horizon (no success ending): so does the student, until it leaves the area.
             flying &= ~info["area_exceeded"] & ~truncated
             if step >= next_val:
-                next_val += tc.validate_every
+                next_val += validate_every
                 score = selection.validate(imitator, step, "F", 1, True)
                 if progress is not None:
                     progress(step=step, episode=batches * vehicles, stage=1, phase="F", score=score,
@@ -294,11 +294,23 @@ def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 
     res.actor_state, res.curve, res.best_step, res.best_score = (selection.actor_state, selection.curve,
                                                                  selection.best_step, selection.best_score)
     res.wall_s = time.perf_counter() - t0
+    return res, tc
+
+
+def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 32, lr: float = 1e-3,
+                  batch: int = 256, validate_every: int = 5_000, progress=None) -> tuple:
+    """`dagger` of a teacher run (its folder or actor.pt) over its range.  Returns (TrainResult, the student's
+    settings: the teacher's, its schedule replaced, and what it imitated)."""
+    teacher, ckpt = load_teacher(teacher_path)
+    tc = checkpoints.configs(ckpt["settings"])[0]
+    world = ladder.world(tc.fidelity)
+    res, tc = dagger(teacher, ckpt["settings"], seed, world, range_scale(world), steps, vehicles, lr, batch,
+                     validate_every, progress)
     teacher_file = Path(teacher_path) / checkpoints.ACTOR_FILE if Path(teacher_path).is_dir() else Path(teacher_path)
+    where = teacher_file.resolve()
     settings = {k: v for k, v in ckpt["settings"].items() if k != "teacher"}
     settings["train_cfg"] = json.loads(json.dumps(asdict(tc)))
-    settings["student"] = {"teacher": str(teacher_file.resolve().relative_to(ROOT)) if teacher_file.resolve().is_relative_to(ROOT)
-                           else str(teacher_file),
+    settings["student"] = {"teacher": str(where.relative_to(ROOT)) if where.is_relative_to(ROOT) else str(where),
                            "teacher_sha256": hashlib.sha256(teacher_file.read_bytes()).hexdigest(),
                            "steps": steps, "vehicles": vehicles, "lr": lr, "batch": batch,
                            "rule": "DAgger: the teacher flies the first batch, the student every later one"}
@@ -422,7 +434,7 @@ def main(argv=None) -> int:
             load_teacher(found[0])                             # a folder of another kind of run is refused here
             kw.update(agent=agent, teacher=teacher, vehicles=a.vehicles)
         run_arm(a.cmd, seeds, Path(a.out), **kw)
-    return files.run_command(body)
+    return files.run_command(body, errors=(checkpoints.CheckpointError, ValueError))
 
 
 if __name__ == "__main__":

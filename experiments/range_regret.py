@@ -1,4 +1,4 @@
-"""The regret of a tracker for a UAV known only as a range (decision 34): in each held-out world and scenario,
+"""The regret of a tracker for a UAV known only as a range (decision 35): in each held-out world and scenario,
 its cell over the best specialist's cell, the best controller a user could have had had they known the world.
 
 The specialists of a world: the PID and the PD tuned in it (the ceilings), the PID and the PD tuned over the

@@ -312,7 +312,7 @@ def regret_section(judged: Judged, out: Path) -> list:
     return L
 
 
-GOAL_WORST, GOAL_WORLDS = 1.10, 8      # the goal for a student (decision 34): fixed in advance, not fitted
+GOAL_WORST, GOAL_WORLDS = 1.10, 8      # the goal for a student (decision 35): fixed in advance, not fitted
 
 
 def goal_lines(judged: Judged, rows: list) -> list:
