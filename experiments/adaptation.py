@@ -319,7 +319,8 @@ def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 
 
 # --------------------------------------------------------------------------- the arms' runs
 
-def _write_run(run: RunDir, res: trn.TrainResult, agent: str, training: str, seed: int, settings: dict) -> None:
+def _write_run(run: RunDir, res: trn.TrainResult, agent: str, training: str, seed: int, settings: dict,
+               cpu_s: float) -> None:
     run.path.mkdir(parents=True, exist_ok=True)
     files.write_csv(run.curve, [dict(zip(merge.CURVE_FIELDS, c)) for c in res.curve], merge.CURVE_FIELDS)
     files.write_json(run.meta, {
@@ -327,7 +328,7 @@ def _write_run(run: RunDir, res: trn.TrainResult, agent: str, training: str, see
         "results_version": store.RESULTS_VERSION, "commit": provenance.git_commit(), "machine": provenance.machine(),
         "settings": settings, "best_step": res.best_step, "best_val_E_cm": res.best_score,
         "updates_per_stage": res.updates_per_stage, "train_wall_s": round(res.wall_s, 1),
-        "update_wall_s": round(res.update_s, 1)})
+        "update_wall_s": round(res.update_s, 1), "train_cpu_s": round(cpu_s, 1)})
     store.save_checkpoint(run, res.actor_state, agent, training, seed, res.best_step, settings)
 
 
@@ -364,7 +365,7 @@ def run_arm(kind: str, seeds: list, out: Path, **kw) -> None:
         if run.finished():
             print(f"[{name}] finished before: kept", flush=True)
             continue
-        progress = _Progress(name, kw["steps"])
+        progress, cpu0 = _Progress(name, kw["steps"]), time.process_time()    # the CPU time: other runs share the cores
         if kind == "teacher":
             settings = teacher_settings(agent, kw["steps"], kw["hidden"], kw["history"])
             tc, reward_cfg, env_cfg, td3_cfg = checkpoints.configs(settings)
@@ -373,7 +374,7 @@ def run_arm(kind: str, seeds: list, out: Path, **kw) -> None:
             teacher_run = Path(kw["teacher"]) / "runs" / name
             res, settings = train_student(teacher_run, seed, kw["steps"], kw["vehicles"],
                                           validate_every=kw["validate_every"], progress=progress)
-        _write_run(run, res, agent, training, seed, settings)
+        _write_run(run, res, agent, training, seed, settings, time.process_time() - cpu0)
         env_cfg = checkpoints.configs(settings)[2]
         if kind == "teacher":
             policy, seen, _, _ = teacher_policy(run.path, "nominal")

@@ -172,6 +172,16 @@ def levers(judged: Judged) -> list:
     return L + [""] + ([f"{'; '.join(marked)}.", ""] if marked else [])
 
 
+def claim_marks(cells: verdicts.Cells, a: str, b: str) -> str:
+    """The verdicts of "a has less error than b" (both F or baselines), fixed Y Z, square Y Z, blinking Y Z."""
+    marks = []
+    for s in sc.SCENARIOS:
+        for ax in ("y", "z"):
+            v = verdicts.judge(cells, less_claim((a, "F"), (b, "F"), s, ax, b))
+            marks.append(SYMBOL[v.verdict] if v else "·")
+    return " ".join(marks)
+
+
 REWARD_PAIRS = (("CA-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "C-F-h16s16"), ("MLAE-F-h16s16", "CA-F-h16s16"))
 
 
@@ -190,12 +200,7 @@ def reward_claims(judged: Judged) -> list:
         any_world, cells = True, judged.cells(world)
         row = []
         for a, b in REWARD_PAIRS:
-            marks = []
-            for s in sc.SCENARIOS:
-                for ax in ("y", "z"):
-                    v = verdicts.judge(cells, less_claim((a, "F"), (b, "F"), s, ax, b))
-                    marks.append(SYMBOL[v.verdict] if v else "·")
-            row.append(" ".join(marks))
+            row.append(claim_marks(cells, a, b))
         L.append(f"| {world} | " + " | ".join(row) + " |")
     return L + [""] if any_world else []
 
@@ -355,14 +360,7 @@ def specialists_section(judged: Judged) -> list:
         if not any(r["agent"] == arm for r in rows):
             continue
         any_rows, cells = True, judged.cells(world)
-        marks = []
-        for rival in ("PID-ceiling", "PD-ceiling"):
-            m = []
-            for s in sc.SCENARIOS:
-                for ax in ("y", "z"):
-                    v = verdicts.judge(cells, less_claim((arm, "F"), (rival, "F"), s, ax, rival))
-                    m.append(SYMBOL[v.verdict] if v else "·")
-            marks.append(" ".join(m))
+        marks = [claim_marks(cells, arm, rival) for rival in ("PID-ceiling", "PD-ceiling")]
         med = lambda label, s: "/".join(f"{cell_median(rows, label, s, a):.1f}" for a in ("y", "z"))
         seeds = len({r["seed"] for r in rows if r["agent"] == arm})
         L.append(f"| {arm} | {seeds} | " + " | ".join(marks) + " | " +
