@@ -36,6 +36,7 @@ import io
 import json
 import math
 import sys
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -154,8 +155,11 @@ def _weights(npz: Path, sha256: str, layers: list, n_in: int, card_file: Path) -
             any(a[1] != b[0] for a, b in zip(sizes[:-1], sizes[1:])):
         raise CardError(f"{card_file}: field actor.layers must chain from the state's {n_in} inputs to the "
                         f"{len(ACTIONS)} actions, got {json.dumps(layers)}")
-    with np.load(io.BytesIO(blob)) as z:
-        arrays = dict(z)
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            arrays = dict(z)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise CardError(f"{npz}: not an .npz of the actor's arrays ({type(e).__name__})") from None
     out = []
     for l, (n, m) in enumerate(sizes):
         W, b = arrays.get(f"W{l}"), arrays.get(f"b{l}")
@@ -219,12 +223,11 @@ class Loop:
         `detected` (N,) bool if given; the odometry velocity (N, 3) and yaw (N,) of the UAV; the commands."""
         n, c = self.n, self.card
         tag_given = tag is not None
-        tag = np.full((n, 3), np.nan) if tag is None else np.asarray(tag, float).reshape(n, 3)
+        tag = np.full((n, 3), np.nan) if tag is None else _values(tag, (n, 3), "tag")
         finite = np.isfinite(tag).all(axis=1)
-        given = np.full(n, tag_given) if detected is None else np.asarray(detected, bool).reshape(n)
+        given = np.full(n, tag_given) if detected is None else _values(detected, (n,), "detected").astype(bool)
         seen = given & finite
-        vel = np.asarray(velocity, float).reshape(n, 3)
-        yaw = np.asarray(yaw, float).reshape(n)
+        vel, yaw = _values(velocity, (n, 3), "velocity"), _values(yaw, (n,), "yaw")
         good_vel, good_yaw = np.isfinite(vel).all(axis=1), np.isfinite(yaw)
         self.vel = np.where(good_vel[:, None], vel, self.vel)
         self.yaw = np.where(good_yaw, yaw, self.yaw)
@@ -273,6 +276,17 @@ class Loop:
         self.rel_pos = np.where(keep, pos_pred + c.alpha * residual, self.rel_pos)
         self.rel_acc = np.where(keep, self.rel_acc + c.acc_alpha * (a_raw - self.rel_acc), self.rel_acc)
         self.rel_vel, self.prev_vel = np.where(keep, new_vel, self.rel_vel), np.where(keep, self.vel, self.prev_vel)
+
+
+def _values(x, shape: tuple, name: str) -> np.ndarray:
+    """`x` as floats of `shape` (or one vehicle's, without the leading 1); else one ValueError naming it."""
+    try:
+        a = np.asarray(x, float)
+    except (TypeError, ValueError):
+        raise ValueError(f"Loop.step: {name} must be numbers of shape {shape}, got {x!r}") from None
+    if a.size != int(np.prod(shape)) or a.shape not in (shape, shape[1:], (1,) * (len(shape) - 1) + shape[1:]):
+        raise ValueError(f"Loop.step: {name} must be of shape {shape}, got shape {a.shape}: {x!r}")
+    return a.reshape(shape)
 
 
 # --------------------------------------------------------------------------- a flight log's replay
@@ -336,7 +350,11 @@ def main(argv=None) -> int:
     except CardError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    target = open(a.out, "w", newline="") if a.out else sys.stdout
+    try:
+        target = open(a.out, "w", newline="") if a.out else sys.stdout
+    except OSError as e:
+        print(f"error: --out {a.out} cannot be written ({e.strerror})", file=sys.stderr)
+        return 2
     try:
         writer = csv.DictWriter(target, fieldnames=COMMAND_FIELDS, lineterminator="\n")
         writer.writeheader()

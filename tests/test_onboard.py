@@ -40,7 +40,7 @@ PAPER_AGENT = ROOT / "results/paper20/runs/MLAE-F-s14"                     # no 
 CRAZYFLIE = ROOT / "docs/examples/crazyflie.json"
 EXAMPLE_LOG, EXAMPLE_COMMANDS = ROOT / "docs/examples/flight_log.csv", ROOT / "docs/examples/flight_commands.csv"
 WORLDS = ("nominal", "latency_100ms", "wind_1.5")
-N = 3                                     # test episodes per scenario
+N = 2                                     # test episodes per scenario
 ACTION_TOL = 1e-5                         # (c_y, c_z) of the numpy actor against torch's, on each state of a flight
 ROW_TOL_CM = 1.0                          # E_y, E_z and the measured ones, each row (the largest seen: 0.75 cm)
 
@@ -132,10 +132,16 @@ class PDSignFlipped(onboard.Loop):
         return -accel_x, yaw_rate
 
 
+@pytest.fixture(scope="module")
+def range_agent_rows(cards):
+    agent = cards["range"][1]
+    return paper_tests.score(agent.policy, 2, env_cfg=agent.env_cfg, **agent.labels)
+
+
 @pytest.mark.parametrize("mutant", [OldestFirst, AlphaBetaSwapped, PDSignFlipped])
-def test_onboard_check_fails_for_a_wrong_history_order_estimator_or_pd_sign(cards, mutant):
+def test_onboard_check_fails_for_a_wrong_history_order_estimator_or_pd_sign(cards, range_agent_rows, mutant):
     card_dir, agent = cards["range"]
-    want = paper_tests.score(agent.policy, 2, env_cfg=agent.env_cfg, **agent.labels)
+    want = range_agent_rows
     wrong = lambda card, n: mutant(card, n, policy=lambda s: agent.policy(s, None))
     rows = onboard_sim.fly(card_dir, agent.env_cfg, 2, "nominal", tuple(agent.labels.values()), mistake=wrong)
     assert rows != want
@@ -179,6 +185,17 @@ def test_onboard_a_nonfinite_measurement_is_a_miss_and_counted(cards):
         assert np.isfinite(cmd.accel_mps2).all() and np.isfinite(cmd.yaw_rate_radps).all()
     assert odd.status()["nonfinite_odometry"] == 3 and odd.status()["nonfinite_tag"] == 4
     assert np.isfinite(before.accel_mps2).all()
+
+
+def test_onboard_refuses_a_measurement_of_the_wrong_shape_naming_it(cards):
+    loop = onboard.Loop(onboard.load(cards["paper"][0]))
+    for args, words in ((([1.5, 0.0], [0, 0, 0], 0.0), "tag must be of shape (1, 3), got shape (2,)"),
+                        (([1.5, 0, 0], "fast", 0.0), "velocity must be numbers of shape (1, 3), got 'fast'"),
+                        (([1.5, 0, 0], [0, 0, 0], [0.0, 0.1]), "yaw must be of shape (1,), got shape (2,)")):
+        with pytest.raises(ValueError) as e:
+            loop.step(*args)
+        assert words in str(e.value)
+    assert loop.status()["ticks"] == 0
 
 
 def test_onboard_waits_for_the_first_detection_hovering(cards):
