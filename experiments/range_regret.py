@@ -14,7 +14,7 @@ import numpy as np
 
 import scenarios as sc
 from experiments import files
-from experiments.range_design import INSIDE, SPECIALISTS, in_distribution
+from experiments.range_design import ARMS, INSIDE, SPECIALISTS, in_distribution
 
 CANDIDATES = ("PID-ceiling", "PD-ceiling", "PID-range", "PD-range")
 AXES = ("y", "z", "mean")              # E_y, E_z, both axes (verdicts.Cells' "mean" of each episode)
@@ -22,19 +22,24 @@ HEADLINE = ("fixed", "square")
 REGRET_FIELDS = ["world", "scenario", "axis", "controller", "cell_cm", "best", "best_cell_cm", "ratio", "lo", "hi"]
 
 
+def key(label: str, scenario: str, axis: str) -> tuple:
+    """A controller's cell key in verdicts.Cells: its training (an arm's, F for the rest: a baseline has both)."""
+    return label, ARMS[label][0] if label in ARMS else "F", scenario, axis
+
+
 def best_specialist(cells, world: str, scenario: str, axis: str) -> tuple | None:
     """(label, cell) of the specialist of least cell in `world`, or None if none was flown."""
     labels = list(CANDIDATES) + [a for a, w in SPECIALISTS.items() if w == world]
-    keys = [(label, "F", scenario, axis) for label in labels if (label, "F", scenario, axis) in cells]
+    keys = [key(label, scenario, axis) for label in labels if key(label, scenario, axis) in cells]
     if not keys:
         return None
-    key = min(keys, key=cells.point)
-    return key[0], cells.point(key)
+    best = min(keys, key=cells.point)
+    return best[0], cells.point(best)
 
 
 def ratio(cells, label: str, best: str, scenario: str, axis: str) -> tuple:
     """(ratio, lo, hi) of `label`'s cell over `best`'s, the interval from the cells' paired bootstrap."""
-    a, b = (label, "F", scenario, axis), (best, "F", scenario, axis)
+    a, b = key(label, scenario, axis), key(best, scenario, axis)
     boot = cells.boot(a) / cells.boot(b)
     lo, hi = np.percentile(boot, [2.5, 97.5])
     return cells.point(a) / cells.point(b), float(lo), float(hi)
@@ -50,11 +55,11 @@ def regret_rows(cells_of, labels: list) -> list:
                 if best is None:
                     continue
                 for label in labels:
-                    if (label, "F", scenario, axis) not in cells:
+                    if key(label, scenario, axis) not in cells:
                         continue
                     r, lo, hi = ratio(cells, label, best[0], scenario, axis)
                     out.append({"world": world, "scenario": scenario, "axis": axis, "controller": label,
-                                "cell_cm": f"{cells.point((label, 'F', scenario, axis)):.4f}", "best": best[0],
+                                "cell_cm": f"{cells.point(key(label, scenario, axis)):.4f}", "best": best[0],
                                 "best_cell_cm": f"{best[1]:.4f}", "ratio": f"{r:.4f}", "lo": f"{lo:.4f}",
                                 "hi": f"{hi:.4f}"})
     return out
