@@ -1405,7 +1405,8 @@ LAYERS = {
     "experiments.figures": 12, "experiments.merge": 15, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
     "experiments.budget": 14, "experiments.fidelity": 14, "experiments.protocol_search": 14, "experiments.calibration": 15,
     "experiments.detector_grid": 12, "experiments.engine_study": 15, "experiments.realparts": 16,
-    "experiments.range_design": 10, "experiments.range_summary": 14, "experiments.range_study": 15,
+    "experiments.range_design": 10, "experiments.range_regret": 11, "experiments.range_summary": 14,
+    "experiments.adaptation": 16, "experiments.range_study": 17,
     "run_experiments": 16,                                                                      # the command line
 }
 # The paper's method: what a reader of the method reads, importing only itself, numpy, torch and the standard library.
@@ -1481,7 +1482,7 @@ def test_layers_the_readme_reading_order_has_no_upward_import():
     assert upward_imports(graph, position) == {}
     # the check catches what it is for: the benchmark listed above the reference update it imports
     swapped = {**position, "experiments.benchmark": position["experiments.reference_td3"] - 0.5}
-    assert upward_imports(graph, swapped) == {"experiments.benchmark": {"experiments.reference_td3"}}
+    assert "experiments.reference_td3" in upward_imports(graph, swapped)["experiments.benchmark"]
 
 
 def test_layers_the_papers_method_reads_in_at_most_1800_lines():

@@ -297,8 +297,9 @@ def held_out_section() -> list:
 
 def regret_section(judged: Judged, out: Path) -> list:
     """The regret table (experiments.range_regret) and the goal's answer for the student."""
-    labels = [a for a in ANSWERED if arm_runs(a, out)] + ["PID-range", "PD-range", f"{FROZEN}-frozen"]
-    others = [a for a in ARMS if a not in labels and a not in SPECIALISTS and arm_runs(a, out)]
+    flown = {r["agent"] for rows in judged.rows_of.values() for r in rows}
+    labels = [a for a in (*ANSWERED, "PID-range", "PD-range", f"{FROZEN}-frozen") if a in flown]
+    others = [a for a in ARMS if a not in labels and a not in SPECIALISTS and a in flown]
     cells_of = {w: judged.cells(w) for w in judged.rows_of}
     rows = range_regret.regret_rows(cells_of, labels + others)
     range_regret.write_rows(out / "regret.csv", rows)
@@ -396,7 +397,8 @@ def summary(out: Path = OUT) -> str:
     L += _arms_section(out)
     judged = Judged(rows_of)
     L += held_out_section()
-    L += ["## The answer", ""] + [line for arm in ANSWERED if arm_runs(arm, out) for line in answer(judged, arm)]
+    flown = lambda arm: any(r["agent"] == arm for rows in rows_of.values() for r in rows)
+    L += ["## The answer", ""] + [line for arm in ANSWERED if flown(arm) for line in answer(judged, arm)]
     L += regret_section(judged, out)
     L += specialists_section(judged)
     L += levers(judged)
