@@ -317,6 +317,34 @@ def train_student(teacher_path, seed: int, steps: int = 50_000, vehicles: int = 
     return res, settings
 
 
+def imitation_gap(teacher_path, student_path, n: int = 16, steps: int = 100, seed: int = 123) -> dict:
+    """How far the student is from its teacher on its own states, and how much the teacher leans on the world's
+    values: the student flies n episodes of its range (F, seeded by `seed`) and on each of its states the rms
+    over states and both actions (the action's units, +-1) of: the teacher's action; the student's less the
+    teacher's; the teacher's less the teacher's shown another episode's values (all 14, the 8 drawn constants
+    alone, the 6 per-step wind and odometry-bias values alone; episode i shown episode i + 1's)."""
+    teacher, ckpt = load_teacher(teacher_path)
+    student = checkpoints.load_agent(student_path)
+    tc, reward_cfg, env_cfg, _ = checkpoints.configs(ckpt["settings"])
+    world = ladder.world(tc.fidelity)
+    env = TeacherEnv(n, trn.Curriculum("F", tc, env_cfg), None, env_cfg, reward_cfg, seed=seed, world=world,
+                     scale=range_scale(world))
+    d, other = ut.state_dim(env_cfg), np.roll(np.arange(n), -1)
+    parts = {"all": slice(d, None), "constants": slice(d, d + 8), "wind_and_bias": slice(d + 8, None)}
+    sums = dict.fromkeys(["teacher", "student_less_teacher", *parts], 0.0)
+    s, _ = env.reset()
+    for _ in range(steps):
+        a_t, a_s = teacher.select_action(s), student.policy(s[:, :d], None)
+        sums["teacher"] += float(np.sum(a_t ** 2))
+        sums["student_less_teacher"] += float(np.sum((a_s - a_t) ** 2))
+        for name, cols in parts.items():
+            swapped = s.copy()
+            swapped[:, cols] = s[other, cols]
+            sums[name] += float(np.sum((teacher.select_action(swapped) - a_t) ** 2))
+        s, *_ = env.step(a_s)
+    return {k: float(np.sqrt(v / (n * steps * ut.ACTION_DIM))) for k, v in sums.items()}
+
+
 # --------------------------------------------------------------------------- the arms' runs
 
 def _write_run(run: RunDir, res: trn.TrainResult, agent: str, training: str, seed: int, settings: dict,
@@ -405,9 +433,23 @@ def main(argv=None) -> int:
             q.add_argument("--teacher", required=True, help="the teacher arm's folder (its runs/<run>/actor.pt)")
             q.add_argument("--vehicles", type=int, default=32)
             q.add_argument("--validate-every", type=int, default=5_000)
+    g = sub.add_parser("gap", help="the student's distance from its teacher on its own states, per seed (imitation_gap)")
+    g.add_argument("--teacher", required=True, help="the teacher arm's folder")
+    g.add_argument("--student", required=True, help="the student arm's folder")
+    g.add_argument("--out", required=True, help="the JSON file to write")
     a = p.parse_args(argv)
 
     def body():
+        if a.cmd == "gap":
+            pairs = [(run, Path(a.teacher) / "runs" / run.name) for run in sorted((Path(a.student) / "runs").glob("*"))
+                     if (run / "actor.pt").exists()]
+            if not pairs or not all((t / "actor.pt").exists() for _, t in pairs):
+                raise files.UsageError(f"--student {a.student} and --teacher {a.teacher}: every student run needs its "
+                                       "teacher's run of the same name")
+            got = {run.name: imitation_gap(teacher, run) for run, teacher in pairs}
+            files.write_json(Path(a.out), got)
+            print(json.dumps(got, indent=1))
+            return
         seeds = a.seed if a.seed is not None else list(range(a.seeds))
         a.steps = a.steps if a.steps is not None else 100_000 if a.cmd == "teacher" else 50_000
         if a.steps < 1 or not seeds or min(seeds) < 0:

@@ -346,6 +346,36 @@ def goal_lines(judged: Judged, rows: list) -> list:
             "gain (per world: the table above).", ""]
 
 
+def adaptation_section(out: Path) -> list:
+    """The teacher and its student side by side: their validation errors over the range (each run's best,
+    meta.json) and how far the student is from its teacher on its own states (imitation_gap.json, written
+    by `python -m experiments.adaptation gap`)."""
+    path = out / "imitation_gap.json"
+    if not path.exists():
+        return []
+    gap = json.loads(path.read_text())
+    best = lambda arm, run: json.loads((out / "arms" / arm / "runs" / run / "meta.json").read_text())["best_val_E_cm"]
+    L = ["## The teacher and its student", "",
+         "Per seed: the validation error over the range (each run's best, cm) of the teacher, which sees the world, "
+         "and of its student, which sees its history; then, on the student's own states (16 episodes of the range, "
+         "100 steps; `experiments.adaptation.imitation_gap`), the rms of the teacher's action (in the action's "
+         "units, ±1), of the student's less the teacher's, and of the teacher's less the teacher's own when shown "
+         "another episode's world values (all 14, the 8 drawn constants, the 6 per-step wind and odometry-bias "
+         "values). Made by `python -m experiments.adaptation gap --teacher results/ranges/arms/"
+         f"{TEACHER} --student results/ranges/arms/{STUDENT} --out results/ranges/imitation_gap.json`.", "",
+         "| seed | teacher val E | student val E | teacher's action | student - teacher | another world: all | "
+         "constants | wind and bias |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for run, g in gap.items():
+        L.append(f"| {run} | {best(TEACHER, run):.2f} | {best(STUDENT, run):.2f} | {g['teacher']:.2f} | "
+                 f"{g['student_less_teacher']:.2f} | {g['all']:.2f} | {g['constants']:.2f} | {g['wind_and_bias']:.2f} |")
+    med = lambda k: float(np.median([g[k] for g in gap.values()]))
+    L.append(f"| median | {np.median([best(TEACHER, r) for r in gap]):.2f} | "
+             f"{np.median([best(STUDENT, r) for r in gap]):.2f} | {med('teacher'):.2f} | "
+             f"{med('student_less_teacher'):.2f} | {med('all'):.2f} | {med('constants'):.2f} | "
+             f"{med('wind_and_bias'):.2f} |")
+    return L + [""]
+
+
 def specialists_section(judged: Judged) -> list:
     """Does reinforcement learning beat the PID in a world it knows?  The range design trained in one world
     against the ceilings tuned there."""
@@ -376,7 +406,7 @@ def summary(out: Path = OUT) -> str:
     rows_of = {w: files.read_csv(out / "worlds" / f"{w}.csv") for w in worlds}    # each world's rows, read once
     inputs = [Path(__file__), Path(__file__).with_name("range_design.py"), Path(__file__).with_name("range_regret.py"),
               ROOT / "ladder" / "ranges.py",
-              out / "tuned.json"] + \
+              out / "tuned.json"] + [p for p in [out / "imitation_gap.json"] if p.exists()] + \
         [out / "worlds" / f"{w}.csv" for w in worlds]
     L = ["# A tracker for a UAV known only as a range", "",
          provenance.inputs_line(inputs, out / "summary.md"), "",
@@ -400,6 +430,7 @@ def summary(out: Path = OUT) -> str:
     flown = lambda arm: any(r["agent"] == arm for rows in rows_of.values() for r in rows)
     L += ["## The answer", ""] + [line for arm in ANSWERED if flown(arm) for line in answer(judged, arm)]
     L += regret_section(judged, out)
+    L += adaptation_section(out)
     L += specialists_section(judged)
     L += levers(judged)
     L += reward_claims(judged)
