@@ -155,13 +155,15 @@ def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> lis
     return got
 
 
-def teacher_rows(world: str, n_test: int, out: Path = OUT) -> list:
+def teacher_rows(world: str, n_test: int, out: Path = OUT, skip=()) -> list:
     """The teacher's rows in `world`: each seed flown alone (paper_tests.score: the rows score_batch would give
     it), shown the world's values beside its state (adaptation.Seen); a world without perturbation processes
-    of its own (the engines') is told the values of the world that stands for it (PROXY)."""
+    of its own (the engines') is told the values of the world that stands for it (PROXY).  `skip`: seeds not flown."""
     told = fd.RUNGS[PROXY.get(world, "nominal")]
     rows = []
     for run in arm_runs(TEACHER, out):
+        if checkpoints.parse_run_name(run.name)[2] in skip:
+            continue
         policy, seen, env_cfg, ckpt = adaptation.teacher_policy(run, world, told)
         rows += paper_tests.score(policy, n_test, TEACHER, ckpt["training"], int(ckpt["seed"]), fidelity=seen,
                                   env_cfg=env_cfg)
@@ -169,11 +171,12 @@ def teacher_rows(world: str, n_test: int, out: Path = OUT) -> list:
 
 
 def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OUT, arm: str | None = None,
-           ceilings: bool = False) -> Path:
+           ceilings: bool = False, new_seeds: bool = False) -> Path:
     """Every policy of `world` on its test episodes -> worlds/<world>.csv (one batch per state layout).  With
     `arm`, that arm's actors alone, with `ceilings` the ceilings alone (CEILINGS), their rows put in place of any
     they had in the file (the others are kept: every policy meets the same draws whoever flies beside it,
-    paper_tests.score_batch)."""
+    paper_tests.score_batch).  With `new_seeds`, an arm's seeds already in the file keep their rows and only
+    its other seeds are flown (each seed's rows are the same flown alone or beside others)."""
     if world not in HELD_OUT:
         raise files.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
     path = out / "worlds" / f"{world}.csv"
@@ -187,10 +190,12 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
         policies = baseline_policies(world, out, CEILINGS) if ceilings else \
             [p for p in agent_policies(world, out, arms=[arm]) if p[1][0] == arm]
         replaced = set(CEILINGS) if ceilings else {arm}
-        kept = [r for r in files.read_csv(path) if r["agent"] not in replaced]
+        kept = [r for r in files.read_csv(path) if r["agent"] not in replaced or new_seeds]
+    done = {int(r["seed"]) for r in kept if r["agent"] == arm}
+    policies = [p for p in policies if p[1][0] != arm or p[1][2] not in done]
     rows, t0 = [], time.perf_counter()
     if arm == TEACHER or (arm is None and not ceilings and world not in EXPENSIVE and arm_runs(TEACHER, out)):
-        rows += teacher_rows(world, n_test, out)
+        rows += teacher_rows(world, n_test, out, skip=done)
     for cfg in dict.fromkeys(p[2] for p in policies):            # a batch per state layout, in first-seen order
         group = [p for p in policies if p[2] == cfg]
         for batch in paper_tests.score_batch([p[0] for p in group], [p[1] for p in group], n_test, fidelity=world,
@@ -200,8 +205,9 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
     files.write_csv(path, kept + rows, RESULT_FIELDS)
     timing = path.with_name(f"{world}.{'ceilings' if ceilings else arm}.timing.json") if arm or ceilings else \
         path.with_suffix(".timing.json")
-    files.write_json(timing, {"n_test": n_test, "policies": len(policies), "seconds": round(time.perf_counter() - t0, 1)})
-    print(f"{world}: {len(policies)} policies, {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
+    flown = len(policies) + len({r["seed"] for r in rows if r["agent"] == TEACHER})     # the teacher's seeds too
+    files.write_json(timing, {"n_test": n_test, "policies": flown, "seconds": round(time.perf_counter() - t0, 1)})
+    print(f"{world}: {flown} policies, {time.perf_counter() - t0:.0f} s -> {path}", flush=True)
     return path
 
 
@@ -215,6 +221,7 @@ def main(argv=None) -> int:
     r.add_argument("--n-test", type=int, default=paper_tests.N_TEST_EPISODES)
     r.add_argument("--arm", help="fly this arm's actors alone, in place of its rows (e.g. a reward arm in the "
                                  "expensive worlds, where only the design is flown by default)")
+    r.add_argument("--new-seeds", action="store_true", help="with --arm: fly only the arm's seeds not in the file yet")
     r.add_argument("--ceilings", action="store_true", help="fly the ceilings (PID and PD tuned in the world) alone, "
                                                           "in place of their rows")
     sub.add_parser("summary")
@@ -234,7 +241,7 @@ def main(argv=None) -> int:
                 raise files.UsageError(f"unknown held-out world(s) {bad}: choose from {', '.join(HELD_OUT)}" if bad
                                        else f"--n-test must be positive, got {a.n_test}")
             for w in a.worlds:
-                retest(w, a.n_test, arm=a.arm, ceilings=a.ceilings)
+                retest(w, a.n_test, arm=a.arm, ceilings=a.ceilings, new_seeds=a.new_seeds)
         else:
             print(range_summary.summary())
     return files.run_command(body)

@@ -282,6 +282,21 @@ def _claims_section(judged: Judged) -> list:
     return L
 
 
+def ceilings_table(tuned: dict, fmt) -> list:
+    """The ceilings of every held-out world: their gains, objective, the world they were tuned in and how."""
+    L = ["The ceilings, the PID and the PD tuned in each held-out world by the same objective "
+         "(`python -m experiments.range_study tune`; a ceiling tuned in another world than its own is marked):", "",
+         "| world | PID ceiling | PD ceiling | tuned in | search |", "| --- | --- | --- | --- | --- |"]
+    for w in HELD_OUT:
+        pid, pd = tuned.get(f"PID-ceiling@{w}"), tuned.get(f"PD-ceiling@{w}")
+        cell = lambda e: f"{fmt(e['gains'])} ({e['objective_cm']:.2f} cm)" if e else "not tuned"
+        where = sorted({e["tuned_in"] for e in (pid, pd) if e})
+        mark = "" if where == [w] else " (**not its own world**)"
+        search = "; ".join(dict.fromkeys(e.get("search", "the robust tuner's grid") for e in (pid, pd) if e))
+        L.append(f"| {w} | {cell(pid)} | {cell(pd)} | {', '.join(where)}{mark} | {search} |")
+    return L + [""]
+
+
 def held_out_section() -> list:
     """What each held-out world is, and which arms' training distributions hold it (their rows there are marked)."""
     L = ["## The held-out worlds", "",
@@ -424,6 +439,7 @@ def summary(out: Path = OUT) -> str:
               f"PD-range: {fmt(tuned['PD-range']['gains'])} (objective: median episode error "
               f"{tuned['PD-range']['objective_cm']:.2f} cm); PID-range: {fmt(tuned['PID-range']['gains'])} "
               f"({tuned['PID-range']['objective_cm']:.2f} cm), over the 32 validation episodes each in its drawn world.", ""]
+        L += ceilings_table(tuned, fmt)
     L += _arms_section(out)
     judged = Judged(rows_of)
     L += held_out_section()
