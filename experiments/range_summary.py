@@ -336,29 +336,45 @@ def regret_section(judged: Judged, out: Path) -> list:
 GOAL_WORST, GOAL_WORLDS = 1.10, 8      # the goal for a student (decision 35): fixed in advance, not fitted
 
 
+def lead_recovered(rows: list, base: str, by: str, worlds) -> tuple:
+    """Over the cells (world of `worlds`, fixed or square, both axes) where `base` trails the best specialist: the
+    specialists' lead, the sum of (base's ratio - 1), and the share of it `by` recovers, sum(base - by) / lead."""
+    ratio = {(r["world"], r["scenario"], r["controller"]): float(r["ratio"]) for r in rows if r["axis"] == "mean"
+             and r["scenario"] in range_regret.HEADLINE and r["world"] in worlds}
+    cells = [(w, s) for (w, s, c) in ratio if c == base and ratio[(w, s, c)] > 1 and (w, s, by) in ratio]
+    lead = sum(ratio[(w, s, base)] - 1 for w, s in cells)
+    return lead, (sum(ratio[(w, s, base)] - ratio[(w, s, by)] for w, s in cells) / lead if lead else float("nan"))
+
+
 def goal_lines(judged: Judged, rows: list) -> list:
     """Whether the student meets the goal: a worst both-axes regret <= GOAL_WORST over the inside worlds on the
     fixed and square tests, and holding against the PID ceiling on >= 2 of 3 scenarios in >= GOAL_WORLDS of the
-    10 inside worlds; and how much of the specialists' lead the teacher recovers and the student keeps."""
+    10 inside worlds; and how much of the specialists' lead the teacher recovers and the student keeps, over the
+    inside worlds the teacher was flown in."""
     base = "CA-F-h16s16-pc"                  # the teacher without the world in its actor's input
     got = {a: range_regret.worst_and_mean(rows, a) for a in (base, TEACHER, STUDENT)}
-    if got[STUDENT] is None or got[TEACHER] is None or got[base] is None:
+    if None in got.values():
         return []
     flown = [w for w in INSIDE if any(r["agent"] == STUDENT for r in judged.rows_of.get(w, []))]
     wins = sum(len(scenario_wins(judged.verdicts(w, STUDENT), "PID-ceiling")) >= 2 for w in flown)
-    (sw, swhere, sgm, _), (tw, twhere, tgm, _), (bw, _, bgm, _) = got[STUDENT], got[TEACHER], got[base]
+    sw, swhere, sgm, _ = got[STUDENT]
     met = sw <= GOAL_WORST and wins >= GOAL_WORLDS and len(flown) == len(INSIDE)
-    recovered = lambda a, b: (a - b) / a if a > 0 else float("nan")
+    common = [w for w in INSIDE if any(r["agent"] == TEACHER for r in judged.rows_of.get(w, []))]
+    on = lambda a: range_regret.worst_and_mean(rows, a, worlds=common)
+    (tw, twhere, tgm, _), (bw, bwhere, bgm, _), (cw, cwhere, cgm, _) = on(TEACHER), on(base), on(STUDENT)
+    lead, by_teacher = lead_recovered(rows, base, TEACHER, common)
+    _, by_student = lead_recovered(rows, base, STUDENT, common)
     return [f"**The goal** (a student whose worst regret over the inside worlds is at most {GOAL_WORST:.2f} on the "
             f"fixed and square tests, both axes, and which holds against the PID ceiling on at least 2 of 3 "
             f"scenarios in at least {GOAL_WORLDS} of the 10 inside worlds) **is {'met' if met else 'not met'}**: "
-            f"`{STUDENT}`'s worst is {sw:.2f} ({swhere}), geometric mean {sgm:.2f}; it holds against the PID "
-            f"ceiling in {wins} of {len(flown)} inside worlds flown. The teacher, which sees the world: worst {tw:.2f} "
-            f"({twhere}), geometric mean {tgm:.2f}; its twin that does not (`{base}`, the same design and critic): "
-            f"worst {bw:.2f}, geometric mean {bgm:.2f}. Of that twin's excess over the specialists (its geometric "
-            f"mean less 1, {bgm - 1:+.3f}) the teacher recovers {100 * recovered(bgm - 1, tgm - 1):.0f} %, and the "
-            f"student keeps {100 * (bgm - sgm) / (bgm - tgm) if bgm != tgm else float('nan'):.0f} % of the teacher's "
-            "gain (per world: the table above).", ""]
+            f"`{STUDENT}`'s worst is {sw:.2f} ({swhere}), geometric mean {sgm:.2f}, over the {len(flown)} inside "
+            f"worlds flown; it holds against the PID ceiling in {wins} of them.", "",
+            f"Over the {len(common)} inside worlds the teacher was flown in ({', '.join(common)}), fixed and square, "
+            f"both axes: the teacher, which sees the world, worst {tw:.2f} ({twhere}), geometric mean {tgm:.2f}; its "
+            f"twin that does not (`{base}`, the same design and critic) worst {bw:.2f} ({bwhere}), geometric mean "
+            f"{bgm:.2f}; the student worst {cw:.2f} ({cwhere}), geometric mean {cgm:.2f}. Where the twin trails the "
+            f"best specialist, the specialists' lead (the sum of its ratios less 1) is {lead:.2f}; the teacher "
+            f"recovers {100 * by_teacher:.0f} % of it and the student {100 * by_student:.0f} %.", ""]
 
 
 def adaptation_section(out: Path) -> list:
