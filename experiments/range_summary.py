@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+import baselines
 import scenarios as sc
 from experiments import claims, files, provenance, range_regret, verdicts
 from experiments.range_design import (ANSWERED, ARMS, CHOSEN, EXPENSIVE, FROZEN, HELD_OUT, INSIDE, OUT, ROOT,
@@ -292,7 +293,10 @@ def ceilings_table(tuned: dict, fmt) -> list:
         cell = lambda e: f"{fmt(e['gains'])} ({e['objective_cm']:.2f} cm)" if e else "not tuned"
         where = sorted({e["tuned_in"] for e in (pid, pd) if e})
         mark = "" if where == [w] else " (**not its own world**)"
-        search = "; ".join(dict.fromkeys(e.get("search", "the robust tuner's grid") for e in (pid, pd) if e))
+        grid = lambda kind: int(np.prod([len(v) for v in (baselines.ROBUST_PID_GRID if kind == "PID" else
+                                                           baselines.ROBUST_PD_GRID).values()]))
+        search = "; ".join(dict.fromkeys(e.get("search", f"the robust tuner's grid, {grid(k)} gains")
+                                         for k, e in (("PID", pid), ("PD", pd)) if e))
         L.append(f"| {w} | {cell(pid)} | {cell(pd)} | {', '.join(where)}{mark} | {search} |")
     return L + [""]
 
