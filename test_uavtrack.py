@@ -1405,7 +1405,8 @@ LAYERS = {
     "experiments.figures": 12, "experiments.merge": 15, "experiments.verdict_checks": 13, "experiments.report": 14, "experiments.sensitivity": 15,
     "experiments.budget": 14, "experiments.fidelity": 14, "experiments.protocol_search": 14, "experiments.calibration": 15,
     "experiments.detector_grid": 12, "experiments.engine_study": 15, "experiments.realparts": 16,
-    "experiments.range_design": 10, "experiments.range_regret": 11, "experiments.range_summary": 14,
+    "experiments.range_design": 10, "experiments.range_regret": 11, "experiments.range_judged": 12,
+    "experiments.range_regret_summary": 13, "experiments.range_summary": 14,
     "experiments.adaptation": 16, "experiments.range_study": 17,
     "run_experiments": 16,                                                                      # the command line
 }

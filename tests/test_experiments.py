@@ -931,9 +931,9 @@ def test_range_study_flatness_is_the_last_tenths_relative_change():
 
 
 def test_range_study_summary_judges_the_arm_against_each_rival_per_world(tmp_path):
-    from experiments import range_design, range_summary
+    from experiments import range_design, range_judged, range_summary
     arm = range_design.CHOSEN
-    assert len(range_summary.claims_of(arm)) == 4 * 3 * 2      # four rivals x three scenarios x two axes
+    assert len(range_judged.claims_of(arm)) == 4 * 3 * 2      # four rivals x three scenarios x two axes
     rows, rng = [], np.random.default_rng(0)
     errors = {arm: 4.0, "PID-range": 8.0, "PD-range": 8.0, "PID-ceiling": 4.0, "MLAE-frozen": 30.0}
     for label, e in errors.items():
