@@ -98,36 +98,38 @@ def update_gflop() -> float:
 
 # --------------------------------------------------------------------------- (d) end to end
 
-def _train_job(steps: int, bf16_hidden: bool = False) -> dict:
+def _train_job(steps: int, bf16_hidden: bool = False, n_validation: int = trn.TrainConfig.n_validation) -> dict:
     torch.set_num_threads(1)
-    tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps)
+    tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps, n_validation=n_validation)
     t = time.perf_counter()
     res = trn.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(bf16_hidden=bf16_hidden))
     wall = time.perf_counter() - t
     return {"steps_per_s": steps / wall, "update_share": res.update_s / wall}
 
 
-def end_to_end(steps: int, bf16_hidden: bool = False, repeats: int = 1) -> dict:
-    """One run alone, then two side by side (fresh processes each time); medians over repeats."""
+def end_to_end(steps: int, bf16_hidden: bool = False, repeats: int = 1,
+               n_validation: int = trn.TrainConfig.n_validation) -> dict:
+    """One run alone, then two side by side (fresh processes each time), each validated once at its end on
+    `n_validation` episodes a target type; medians over repeats."""
     ctx = mp.get_context("spawn")
     reps = []
     for _ in range(repeats):
         with ctx.Pool(1) as pool:
-            one = pool.apply(_train_job, (steps, bf16_hidden))
+            one = pool.apply(_train_job, (steps, bf16_hidden, n_validation))
         with ctx.Pool(2) as pool:
-            two = sum(r["steps_per_s"] for r in pool.starmap(_train_job, [(steps, bf16_hidden)] * 2))
+            two = sum(r["steps_per_s"] for r in pool.starmap(_train_job, [(steps, bf16_hidden, n_validation)] * 2))
         reps.append({"one_run_steps_per_s": one["steps_per_s"], "one_run_update_share": one["update_share"],
                      "two_runs_total_steps_per_s": two, "two_run_speedup": two / one["steps_per_s"]})
         say(f"    repeat {len(reps)}/{repeats}: one run {one['steps_per_s']:.0f} env steps/s, two {two:.0f}")
     return {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
 
 
-def _setting_job(steps: int, hidden: int, world: str, history: int, vehicles: int = 1, update_every: int = 1,
-                 batch: int = 256) -> float:
+def _setting_job(steps: int, n_validation: int, hidden: int, world: str, history: int, vehicles: int = 1,
+                 update_every: int = 1, batch: int = 256) -> float:
     import ladder
     torch.set_num_threads(1)
     tc = trn.TrainConfig(total_steps=steps, pd_explr_stps=steps // 5, validate_every=steps, fidelity=world,
-                         vehicles=vehicles, update_every=update_every)
+                         vehicles=vehicles, update_every=update_every, n_validation=n_validation)
     cfg = ut.EnvConfig(action_history=history, state_history=history)
     t = time.perf_counter()
     trn.train("MLAE", "F", 0, tc, td3_cfg=TD3Config(hidden=hidden, batch_size=batch), env_cfg=cfg,
@@ -141,13 +143,13 @@ SETTINGS = {"paper": (256, "nominal", 0), "range_study": (64, "ranges", 16),
             "range_study_n8u8": (64, "ranges", 16, 8, 8, 256)}
 
 
-def settings_end_to_end(steps: int, repeats: int = 1) -> dict:
+def settings_end_to_end(steps: int, repeats: int = 1, n_validation: int = trn.TrainConfig.n_validation) -> dict:
     """(e): one run alone of each setting (a fresh process each), medians over repeats, and their ratio."""
     ctx, got = mp.get_context("spawn"), {k: [] for k in SETTINGS}
     for _ in range(repeats):
         for name, args in SETTINGS.items():
             with ctx.Pool(1) as pool:
-                got[name].append(pool.apply(_setting_job, (steps, *args)))
+                got[name].append(pool.apply(_setting_job, (steps, n_validation, *args)))
     out = {f"{name}_setting_steps_per_s": float(np.median(v)) for name, v in got.items()}
     out["range_study_vs_paper_setting"] = out["range_study_setting_steps_per_s"] / out["paper_setting_steps_per_s"]
     out["range_study_n8u8_vs_range_study"] = (out["range_study_n8u8_setting_steps_per_s"]
@@ -198,8 +200,10 @@ TARGETS = [("sim_vehicle_steps_per_s_N1024", ">=", 1e6), ("sim_us_per_step_N1", 
 
 
 # `--bench --quick`: a smoke run of every section, bf16 included on any CPU (on one without native bfloat16
-# a bf16 update is ~50x slower, so the quick budgets stay tiny: 60 env steps = 48 TD3 updates per end-to-end run)
-QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=60, mm_reps=20, bf16=True, onboard_ticks=20)
+# a bf16 update is ~50x slower, so the quick budgets stay tiny: 20 env steps = 16 TD3 updates per end-to-end run,
+# validated on 4 episodes a target type, as run_experiments --quick trains)
+QUICK = dict(repeats=1, sim_steps=(20, 4), updates=5, e2e_steps=20, e2e_validation=4, mm_reps=20, bf16=True,
+             onboard_ticks=20)
 # CPU flags of a native bfloat16 matmul (/proc/cpuinfo): x86 AVX512-BF16 (Cooper Lake, Zen 4) or AMX
 # (Sapphire Rapids); Arm's BF16 extension.  torch.backends.cpu.get_cpu_capability() cannot tell: it
 # names the vector width of ATen's kernels (AVX2, AVX512), not whether bf16 is multiplied in hardware.
@@ -218,7 +222,8 @@ def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
 
 
 def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200, e2e_steps: int = 2500,
-         mm_reps: int = 2000, bf16: bool | None = None, onboard_ticks: int = 2000) -> dict:
+         mm_reps: int = 2000, bf16: bool | None = None, onboard_ticks: int = 2000,
+         e2e_validation: int = trn.TrainConfig.n_validation) -> dict:
     """Run every section, announcing each as it starts, then print the table and write DIR/bench.json.
     `bf16`: fly the bf16 section (None: where `native_bf16`)."""
     torch.set_num_threads(1)
@@ -250,9 +255,9 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
     ceiling32 = ups["mm32"] / update_gflop()
     e2e_reps = min(repeats, 3)
     say(f"(d) end to end: {e2e_reps} x (one run, then two side by side) of {e2e_steps} env steps, fp32")
-    e2e = end_to_end(e2e_steps, repeats=e2e_reps)
+    e2e = end_to_end(e2e_steps, repeats=e2e_reps, n_validation=e2e_validation)
     say(f"(e) the range study's training setting against the paper's: {e2e_reps} x one run of {e2e_steps} env steps each")
-    e2e.update(settings_end_to_end(e2e_steps, repeats=e2e_reps))
+    e2e.update(settings_end_to_end(e2e_steps, repeats=e2e_reps, n_validation=e2e_validation))
     say(f"(f) the onboard loop: {repeats} interleaved x {onboard_ticks} control ticks, numpy and torch actor")
     e2e.update(onboard_cost(onboard_ticks, repeats))
     table = {
@@ -264,7 +269,7 @@ def main(out: Path, repeats: int = 5, sim_steps=(2000, 200), updates: int = 200,
     }
     if bf16:
         say("(d) end to end: the same in bf16 (TD3Config.bf16_hidden)")
-        e2e16 = end_to_end(e2e_steps, bf16_hidden=True, repeats=e2e_reps)
+        e2e16 = end_to_end(e2e_steps, bf16_hidden=True, repeats=e2e_reps, n_validation=e2e_validation)
         table.update({
             "bf16_td3_updates_per_s": ups["td3_bf16"], "bf16_td3_vs_plain": ups["td3_bf16"] / ups["plain"],
             "bf16_matmul_gflops_256": ups["mm16"], "bf16_flop_ceiling_updates_per_s": ups["mm16"] / update_gflop(),
