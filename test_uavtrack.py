@@ -1407,7 +1407,7 @@ LAYERS = {
     "experiments.detector_grid": 12, "experiments.engine_study": 15, "experiments.realparts": 16,
     "experiments.range_design": 10, "experiments.range_regret": 11, "experiments.range_judged": 12,
     "experiments.range_regret_summary": 13, "experiments.range_summary": 14,
-    "experiments.adaptation": 16, "experiments.range_study": 17,
+    "experiments.teacher_student": 15, "experiments.adaptation": 16, "experiments.range_study": 17,
     "run_experiments": 16,                                                                      # the command line
 }
 # The paper's method: what a reader of the method reads, importing only itself, numpy, torch and the standard library.

@@ -126,7 +126,7 @@ def adaptation_section(out: Path) -> list:
     L = ["## The teacher and its student", "",
          "Per seed: the validation error over the range (each run's best, cm) of the teacher, which sees the world, "
          "and of its student, which sees its history; then, on the student's own states (16 episodes of the range, "
-         "100 steps; `experiments.adaptation.imitation_gap`), the rms of the teacher's action (in the action's "
+         "100 steps; `experiments.teacher_student.imitation_gap`), the rms of the teacher's action (in the action's "
          "units, ±1), of the student's less the teacher's, and of the teacher's less the teacher's own when shown "
          "another episode's world values (all 14, the 8 drawn constants, the 6 per-step wind and odometry-bias "
          "values). Made by `python -m experiments.adaptation gap --teacher results/ranges/arms/"

@@ -37,7 +37,7 @@ import scenarios as sc
 import training as trn
 import uavtrack as ut
 import ladder.fidelity as fd
-from experiments import adaptation, files, range_summary
+from experiments import files, range_summary, teacher_student
 from experiments.files import RESULT_FIELDS
 from experiments.range_design import (ARMS, CEILINGS, CHOSEN, EXPENSIVE, FROZEN, FROZEN_GRID, HELD_OUT, OUT, PROXY,
                                       RANGE, SPECIALISTS, TEACHER, arm_runs)
@@ -157,14 +157,14 @@ def agent_policies(world: str, out: Path = OUT, arms: list | None = None) -> lis
 
 def teacher_rows(world: str, n_test: int, out: Path = OUT, skip=()) -> list:
     """The teacher's rows in `world`: each seed flown alone (paper_tests.score: the rows score_batch would give
-    it), shown the world's values beside its state (adaptation.Seen); a world without perturbation processes
+    it), shown the world's values beside its state (teacher_student.Seen); a world without perturbation processes
     of its own (the engines') is told the values of the world that stands for it (PROXY).  `skip`: seeds not flown."""
     told = fd.RUNGS[PROXY.get(world, "nominal")]
     rows = []
     for run in arm_runs(TEACHER, out):
         if checkpoints.parse_run_name(run.name)[2] in skip:
             continue
-        policy, seen, env_cfg, ckpt = adaptation.teacher_policy(run, world, told)
+        policy, seen, env_cfg, ckpt = teacher_student.teacher_policy(run, world, told)
         rows += paper_tests.score(policy, n_test, TEACHER, ckpt["training"], int(ckpt["seed"]), fidelity=seen,
                                   env_cfg=env_cfg)
     return rows

@@ -1,5 +1,5 @@
 """The teacher that sees the world, the DAgger student, the regret table and the held-out discipline
-(experiments/adaptation.py, experiments/range_regret.py, experiments/range_design.py)."""
+(experiments/teacher_student.py, experiments/adaptation.py, experiments/range_regret.py, experiments/range_design.py)."""
 import json
 
 import numpy as np
@@ -10,7 +10,7 @@ import ladder
 import ladder.fidelity as fd
 import scenarios as sc
 import uavtrack as ut
-from experiments import adaptation, range_design, range_regret, verdicts
+from experiments import adaptation, range_design, range_regret, teacher_student, verdicts
 from experiments.store import RunDir, save_checkpoint
 from ladder.ranges import Ranges
 from ladder.worlds import PRIVILEGED, privileged_scale
@@ -34,9 +34,9 @@ class Recorder:
 def test_teacher_actor_sees_exactly_its_episodes_world_values_by_hand():
     # autopilot_0.5: a 0.5 s attitude lag, the model's 0.05 s thrust lag, 10 Hz, nothing else
     rec = Recorder()
-    seen = adaptation.Seen("autopilot_0.5", SCALE)
+    seen = teacher_student.Seen("autopilot_0.5", SCALE)
     eps = sc.scenario_episodes("fixed", 3, 0, ut.EnvConfig())
-    ut.evaluate(adaptation.Seeing(rec, seen), eps, 5, seed=0, world=seen)
+    ut.evaluate(teacher_student.Seeing(rec, seen), eps, 5, seed=0, world=seen)
     values = np.stack(rec.seen)[:, :, ut.STATE_DIM:]                      # (steps, N, 14)
     hand = np.zeros(len(PRIVILEGED))
     hand[:5] = [0.5 / 0.5, 0.05 / 0.1, 0.0, 0.0, 0.1 / 0.2]
@@ -46,7 +46,7 @@ def test_teacher_actor_sees_exactly_its_episodes_world_values_by_hand():
                     gust_sigma_mps=(0.0, 0.0), hover_thrust_error=(0.0, 0.0), odometry_noise_mps=(0.0, 0.0),
                     odometry_bias_walk_mps_sqrt_s=(0.0, 0.0), camera_misalignment_rad=(0.0, 0.0),
                     detection_rates_hz=(10.0,))
-    env = adaptation.TeacherEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()), world=ladder.world(pinned), seed=0, scale=SCALE)
+    env = teacher_student.TeacherEnv(2, sc.scenario_episodes("fixed", 2, 0, ut.EnvConfig()), world=ladder.world(pinned), seed=0, scale=SCALE)
     s, _ = env.reset()
     v = s[:, ut.state_dim(env.cfg):]
     assert v.shape == (2, len(PRIVILEGED))
@@ -57,11 +57,11 @@ def test_teacher_actor_sees_exactly_its_episodes_world_values_by_hand():
 
 
 def test_teacher_a_world_without_processes_is_told_the_world_that_stands_for_it():
-    told = adaptation.told_values(fd.RUNGS["autopilot_0.5"], 2)
+    told = teacher_student.told_values(fd.RUNGS["autopilot_0.5"], 2)
     assert told.shape == (2, len(PRIVILEGED))
     np.testing.assert_allclose(told[0, :5], [0.5, 0.05, 0.0, 0.0, 0.1])
     np.testing.assert_allclose(told[:, 5:], 0.0)
-    nominal = adaptation.world_values(ut.NominalWorld(), 2, SCALE)       # the paper's world: told the nominal rung
+    nominal = teacher_student.world_values(ut.NominalWorld(), 2, SCALE)       # the paper's world: told the nominal rung
     np.testing.assert_allclose(nominal[0, :2], [0.15 / 0.5, 0.05 / 0.1])
 
 
@@ -70,10 +70,10 @@ def test_student_labels_are_the_teachers_actions_on_the_students_own_states():
     teacher = type("T", (), {"select_action": lambda self, s: np.tanh(s[:, :2] + 10 * s[:, d:d + 2])})()
     student = type("S", (), {"select_action": lambda self, s: -s[:, :2]})()
     s_aug = np.arange(12.0).reshape(2, 6) / 10
-    flown, label = adaptation.dagger_labels(student, teacher, s_aug, d, teacher_flies=False)
+    flown, label = teacher_student.dagger_labels(student, teacher, s_aug, d, teacher_flies=False)
     np.testing.assert_array_equal(flown, -s_aug[:, :2])                  # the student flies its own action
     np.testing.assert_array_equal(label, teacher.select_action(s_aug))   # labelled by the teacher on the same state
-    flown, _ = adaptation.dagger_labels(student, teacher, s_aug, d, teacher_flies=True)
+    flown, _ = teacher_student.dagger_labels(student, teacher, s_aug, d, teacher_flies=True)
     np.testing.assert_array_equal(flown, teacher.select_action(s_aug))   # the first batch: the teacher flies
 
 
@@ -85,7 +85,7 @@ def test_student_recovers_a_known_linear_teacher():
             return np.clip(s[:, :4] @ W, -1, 1)
 
     settings = json.loads(json.dumps(adaptation.teacher_settings("CA", 1000, 16, 0)))
-    res, _ = adaptation.dagger(Linear(), settings, 0, ladder.world("nominal"), SCALE, steps=2000, vehicles=16,
+    res, _ = teacher_student.dagger(Linear(), settings, 0, ladder.world("nominal"), SCALE, steps=2000, vehicles=16,
                                lr=3e-3, validate_every=2000)
     student = checkpoints.load_actor(res.actor_state, checkpoints.configs(settings)[3], ut.EnvConfig())
     gaps, sizes = [], []
@@ -162,9 +162,9 @@ def test_adaptation_bad_flags_get_one_clear_error(tmp_path, capsys):
 
 def test_adaptation_a_teacher_whose_history_does_not_fit_is_refused(tmp_path):
     settings = adaptation.teacher_settings("CA", 1000, 16, 16)
-    agent = adaptation.TD3(ut.STATE_DIM + len(PRIVILEGED), 2, 1.0, checkpoints.configs(settings)[3])   # no history
+    agent = teacher_student.TD3(ut.STATE_DIM + len(PRIVILEGED), 2, 1.0, checkpoints.configs(settings)[3])   # no history
     rd = RunDir(tmp_path / "runs" / "CA-F-s0")
     rd.path.mkdir(parents=True)
     save_checkpoint(rd, agent.actor.state_dict(), "CA", "F", 0, 0, settings)
     with pytest.raises(checkpoints.CheckpointError, match="history 16"):
-        adaptation.load_teacher(rd.path)
+        teacher_student.load_teacher(rd.path)
