@@ -1331,7 +1331,7 @@ def test_training_fm_selects_only_an_actor_that_has_flown_moving_targets(monkeyp
     for training in ("F", "FM"):
         calls = []
         monkeypatch.setattr(trn, "evaluate", fake_validation)
-        res = trn.train("C", training, 0, SMALL_RUN)
+        res = trn.train("C", training, 0, TINY if training == "F" else SMALL_RUN)   # F: any run's first validation
         monkeypatch.setattr(trn, "evaluate", real)
         phase = {step: ph for step, ph, _, _ in res.curve}
         if training == "F":
