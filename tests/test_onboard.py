@@ -87,8 +87,8 @@ def assert_rows_close(got: list, want: list, tol: float):
     assert worst <= tol, f"a row differs by {worst:.4f} cm"
 
 
-@pytest.mark.parametrize("world", WORLDS)
-@pytest.mark.parametrize("name", ["range", "paper", "range_file"])
+# the run trained from a JSON range flies the range agent's loop (the same history): one world is its check
+@pytest.mark.parametrize("name, world", [(n, w) for n in ("range", "paper") for w in WORLDS] + [("range_file", "wind_1.5")])
 def test_onboard_loop_flies_the_simulators_rows_step_for_step(cards, name, world):
     card_dir, agent = cards[name]
     label = tuple(agent.labels.values())
