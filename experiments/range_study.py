@@ -180,6 +180,8 @@ def retest(world: str, n_test: int = paper_tests.N_TEST_EPISODES, out: Path = OU
     if world not in HELD_OUT:
         raise files.UsageError(f"unknown held-out world {world!r}: choose from {', '.join(HELD_OUT)}")
     path = out / "worlds" / f"{world}.csv"
+    if new_seeds and arm is None:
+        raise files.UsageError("--new-seeds keeps an arm's flown seeds: give the arm with --arm")
     if arm in SPECIALISTS and SPECIALISTS[arm] != world:
         raise files.UsageError(f"--arm {arm}: a specialist is flown in its own world, {SPECIALISTS[arm]}, only")
     if arm is None and not ceilings:

@@ -1,6 +1,8 @@
 """The teacher that sees the world, the DAgger student, the regret table and the held-out discipline
 (experiments/teacher_student.py, experiments/adaptation.py, experiments/range_regret.py, experiments/range_design.py)."""
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,9 @@ from experiments import adaptation, range_design, range_regret, teacher_student,
 from experiments.store import RunDir, save_checkpoint
 from ladder.ranges import Ranges
 from ladder.worlds import PRIVILEGED, privileged_scale
+from td3 import TD3
+
+HERE = Path(__file__).resolve().parent.parent
 
 SCALE = privileged_scale(ladder.ranges.RANGES["ranges"])
 # the training range's tops: attitude lag 0.5 s, thrust lag 0.1 s, thrust error 0.1, latency 0.15 s, frame period
@@ -162,9 +167,26 @@ def test_adaptation_bad_flags_get_one_clear_error(tmp_path, capsys):
 
 def test_adaptation_a_teacher_whose_history_does_not_fit_is_refused(tmp_path):
     settings = adaptation.teacher_settings("CA", 1000, 16, 16)
-    agent = teacher_student.TD3(ut.STATE_DIM + len(PRIVILEGED), 2, 1.0, checkpoints.configs(settings)[3])   # no history
+    agent = TD3(ut.STATE_DIM + len(PRIVILEGED), 2, 1.0, checkpoints.configs(settings)[3])   # no history
     rd = RunDir(tmp_path / "runs" / "CA-F-s0")
     rd.path.mkdir(parents=True)
     save_checkpoint(rd, agent.actor.state_dict(), "CA", "F", 0, 0, settings)
     with pytest.raises(checkpoints.CheckpointError, match="history 16"):
         teacher_student.load_teacher(rd.path)
+
+
+def test_range_study_retest_new_seeds_flies_only_the_seeds_not_in_the_file(tmp_path):
+    from experiments import files, range_study
+    arm, world, src = "CA-F-h16s16@nominal", "nominal", HERE / "results" / "ranges"
+    shutil.copy(src / "tuned.json", tmp_path / "tuned.json")
+    shutil.copytree(src / "arms" / arm / "runs", tmp_path / "arms" / arm / "runs")
+    committed = files.read_csv(src / "worlds" / f"{world}.csv")
+    (tmp_path / "worlds").mkdir()
+    files.write_csv(tmp_path / "worlds" / f"{world}.csv",
+                    [r for r in committed if not (r["agent"] == arm and r["seed"] == "9")], files.RESULT_FIELDS)
+    path = range_study.retest(world, out=tmp_path, arm=arm, new_seeds=True)
+    key = lambda r: tuple(r[k] for k in files.RESULT_FIELDS)
+    assert sorted(map(key, files.read_csv(path))) == sorted(map(key, committed))      # seed 9 flown again, alike
+    assert json.loads(path.with_name(f"{world}.{arm}.timing.json").read_text())["policies"] == 1
+    with pytest.raises(files.UsageError, match="--new-seeds"):
+        range_study.retest(world, out=tmp_path, new_seeds=True)
